@@ -1,0 +1,63 @@
+#!/usr/bin/env python3
+"""Set up the project's virtual environment (.venv) from this repository's files, then run a job.
+
+    python3 dev.py demo   # the main job: periodic vs threshold vs event-triggered on the circle
+    python3 dev.py test   # lint and the whole test suite
+    python3 dev.py setup  # only create/refresh .venv
+
+Only the standard library is used here, so it runs on a fresh machine with nothing but Python.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import subprocess
+import sys
+import venv
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent
+VENV = ROOT / ".venv"
+BIN = VENV / ("Scripts" if os.name == "nt" else "bin")
+STAMP = VENV / ".etdeepc-installed"
+
+
+def _fingerprint() -> str:
+    return hashlib.sha256((ROOT / "pyproject.toml").read_bytes()).hexdigest()
+
+
+def setup() -> None:
+    """Create .venv if missing and (re)install the project when pyproject.toml changed."""
+    if not (BIN / "python").exists():
+        print("creating .venv", flush=True)
+        venv.EnvBuilder(with_pip=True).create(VENV)
+    if STAMP.exists() and STAMP.read_text() == _fingerprint():
+        return
+    pip = [str(BIN / "python"), "-m", "pip", "install", "--disable-pip-version-check", "-q"]
+    subprocess.run([*pip, "--upgrade", "pip"], check=True)
+    subprocess.run([*pip, "-e", f"{ROOT}[dev]"], check=True)
+    STAMP.write_text(_fingerprint())
+
+
+def run(*cmd: str) -> int:
+    return subprocess.run([str(BIN / cmd[0]), *cmd[1:]], cwd=ROOT).returncode
+
+
+def main(argv: list[str]) -> int:
+    job = argv[1] if len(argv) > 1 else "test"
+    setup()
+    if job == "setup":
+        return 0
+    if job == "test":
+        lint = run("ruff", "check", ".")
+        tests = run("pytest", *argv[2:])
+        return lint or tests
+    if job == "demo":
+        return run("etdeepc", "compare", "--plot", "runs/compare_circle.png", *argv[2:])
+    print(f"unknown job {job!r}: use demo, test or setup", file=sys.stderr)
+    return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv))

@@ -1,0 +1,193 @@
+"""`etdeepc evaluate`, `compare` and `tune-threshold`: closed-loop episodes of the twin."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+from pathlib import Path
+
+import numpy as np
+
+from services.cli.options import add_controller_options, controller_from_args, emit_json, parse_seeds
+from services.cli.plots import plot_episodes
+from services.cli.provenance import provenance
+from shared.arm.params import ArmParams
+from shared.arm.twin import SimArm
+from shared.controller import Controller
+from shared.episode import EpisodeLog, run_episode
+from shared.errors import InputError
+from shared.policy_spec import parse_policy
+from shared.progress import progress
+from shared.references import by_name
+from shared.trigger.policies import ThresholdPolicy, TriggerPolicy
+
+log = logging.getLogger(__name__)
+
+REPORTED = ("rmse_mm", "rmse_full_mm", "trigger_rate", "decision_time_s", "return", "steps")
+
+
+def add_episode_options(parser: argparse.ArgumentParser) -> None:
+    """--reference, --steps, --rho."""
+    parser.add_argument("--reference", default="circle", help="circle | multistep | file:<path.csv> (default circle)")
+    parser.add_argument("--steps", type=int, default=200, help="episode length for circle/multistep (default 200)")
+    parser.add_argument("--rho", type=float, default=0.5, help="trigger penalty of the reported return (default 0.5)")
+
+
+def episode(controller: Controller, policy: TriggerPolicy, reference: np.ndarray, seed: int, rho: float,
+            show_progress: bool = False) -> EpisodeLog:
+    """One closed-loop episode of the twin with measurement-noise ``seed``."""
+    return run_episode(SimArm(ArmParams(), seed=seed), controller.loop(), policy, reference, rho=rho, seed=seed,
+                       show_progress=show_progress)
+
+
+def _reference(args: argparse.Namespace) -> np.ndarray:
+    if args.steps < 1:
+        raise InputError("steps", f"must be >= 1, got {args.steps}")
+    if args.rho < 0:
+        raise InputError("rho", f"must be >= 0, got {args.rho}")
+    return by_name(args.reference, ArmParams(), args.steps)
+
+
+def cmd_evaluate(args: argparse.Namespace) -> int:
+    """Run one policy on one reference and report the metrics of reference-facts §5."""
+    policy = parse_policy(args.policy)
+    reference = _reference(args)
+    controller = controller_from_args(args)
+    run = episode(controller, policy, reference, args.seed, args.rho, show_progress=True)
+    metrics = run.metrics()
+    record = {key: metrics[key] for key in REPORTED} | {
+        "solves": metrics["solves"], "solve_failures": metrics["solve_failures"], "policy": policy.name,
+        "reference": args.reference, "seed": args.seed, "backend": controller.solver.name,
+        "rank": controller.model.r, "rho": args.rho, "rmse_window_steps": 144,
+    }
+    if args.plot:
+        record["plot"] = str(plot_episodes({policy.name: run}, args.plot,
+                                           f"{policy.name} on {args.reference} (seed {args.seed})"))
+    if args.save:
+        args.save.parent.mkdir(parents=True, exist_ok=True)
+        np.savez(args.save, **run.arrays())
+        record["log"] = str(args.save)
+    for key in REPORTED:
+        log.info("%-16s %s", key, f"{record[key]:.6g}" if isinstance(record[key], float) else record[key])
+    if args.json:
+        emit_json(record | {"provenance": provenance(seed=args.seed)})
+    else:
+        print(" ".join(f"{k}={record[k]:.4g}" if isinstance(record[k], float) else f"{k}={record[k]}"
+                       for k in REPORTED))
+    return 0
+
+
+def _table(rows: dict[str, list[dict]]) -> str:
+    head = f"{'policy':<22}{'trigger %':>14}{'RMSE mm':>20}{'RMSE full mm':>20}{'return':>20}{'time s':>18}"
+    lines = [head, "-" * len(head)]
+    for name, runs in rows.items():
+        def stat(key: str, scale: float = 1.0, fmt: str = ".3f", runs: list[dict] = runs) -> str:
+            values = np.array([r[key] for r in runs]) * scale
+            return f"{values.mean():{fmt}} +- {values.std():{fmt}}"
+        lines.append(f"{name:<22}{stat('trigger_rate', 100, '.1f'):>14}{stat('rmse_mm'):>20}"
+                     f"{stat('rmse_full_mm'):>20}{stat('return', 1, '.2f'):>20}{stat('decision_time_s', 1, '.4f'):>18}")
+    return "\n".join(lines)
+
+
+def cmd_compare(args: argparse.Namespace) -> int:
+    """Periodic vs threshold vs learned triggers, mean +- std over seeds, with a plot."""
+    seeds = parse_seeds(args.seeds)
+    reference = _reference(args)
+    specs = ["periodic", f"threshold:{args.threshold}", *args.policy]
+    policies = [parse_policy(spec) for spec in specs]
+    controller = controller_from_args(args)
+    rows: dict[str, list[dict]] = {}
+    shown: dict[str, EpisodeLog] = {}
+    for policy in progress(policies, desc="policies", unit="policy"):
+        for seed in seeds:
+            run = episode(controller, policy, reference, seed, args.rho)
+            rows.setdefault(policy.name, []).append(run.metrics())
+            if seed == seeds[0]:
+                shown[policy.name] = run
+    print(f"{args.reference}, {len(seeds)} seeds, backend {controller.solver.name}, r = {controller.model.r}, "
+          f"RMSE over the last 144 steps (full: all {len(reference)}), return with rho = {args.rho}")
+    print(_table(rows))
+    record: dict[str, object] = {"reference": args.reference, "seeds": seeds, "rho": args.rho,
+                                 "policies": {name: runs for name, runs in rows.items()}}
+    if args.plot:
+        record["plot"] = str(plot_episodes(shown, args.plot, f"{args.reference}: seed {seeds[0]}"))
+        print(f"plot: {record['plot']}")
+    if args.json:
+        emit_json(record | {"provenance": provenance(seeds=seeds)})
+    return 0
+
+
+def mean_rate(controller: Controller, threshold: float, reference: np.ndarray, seeds: list[int]) -> tuple[float, float]:
+    """Mean trigger rate and RMSE of the threshold rule over ``seeds``."""
+    runs = [episode(controller, ThresholdPolicy(threshold), reference, s, 0.0).metrics() for s in seeds]
+    return float(np.mean([r["trigger_rate"] for r in runs])), float(np.mean([r["rmse_mm"] for r in runs]))
+
+
+def tune_threshold(controller: Controller, target: float, reference: np.ndarray, seeds: list[int],
+                   high_mm: float = 10.0, iterations: int = 40) -> dict[str, float]:
+    """Bisection on the threshold (mm) for a mean trigger rate closest to ``target`` (rate falls with it)."""
+    if not 0.0 < target <= 1.0:
+        raise InputError("target_rate", f"must lie in (0, 1], got {target}")
+    lo, hi = 0.0, high_mm
+    rate_lo, rmse_lo = mean_rate(controller, lo, reference, seeds)
+    rate_hi, rmse_hi = mean_rate(controller, hi, reference, seeds)
+    best = min(((abs(rate_lo - target), lo, rate_lo, rmse_lo), (abs(rate_hi - target), hi, rate_hi, rmse_hi)))
+    for _ in progress(range(iterations), desc="bisection", unit="step"):
+        mid = 0.5 * (lo + hi)
+        rate, rmse = mean_rate(controller, mid, reference, seeds)
+        best = min(best, (abs(rate - target), mid, rate, rmse))
+        if rate > target:
+            lo = mid
+        else:
+            hi = mid
+        if hi - lo < 1e-5:
+            break
+    _, threshold, rate, rmse = best
+    return {"threshold_mm": threshold, "trigger_rate": rate, "rmse_mm": rmse, "target_rate": target}
+
+
+def cmd_tune_threshold(args: argparse.Namespace) -> int:
+    """Find the threshold whose mean trigger rate matches --target-rate (the paper's fair baseline)."""
+    seeds = parse_seeds(args.seeds)
+    reference = _reference(args)
+    controller = controller_from_args(args)
+    result = tune_threshold(controller, args.target_rate, reference, seeds)
+    print(f"threshold {result['threshold_mm']:.4f} mm -> trigger rate {result['trigger_rate']:.3f} "
+          f"(target {args.target_rate}), RMSE {result['rmse_mm']:.4f} mm over seeds {seeds}")
+    if args.json:
+        emit_json(result | {"reference": args.reference, "seeds": seeds, "provenance": provenance(seeds=seeds)})
+    return 0
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    """Add the three subcommands."""
+    p = sub.add_parser("evaluate", help="run one trigger policy in closed loop on the twin",
+                       description=cmd_evaluate.__doc__)
+    p.add_argument("--policy", default="periodic", help="periodic | threshold:<mm> | <policy file .zip>")
+    add_episode_options(p)
+    p.add_argument("--seed", type=int, default=0, help="measurement-noise seed of the episode (default 0)")
+    p.add_argument("--plot", type=Path, default=None, help="write a tracking plot (PNG) here")
+    p.add_argument("--save", type=Path, default=None, help="write the per-step log (.npz) here")
+    p.add_argument("--json", action="store_true", help="print the metrics as one JSON object on the last line")
+    add_controller_options(p)
+    p.set_defaults(func=cmd_evaluate)
+
+    p = sub.add_parser("compare", help="periodic vs threshold vs learned triggers over several seeds",
+                       description=cmd_compare.__doc__)
+    p.add_argument("--policy", action="append", default=[], help="extra policy (repeatable): a policy file")
+    p.add_argument("--threshold", type=float, default=0.235, help="threshold of the baseline in mm (default 0.235)")
+    p.add_argument("--seeds", default="0-4", help="seeds, e.g. 0-4 or 0,2,5 (default 0-4)")
+    add_episode_options(p)
+    p.add_argument("--plot", type=Path, default=None, help="write the comparison plot (PNG) here")
+    p.add_argument("--json", action="store_true", help="print all metrics as JSON on the last line")
+    add_controller_options(p)
+    p.set_defaults(func=cmd_compare)
+
+    p = sub.add_parser("tune-threshold", help="bisection for the threshold that gives a target trigger rate",
+                       description=cmd_tune_threshold.__doc__)
+    p.add_argument("--target-rate", type=float, required=True, help="wanted mean trigger rate in (0, 1]")
+    p.add_argument("--seeds", default="0-4", help="seeds to average over (default 0-4)")
+    add_episode_options(p)
+    p.add_argument("--json", action="store_true", help="print the result as JSON on the last line")
+    add_controller_options(p)
+    p.set_defaults(func=cmd_tune_threshold)

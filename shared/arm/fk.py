@@ -1,0 +1,289 @@
+"""Forward kinematics: tendon lengths -> bending angle and direction (reference-facts §1).
+
+Three solvers, tried in order, and every answer says which one produced it:
+
+1. ``warm``/``cold``: Newton's method on a reduced form of equations 1-5 with an analytic
+   Jacobian. Substituting kc_i from eq. 5 and T_i from eq. 4 leaves five unknowns: the curvature
+   vector (p, q) = k_b (cos g, sin g) and the entry angles t0_i. The residuals are eq. 3 per
+   tendon and eqs. 1-2 rotated into the fixed frame, sum_i T_i d cos(t0_i) (cos a_i, sin a_i) =
+   K_b (p, q). The Jacobian has arrow structure (each t0_i meets only its own eq. 3), so a step
+   costs a 2x2 Schur solve. Warm starts use the previous solution; cold starts the linear model.
+2. ``general``: Powell's hybrid method (MINPACK via SciPy) on all 11 equations from the reference
+   implementation's own starting point, at a tight tolerance; slow (milliseconds) but defines the
+   branch the reference code follows.
+3. ``linear``: when equations 1-5 have no solution (any pure common mode, [1200, 0, 0], about
+   40 % of random triples), the documented fallback L - l_i = L d k_b cos(a_i - g), least squares,
+   k_b clipped to [0, 0.5 / cm]. It is flagged, never silent.
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.optimize import root
+
+from shared.arm import statics
+from shared.arm.params import TendonModel
+
+_MAX_NEWTON_ITERATIONS = 40
+# Newton converges quadratically here: once a step moves theta and every t0 by less than this,
+# the error left after it is of order its square, far below round-off.
+_STEP_TOL_RAD = 1e-9
+_GENERAL_RESIDUAL_TOL = 1e-9
+_MIN_THETA_RAD = 1e-7  # below this bending angle the equations are numerically singular
+_LINEAR_KB_MAX_PER_MM = 0.05  # the reference clips k_b to [0, 0.5] per cm
+_CM_PER_MM = 0.1
+
+
+class FKBranch(enum.StrEnum):
+    """Which solver produced a forward-kinematics answer."""
+
+    WARM = "warm"
+    COLD = "cold"
+    GENERAL = "general"
+    LINEAR = "linear"
+
+    @property
+    def solved(self) -> bool:
+        """True when equations 1-5 hold at the answer (not the linear fallback)."""
+        return self is not FKBranch.LINEAR
+
+
+@dataclass(frozen=True, slots=True)
+class FKSolution:
+    """Bending pose from forward kinematics.
+
+    Attributes:
+        theta_rad: bending angle k_b L.
+        direction_rad: bending direction g in (-pi, pi].
+        branch: solver that produced it.
+        iterations: Newton iterations (0 for ``general`` and ``linear``).
+        p, q: curvature vector k_b (cos g, sin g) in 1/mm.
+        t0: entry angles (rad) of the three tendons, for warm starts; None for ``linear``.
+    """
+
+    theta_rad: float
+    direction_rad: float
+    branch: FKBranch
+    iterations: int
+    p: float
+    q: float
+    t0: tuple[float, float, float] | None
+
+
+class ForwardKinematics:
+    """Solver of equations 1-5 for one module; build once, call :meth:`solve` per sample."""
+
+    def __init__(self, module: TendonModel) -> None:
+        self.module = module
+        angles = module.tendon_angles_rad
+        self._cos_a = tuple(math.cos(a) for a in angles)
+        self._sin_a = tuple(math.sin(a) for a in angles)
+        self._half_length = 0.5 * module.length_mm
+        self._length = module.length_mm
+        self._d = module.tendon_offset_mm
+        self._k_bend = module.bending_stiffness_n_mm2
+        self._k_contact = module.contact_stiffness_n_per_mm2
+        self._tendons = tuple(zip(self._cos_a, self._sin_a, strict=True))
+        # The linear model's least squares has a closed form: A^T A = (3/2) (L d)^2 I.
+        self._lin_scale = 1.0 / (1.5 * module.length_mm * module.tendon_offset_mm)
+
+    # -- public ---------------------------------------------------------------------------------
+
+    def solve(self, lengths_mm: np.ndarray, warm: FKSolution | None = None) -> FKSolution:
+        """Pose for tendon lengths ``lengths_mm`` (3,), trying warm Newton, cold Newton, general, linear."""
+        lengths = (float(lengths_mm[0]), float(lengths_mm[1]), float(lengths_mm[2]))
+        if warm is not None and warm.t0 is not None:
+            found = self._newton(warm.p, warm.q, list(warm.t0), lengths, FKBranch.WARM)
+            if found is not None:
+                return found
+        p, q = self._linear_pq(lengths)
+        found = self._newton(p, q, [0.0, 0.0, 0.0], lengths, FKBranch.COLD)
+        if found is not None:
+            return found
+        found = self.solve_general(np.asarray(lengths))
+        if found is not None:
+            return found
+        return self.solve_linear(np.asarray(lengths))
+
+    def solve_general(self, lengths_mm: np.ndarray, xtol: float = 1e-14) -> FKSolution | None:
+        """Powell-hybrid solve of all 11 equations from the reference starting point, or None.
+
+        Solved in cm-scaled unknowns (k_b and kc_i in 1/cm, lengths in cm) like the reference code,
+        so that the iterations follow the same path and land on the same solution branch.
+        """
+        module_cm = _module_in_cm(self.module)
+        lengths_cm = np.asarray(lengths_mm, dtype=float) * _CM_PER_MM
+        x0 = statics.reference_initial_guess(lengths_cm, module_cm)
+        with np.errstate(all="ignore"):
+            sol = root(statics.fk_residuals, x0, args=(lengths_cm, module_cm), method="hybr",
+                       options={"xtol": xtol})
+            residual = statics.fk_residuals(sol.x, lengths_cm, module_cm)
+        kb_cm, g, _, t0, kc = statics.split(sol.x)
+        if not (np.all(np.isfinite(residual)) and np.max(np.abs(residual)) < _GENERAL_RESIDUAL_TOL):
+            return None
+        # k_b = 0 is a singular point of equations 3-4 (1/k_b); a "root" there is spurious.
+        if kb_cm * _CM_PER_MM * self.module.length_mm < _MIN_THETA_RAD or np.any(kc <= 0.0):
+            return None
+        kb, g = float(kb_cm) * _CM_PER_MM, float(g)
+        p, q = kb * math.cos(g), kb * math.sin(g)
+        return FKSolution(kb * self.module.length_mm, math.atan2(q, p), FKBranch.GENERAL, 0, p, q,
+                          (float(t0[0]), float(t0[1]), float(t0[2])))
+
+    def solve_linear(self, lengths_mm: np.ndarray) -> FKSolution:
+        """The documented fallback for lengths without a static solution (flagged ``linear``)."""
+        p, q = self._linear_pq(tuple(float(v) for v in lengths_mm))
+        kb = min(math.hypot(p, q), _LINEAR_KB_MAX_PER_MM)
+        direction = math.atan2(q, p)
+        return FKSolution(kb * self.module.length_mm, direction, FKBranch.LINEAR, 0,
+                          kb * math.cos(direction), kb * math.sin(direction), None)
+
+    # -- internals ------------------------------------------------------------------------------
+
+    def _linear_pq(self, lengths: tuple[float, ...]) -> tuple[float, float]:
+        length = self.module.length_mm
+        p = sum((length - lengths[i]) * self._cos_a[i] for i in range(3)) * self._lin_scale
+        q = sum((length - lengths[i]) * self._sin_a[i] for i in range(3)) * self._lin_scale
+        return p, q
+
+    def _newton(
+        self, p: float, q: float, t0: list[float], lengths: tuple[float, float, float], branch: FKBranch
+    ) -> FKSolution | None:
+        """Undamped Newton on the reduced system; None when it leaves the valid region or stalls."""
+        half = self._half_length
+        length = self.module.length_mm
+        for iteration in range(1, _MAX_NEWTON_ITERATIONS + 1):
+            step = self._newton_step(p, q, t0, lengths)
+            if step is None:
+                return None
+            dp, dq, dt = step
+            p += dp
+            q += dq
+            t0[0] += dt[0]
+            t0[1] += dt[1]
+            t0[2] += dt[2]
+            biggest = max(abs(dp) * length, abs(dq) * length, abs(dt[0]), abs(dt[1]), abs(dt[2]))
+            if biggest < _STEP_TOL_RAD:
+                kb = math.hypot(p, q)
+                alpha = half * kb
+                # kc_i > 0 <=> t0_i < alpha; arcsin's range <=> alpha - t0_i <= pi / 2.
+                if kb * length < _MIN_THETA_RAD or any(not (alpha - 0.5 * math.pi < t < alpha) for t in t0):
+                    return None
+                return FKSolution(kb * length, math.atan2(q, p), branch, iteration, p, q,
+                                  (t0[0], t0[1], t0[2]))
+            if biggest > 10.0:
+                return None
+        return None
+
+    def _newton_step(
+        self, p: float, q: float, t0: list[float], lengths: tuple[float, float, float]
+    ) -> tuple[float, float, tuple[float, float, float]] | None:
+        """One Newton step (dp, dq, dt0) of the reduced system, or None outside its domain."""
+        half = self._half_length
+        d = self._d
+        k_bend = self._k_bend
+        k_contact = self._k_contact
+        sin, sqrt = math.sin, math.sqrt
+        kb = math.hypot(p, q)
+        if kb < 1e-12:
+            return None
+        alpha = half * kb
+        sin_a = sin(alpha)
+        cos_a = math.cos(alpha)
+        vers_a = 2.0 * sin(0.5 * alpha) ** 2  # 1 - cos(alpha), without cancellation
+        inv_kb = 1.0 / kb
+        s_fun = sin_a * inv_kb  # sin(alpha) / k_b
+        c_fun = vers_a * inv_kb  # (1 - cos alpha) / k_b
+        s_der = (half * cos_a * kb - sin_a) * inv_kb * inv_kb
+        c_der = (half * sin_a * kb - vers_a) * inv_kb * inv_kb
+        kb_p = p * inv_kb
+        kb_q = q * inv_kb
+        # Moment residual and its partials (the "spine" of the arrow-shaped Jacobian).
+        m1 = -k_bend * p
+        m2 = -k_bend * q
+        m1p, m1q, m2p, m2q = -k_bend, 0.0, 0.0, -k_bend
+        rhs1 = rhs2 = 0.0  # accumulate Schur-complement right-hand side and matrix
+        s11, s12, s21, s22 = 0.0, 0.0, 0.0, 0.0
+        rows = []
+        for (ca, sa), li, t in zip(self._tendons, lengths, t0, strict=True):
+            c = p * ca + q * sa  # k_b cos(b_i)
+            kc = (2.0 * half * kb - 2.0 * t) / li
+            if kc <= 0.0:
+                return None
+            kc_k = 2.0 * half / li
+            kc_t = -2.0 / li
+            om = 1.0 - d * c
+            s = om * kc * s_fun
+            if not -1.0 < s < 1.0:
+                return None
+            dasin = 1.0 / sqrt(1.0 - s * s)
+            # eq. 3 residual R_i = t0_i - alpha + asin(s_i) and partials
+            r = t - alpha + math.asin(s)
+            r_t = 1.0 + dasin * om * s_fun * kc_t
+            r_k = -half + dasin * om * (kc_k * s_fun + kc * s_der)
+            r_c = -dasin * d * kc * s_fun
+            r_p = r_k * kb_p + r_c * ca
+            r_q = r_k * kb_q + r_c * sa
+            # eq. 4 tension T_i and partials
+            e = alpha - t
+            vers_e = 2.0 * sin(0.5 * e) ** 2
+            sin_e = sin(e)
+            inv_kc = 1.0 / kc
+            inv_kc2 = inv_kc * inv_kc
+            tension = k_contact * (om * c_fun * inv_kc - vers_e * inv_kc2)
+            ten_k = k_contact * (
+                om * (c_der * inv_kc - c_fun * kc_k * inv_kc2) - sin_e * half * inv_kc2
+                + 2.0 * vers_e * kc_k * inv_kc2 * inv_kc
+            )
+            ten_c = -k_contact * d * c_fun * inv_kc
+            ten_t = k_contact * (
+                -om * c_fun * kc_t * inv_kc2 + sin_e * inv_kc2 + 2.0 * vers_e * kc_t * inv_kc2 * inv_kc
+            )
+            cos_t = math.cos(t)
+            w = tension * d * cos_t
+            w_k = d * cos_t * ten_k
+            w_c = d * cos_t * ten_c
+            w_t = d * cos_t * ten_t - tension * d * sin(t)
+            w_p = w_k * kb_p + w_c * ca
+            w_q = w_k * kb_q + w_c * sa
+            m1 += w * ca
+            m2 += w * sa
+            m1p += w_p * ca
+            m1q += w_q * ca
+            m2p += w_p * sa
+            m2q += w_q * sa
+            # Eliminate dt_i = -(r + r_p dp + r_q dq) / r_t from the moment rows.
+            if r_t == 0.0:
+                return None
+            f1 = w_t * ca / r_t
+            f2 = w_t * sa / r_t
+            s11 += f1 * r_p
+            s12 += f1 * r_q
+            s21 += f2 * r_p
+            s22 += f2 * r_q
+            rhs1 += f1 * r
+            rhs2 += f2 * r
+            rows.append((r, r_p, r_q, r_t))
+        a11, a12, a21, a22 = m1p - s11, m1q - s12, m2p - s21, m2q - s22
+        b1, b2 = -m1 + rhs1, -m2 + rhs2
+        det = a11 * a22 - a12 * a21
+        if det == 0.0 or not math.isfinite(det):
+            return None
+        dp = (b1 * a22 - a12 * b2) / det
+        dq = (a11 * b2 - a21 * b1) / det
+        dt = tuple(-(r + r_p * dp + r_q * dq) / r_t for r, r_p, r_q, r_t in rows)
+        return dp, dq, dt  # type: ignore[return-value]
+
+
+def _module_in_cm(module: TendonModel) -> TendonModel:
+    """The same module with lengths in cm (K_b in N cm^2, K_c in N/cm^2)."""
+    return TendonModel(
+        length_mm=module.length_mm * _CM_PER_MM,
+        tendon_offset_mm=module.tendon_offset_mm * _CM_PER_MM,
+        bending_stiffness_n_mm2=module.bending_stiffness_n_mm2 * _CM_PER_MM**2,
+        contact_stiffness_n_per_mm2=module.contact_stiffness_n_per_mm2 / _CM_PER_MM**2,
+        n_tendons=module.n_tendons,
+    )

@@ -1,0 +1,121 @@
+"""Inverse kinematics: bending angle and direction -> tendon lengths (reference-facts §1).
+
+The reference minimises sum_i T_i^2 subject to equations 1-4 with T_i >= 0, then reads the lengths
+off equation 5. The minimiser leaves the tendon opposite the bending direction slack (T_j = 0),
+so we solve that active set exactly instead of running a general NLP: with t0_i the only unknowns
+(kc_i follows from eq. 3, T_i from eq. 4), T_j(t0_j) = 0 fixes t0_j and the two moment equations
+fix the other two. Every choice of slack tendon is tried and the feasible one with the smallest
+sum T_i^2 is kept, which is the KKT point of the reference problem.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.optimize import brentq, fsolve
+
+from shared.arm.params import TendonModel
+from shared.errors import InputError
+
+_TENSION_TOL_N = 1e-9
+_RESIDUAL_TOL = 1e-10
+
+
+@dataclass(frozen=True, slots=True)
+class IKSolution:
+    """Tendon state that realises a pose.
+
+    Attributes:
+        lengths_mm: (3,) tendon lengths from eq. 5.
+        tensions_n: (3,) tendon tensions; the slack tendon carries zero.
+        t0_rad: (3,) entry angles.
+    """
+
+    lengths_mm: np.ndarray
+    tensions_n: np.ndarray
+    t0_rad: np.ndarray
+
+
+class InverseKinematics:
+    """Exact solver of the reference IK problem for one module."""
+
+    def __init__(self, module: TendonModel) -> None:
+        self.module = module
+        self._angles = np.asarray(module.tendon_angles_rad)
+
+    def solve(self, theta_rad: float, direction_rad: float) -> IKSolution:
+        """Tendon lengths for bending angle ``theta_rad`` in [0, pi) and direction ``direction_rad``."""
+        if not (math.isfinite(theta_rad) and math.isfinite(direction_rad)):
+            raise InputError("theta_rad/direction_rad", f"non-finite pose ({theta_rad}, {direction_rad})")
+        if not 0.0 <= theta_rad < math.pi:
+            raise InputError("theta_rad", f"{theta_rad} outside [0, pi)")
+        length = self.module.length_mm
+        if theta_rad < 1e-9:
+            return IKSolution(np.full(3, length), np.zeros(3), np.zeros(3))
+        kb = theta_rad / length
+        best: IKSolution | None = None
+        # The tendon most opposite the bending direction first: it is slack in the answer.
+        opposition = np.abs(np.angle(np.exp(1j * (self._angles - direction_rad))))
+        for slack in np.argsort(-opposition):
+            candidate = self._solve_with_slack(kb, direction_rad, int(slack))
+            if candidate is None or np.any(candidate.tensions_n < -_TENSION_TOL_N):
+                continue
+            if best is None or np.sum(candidate.tensions_n**2) < np.sum(best.tensions_n**2):
+                best = candidate
+        if best is None:
+            raise InputError("theta_rad", f"no tendon state realises theta={theta_rad:.4f} rad")
+        return best
+
+    # -- the per-tendon relations of eqs. 3-5 at fixed (k_b, g) ---------------------------------
+
+    def _cable(self, kb: float, di: float, t0: float) -> tuple[float, float]:
+        """(kc_i, T_i) for entry angle ``t0``: eq. 3 solved for kc_i, then eq. 4."""
+        m = self.module
+        alpha = 0.5 * m.length_mm * kb
+        kc = kb * math.sin(alpha - t0) / ((1.0 - kb * di) * math.sin(alpha))
+        bracket = (1.0 / kb - di) * 2.0 * math.sin(0.5 * alpha) ** 2 - 2.0 * math.sin(0.5 * (alpha - t0)) ** 2 / kc
+        return kc, m.contact_stiffness_n_per_mm2 / kc * bracket
+
+    def _solve_with_slack(self, kb: float, direction: float, slack: int) -> IKSolution | None:
+        m = self.module
+        alpha = 0.5 * m.length_mm * kb
+        b = self._angles - direction
+        di = m.tendon_offset_mm * np.cos(b)
+        # kc_i > 0 and arcsin's range need alpha - pi/2 <= t0_i < alpha.
+        lo, hi = alpha - 0.5 * math.pi + 1e-12, alpha - 1e-12
+
+        def slack_tension(t: float) -> float:
+            return self._cable(kb, di[slack], t)[1]
+
+        try:
+            t_slack = brentq(slack_tension, lo, hi, xtol=1e-15, rtol=4 * np.finfo(float).eps, maxiter=200)
+        except ValueError:
+            return None
+        others = [i for i in range(3) if i != slack]
+
+        def moments(t_pair: np.ndarray) -> np.ndarray:
+            t0 = np.empty(3)
+            t0[slack] = t_slack
+            t0[others] = t_pair
+            ten = np.array([self._cable(kb, di[i], t0[i])[1] for i in range(3)])
+            w = ten * m.tendon_offset_mm * np.cos(t0)
+            return np.array([np.sum(w * np.cos(b)) - m.bending_stiffness_n_mm2 * kb, np.sum(w * np.sin(b))])
+
+        with np.errstate(all="ignore"):
+            pair, _, ier, _ = fsolve(moments, np.zeros(2), full_output=True, xtol=1e-14)
+            residual = moments(pair)
+        if ier != 1 and not np.max(np.abs(residual)) < _RESIDUAL_TOL * m.bending_stiffness_n_mm2 * kb:
+            return None
+        t0 = np.empty(3)
+        t0[slack] = t_slack
+        t0[others] = pair
+        if np.any(t0 >= alpha) or np.any(t0 < lo):
+            return None
+        cables = [self._cable(kb, di[i], t0[i]) for i in range(3)]
+        kc = np.array([c[0] for c in cables])
+        tensions = np.array([c[1] for c in cables])
+        tensions[slack] = 0.0
+        lengths = (m.length_mm * kb - 2.0 * t0) / kc
+        return IKSolution(lengths, tensions, t0)

@@ -1,0 +1,49 @@
+"""Tuning of the DeePC controller (paper §IV-A, reference-facts §3)."""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+
+class DeePCConfig(BaseModel):
+    """Horizons, weights, constraints and the SVD truncation of the regularised SVD-DeePC QP."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    t_ini: int = Field(20, ge=1, description="past window T_ini (samples)")
+    horizon: int = Field(25, ge=2, description="prediction horizon N (samples)")
+    q_weight: float = Field(800.0, gt=0, description="output tracking weight Q = q I (1/mm^2)")
+    r_weight: float = Field(1e-5, ge=0, description="input weight R = r I on absolute steps (1/step^2)")
+    lambda_g: float = Field(300.0, gt=0, description="regulariser on the reduced decision vector")
+    lambda_y: float = Field(1500.0, gt=0, description="weight of the past-output slack sigma_y (1/mm^2)")
+    u_min_steps: float = Field(-1200.0, description="lower input bound, every channel")
+    u_max_steps: float = Field(1200.0, description="upper input bound, every channel")
+    y_min_mm: tuple[float, float, float] = Field((-100.0, -100.0, -100.0), description="output lower bounds")
+    y_max_mm: tuple[float, float, float] = Field((100.0, 100.0, 0.0), description="output upper bounds")
+    rank: int | Literal["full"] = Field(
+        "full", description="SVD truncation r; 'full' keeps the numerical rank of the Hankel matrix"
+    )
+    energy_fraction: float | None = Field(
+        None, gt=0, le=1, description="if set, the smallest r whose singular values hold this energy share"
+    )
+    u_scale_steps: float = Field(1200.0, gt=0, description="input scale of the QP rows (exact rescaling)")
+    y_scale_mm: float = Field(100.0, gt=0, description="output scale of the QP rows (exact rescaling)")
+
+    @property
+    def depth(self) -> int:
+        """Hankel depth L = T_ini + N."""
+        return self.t_ini + self.horizon
+
+    @model_validator(mode="after")
+    def _check(self) -> DeePCConfig:
+        if self.u_min_steps >= self.u_max_steps:
+            raise ValueError("u_min_steps must be below u_max_steps")
+        if any(lo >= hi for lo, hi in zip(self.y_min_mm, self.y_max_mm, strict=True)):
+            raise ValueError("every y_min_mm must be below its y_max_mm")
+        if self.rank != "full" and self.rank < 1:
+            raise ValueError("rank must be a positive integer or 'full'")
+        if self.rank != "full" and self.energy_fraction is not None:
+            raise ValueError("give either rank or energy_fraction, not both")
+        return self

@@ -1,0 +1,20 @@
+"""Backend registry: ``make_solver("fast" | "clarabel", problem)``."""
+
+from __future__ import annotations
+
+from shared.deepc.clarabel_backend import ClarabelSolver
+from shared.deepc.fast import FastSolver
+from shared.deepc.plan import Solver
+from shared.deepc.problem import DeePCProblem
+from shared.errors import InputError
+
+BACKENDS = ("fast", "clarabel")
+
+
+def make_solver(name: str, problem: DeePCProblem) -> Solver:
+    """Build the named backend for ``problem`` (factorisations happen here, once)."""
+    if name == "fast":
+        return FastSolver(problem)
+    if name == "clarabel":
+        return ClarabelSolver(problem)
+    raise InputError("backend", f"unknown solver backend {name!r}; choose one of {', '.join(BACKENDS)}")

@@ -1,0 +1,81 @@
+"""Closed-loop episodes: plant + event-triggered loop + policy, and their metrics."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from shared.arm.plant import Plant
+from shared.metrics import REWARD_WEIGHT, RMSE_WINDOW, rmse_mm, stage_reward
+from shared.progress import progress
+from shared.trigger.loop import EventTriggeredLoop
+from shared.trigger.policies import TriggerPolicy
+
+
+@dataclass
+class EpisodeLog:
+    """Per-step record of one episode (T steps)."""
+
+    reference: np.ndarray
+    y_mm: list[np.ndarray] = field(default_factory=list)
+    commands: list[np.ndarray] = field(default_factory=list)
+    proposed: list[bool] = field(default_factory=list)
+    solved: list[bool] = field(default_factory=list)
+    reasons: list[str] = field(default_factory=list)
+    solve_time_s: list[float] = field(default_factory=list)
+    rewards: list[float] = field(default_factory=list)
+    failures: int = 0
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        """Everything as arrays, for saving and plotting."""
+        steps = len(self.y_mm)
+        return {
+            "reference_mm": self.reference[:steps],
+            "y_mm": np.array(self.y_mm),
+            "command_steps": np.array(self.commands),
+            "proposed": np.array(self.proposed),
+            "solved": np.array(self.solved),
+            "solve_time_s": np.array(self.solve_time_s),
+            "reward": np.array(self.rewards),
+        }
+
+    def metrics(self) -> dict[str, float | int]:
+        """The metrics of reference-facts §5 (RMSE over the last 144 steps and over all)."""
+        y, r = np.array(self.y_mm), self.reference[: len(self.y_mm)]
+        steps = len(y)
+        return {
+            "rmse_mm": rmse_mm(y, r, RMSE_WINDOW),
+            "rmse_full_mm": rmse_mm(y, r, None),
+            "trigger_rate": float(np.mean(self.solved)),
+            "decision_time_s": float(np.sum(self.solve_time_s)),
+            "return": float(np.sum(self.rewards)),
+            "steps": steps,
+            "solves": int(np.sum(self.solved)),
+            "solve_failures": self.failures,
+        }
+
+
+def run_episode(plant: Plant, loop: EventTriggeredLoop, policy: TriggerPolicy, reference: np.ndarray,
+                rho: float = 0.5, seed: int | None = 0, weight: float = REWARD_WEIGHT,
+                show_progress: bool = False) -> EpisodeLog:
+    """Run one episode over ``reference`` (T, 3) mm; the reward uses ``rho`` and W = weight I."""
+    start = plant.reset(seed)
+    observation = loop.reset(start.tip_mm, reference[0])
+    log = EpisodeLog(reference=reference)
+    steps = range(len(reference))
+    for t in progress(steps, desc=policy.name, unit="step") if show_progress else steps:
+        proposed = policy.propose(observation)
+        outcome = loop.step(reference, t, proposed)
+        measurement = plant.step(outcome.command)
+        observation = loop.observe(measurement.tip_mm, reference[t])
+        solved = outcome.decision.solve
+        log.y_mm.append(measurement.tip_mm)
+        log.commands.append(outcome.command)
+        log.proposed.append(proposed)
+        log.solved.append(solved)
+        log.reasons.append(str(outcome.decision.reason))
+        log.solve_time_s.append(outcome.solve_time_s)
+        log.rewards.append(stage_reward(observation[:3], solved, rho, weight))
+        log.failures += outcome.solve_error is not None
+    return log

@@ -1,0 +1,25 @@
+"""Typed errors of the core. Every message names the offending field."""
+
+
+class EtdeepcError(Exception):
+    """Base class of every error the core raises on purpose."""
+
+
+class InputError(EtdeepcError, ValueError):
+    """A caller passed a value of the wrong shape, a non-finite value or one out of range.
+
+    Attributes:
+        field: name of the offending argument or file column.
+    """
+
+    def __init__(self, field: str, message: str) -> None:
+        super().__init__(f"{field}: {message}")
+        self.field = field
+
+
+class DatasetError(EtdeepcError):
+    """A dataset file is missing, unreadable or inconsistent with its metadata."""
+
+
+class SolverError(EtdeepcError):
+    """The DeePC problem could not be solved (infeasible, numerical failure)."""

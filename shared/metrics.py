@@ -1,0 +1,21 @@
+"""Episode metrics (reference-facts §5) and the reward of the trigger MDP (paper §III-C)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+RMSE_WINDOW = 144  # one period of the circle; excludes the start transient
+REWARD_WEIGHT = 3.33  # W = 3.33 I
+
+
+def stage_reward(error_mm: np.ndarray, solved: bool, rho: float, weight: float = REWARD_WEIGHT) -> float:
+    """R_t = -(||e_t||_W^2 + rho delta_t) with W = weight * I and delta_t the action after the override."""
+    return -(weight * float(error_mm @ error_mm) + rho * float(solved))
+
+
+def rmse_mm(y_mm: np.ndarray, r_mm: np.ndarray, window: int | None = RMSE_WINDOW) -> float:
+    """sqrt(mean ||y_t - r_t||^2) over the last ``window`` steps (all steps when None)."""
+    err = np.asarray(y_mm) - np.asarray(r_mm)
+    if window is not None:
+        err = err[-window:]
+    return float(np.sqrt(np.mean(np.sum(err**2, axis=1))))

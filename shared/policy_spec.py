@@ -1,0 +1,30 @@
+"""Turn a policy specification string into a trigger policy.
+
+``periodic`` | ``threshold:<mm>`` | a path to a trained policy file (see :mod:`shared.rl.policy_io`).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from shared.errors import InputError
+from shared.trigger.policies import PeriodicPolicy, ThresholdPolicy, TriggerPolicy
+
+
+def parse_policy(spec: str) -> TriggerPolicy:
+    """Build the policy named by ``spec``; raises :class:`InputError` naming ``policy`` otherwise."""
+    if spec == "periodic":
+        return PeriodicPolicy()
+    if spec.startswith("threshold:"):
+        text = spec.split(":", 1)[1]
+        try:
+            value = float(text)
+        except ValueError:
+            raise InputError("policy", f"threshold {text!r} is not a number (use threshold:<mm>)") from None
+        return ThresholdPolicy(value)
+    path = Path(spec)
+    if path.suffix == ".zip" or path.exists():
+        from shared.rl.policy_io import load_policy  # torch is imported only when a learned policy is used
+
+        return load_policy(path)
+    raise InputError("policy", f"{spec!r} is neither periodic, threshold:<mm> nor an existing policy file")

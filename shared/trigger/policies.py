@@ -1,0 +1,56 @@
+"""Trigger policies: they propose a_t from the observation s_t = [e_t, de_t] (paper §III-C)."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Protocol
+
+import numpy as np
+
+from shared.errors import InputError
+
+
+class TriggerPolicy(Protocol):
+    """Proposes whether to re-solve; the supervisor may still force a solve."""
+
+    name: str
+
+    def propose(self, observation: np.ndarray) -> bool:
+        """a_t for the observation (6,) = [e (mm), de (mm)], e = r - y of the last sample."""
+        ...
+
+
+class PeriodicPolicy:
+    """Classic receding-horizon DeePC: solve at every step."""
+
+    name = "periodic"
+
+    def propose(self, observation: np.ndarray) -> bool:  # noqa: ARG002 - the interface passes it
+        """Always True."""
+        return True
+
+
+class ThresholdPolicy:
+    """Static rule of the reference: solve when ||r_{t-1} - y_{t-1}|| exceeds a threshold (mm)."""
+
+    def __init__(self, threshold_mm: float) -> None:
+        if not np.isfinite(threshold_mm) or threshold_mm < 0:
+            raise InputError("threshold_mm", f"must be a finite number >= 0, got {threshold_mm}")
+        self.threshold_mm = float(threshold_mm)
+        self.name = f"threshold:{self.threshold_mm:g}"
+
+    def propose(self, observation: np.ndarray) -> bool:
+        """True when the 3-D error norm is above the threshold."""
+        return bool(np.linalg.norm(observation[:3]) > self.threshold_mm)
+
+
+class LearnedPolicy:
+    """A trained trigger: any callable observation (6,) -> action in {0, 1}, evaluated greedily."""
+
+    def __init__(self, act: Callable[[np.ndarray], int], name: str = "learned") -> None:
+        self._act = act
+        self.name = name
+
+    def propose(self, observation: np.ndarray) -> bool:
+        """The network's greedy action."""
+        return bool(self._act(observation))
