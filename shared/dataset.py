@@ -62,8 +62,9 @@ class Dataset:
                 u, y, meta = data["u_steps"], data["y_mm"], json.loads(str(data["meta"]))
         except FileNotFoundError:
             raise DatasetError(f"{path}: no such data set file") from None
-        except (OSError, ValueError, KeyError) as exc:
-            raise DatasetError(f"{path}: not a readable etdeepc data set ({exc})") from None
+        except (OSError, ValueError, KeyError, EOFError) as exc:
+            reason = "not an .npz archive" if "pickle" in str(exc) else str(exc)
+            raise DatasetError(f"{path}: not a readable etdeepc data set ({reason})") from None
         if meta.get("format") != FORMAT:
             raise DatasetError(f"{path}: format {meta.get('format')!r}, expected {FORMAT!r}")
         if u.ndim != 2 or u.shape[1] != 3 or y.shape != u.shape:

@@ -23,8 +23,8 @@ def parse_policy(spec: str) -> TriggerPolicy:
             raise InputError("policy", f"threshold {text!r} is not a number (use threshold:<mm>)") from None
         return ThresholdPolicy(value)
     path = Path(spec)
-    if path.suffix == ".zip" or path.exists():
-        from shared.rl.policy_io import load_policy  # torch is imported only when a learned policy is used
+    if not path.is_file():
+        raise InputError("policy", f"{spec!r} is neither periodic, threshold:<mm> nor an existing policy file")
+    from shared.rl.policy_io import load_policy  # torch is imported only when a learned policy is used
 
-        return load_policy(path)
-    raise InputError("policy", f"{spec!r} is neither periodic, threshold:<mm> nor an existing policy file")
+    return load_policy(path)

@@ -11,8 +11,6 @@ from pydantic import ValidationError
 from services.cli import bench, collect, evaluate
 from shared.errors import EtdeepcError
 
-log = logging.getLogger("etdeepc")
-
 
 def build_parser() -> argparse.ArgumentParser:
     """The top-level parser with every subcommand."""
@@ -34,10 +32,10 @@ def main(argv: list[str] | None = None) -> int:
     try:
         return args.func(args)
     except (EtdeepcError, ValidationError) as exc:
-        log.error("%s", exc)
+        print(f"etdeepc: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
-        log.error("interrupted")
+        print("etdeepc: interrupted", file=sys.stderr)
         return 130
 
 

@@ -1,0 +1,95 @@
+"""The etdeepc command line: JSON contracts, files and clear errors."""
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from services.cli.main import main
+from shared.references import circle
+
+
+@pytest.fixture(scope="module")
+def dataset_file(tmp_path_factory, dataset):
+    return str(dataset.save(tmp_path_factory.mktemp("data") / "dataset.npz"))
+
+
+def _json_tail(capsys) -> dict:
+    out = capsys.readouterr().out.strip().splitlines()
+    return json.loads(out[-1])
+
+
+def test_evaluate_json_contract(capsys, dataset_file, tmp_path):
+    plot = tmp_path / "p.png"
+    assert main(["evaluate", "--policy", "threshold:0.235", "--reference", "circle", "--seed", "1",
+                 "--dataset", dataset_file, "--plot", str(plot), "--json"]) == 0
+    record = _json_tail(capsys)
+    for key in ("rmse_mm", "rmse_full_mm", "trigger_rate", "decision_time_s", "return", "steps"):
+        assert key in record
+    assert 0.0 < record["trigger_rate"] < 1.0 and record["steps"] == 200
+    assert record["rmse_mm"] < record["rmse_full_mm"]
+    assert plot.stat().st_size > 10_000
+    assert record["provenance"]["versions"]["numpy"]
+
+
+def test_evaluate_file_reference_and_its_errors(capsys, dataset_file, tmp_path, params):
+    good = tmp_path / "ref.csv"
+    rows = circle(params, 30)
+    good.write_text("x_mm,y_mm,z_mm\n" + "\n".join(",".join(map(str, r)) for r in rows))
+    assert main(["evaluate", "--reference", f"file:{good}", "--dataset", dataset_file, "--json"]) == 0
+    assert _json_tail(capsys)["steps"] == 30
+    bad = tmp_path / "bad.csv"
+    bad.write_text("x_mm,y_mm,z_mm\n0,0,-93\n0,0,-50\n")
+    assert main(["evaluate", "--reference", f"file:{bad}", "--dataset", dataset_file]) == 2
+    assert "row 1" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("args,needle", [
+    (["--policy", "threshold:abc"], "policy"),
+    (["--policy", "no/such/file.zip"], "policy"),
+    (["--backend", "fast", "--rank", "600"], "rank"),
+    (["--rank", "x"], "rank"),
+    (["--steps", "0"], "steps"),
+])
+def test_bad_input_gives_one_clear_line(capsys, dataset_file, args, needle):
+    assert main(["evaluate", "--dataset", dataset_file, *args]) == 2
+    err = capsys.readouterr().err
+    assert needle in err and "Traceback" not in err
+
+
+def test_unreadable_dataset(capsys, tmp_path):
+    junk = tmp_path / "junk.npz"
+    junk.write_text("junk")
+    assert main(["evaluate", "--dataset", str(junk)]) == 2
+    assert "not a readable" in capsys.readouterr().err
+
+
+def test_tune_threshold_hits_the_target(capsys, dataset_file):
+    assert main(["tune-threshold", "--target-rate", "0.5", "--seeds", "0", "--steps", "120",
+                 "--dataset", dataset_file, "--json"]) == 0
+    record = _json_tail(capsys)
+    assert abs(record["trigger_rate"] - 0.5) <= 0.03 and record["threshold_mm"] > 0
+
+
+def test_compare_prints_a_table(capsys, dataset_file):
+    assert main(["compare", "--seeds", "0,1", "--steps", "80", "--dataset", dataset_file, "--json"]) == 0
+    record = _json_tail(capsys)
+    assert set(record["policies"]) == {"periodic", "threshold:0.235"}
+    assert all(len(v) == 2 for v in record["policies"].values())
+
+
+def test_collect_writes_a_dataset(capsys, tmp_path):
+    out = tmp_path / "d.npz"
+    assert main(["collect", "--seed", "2", "--out", str(out), "--json"]) == 0
+    record = _json_tail(capsys)
+    assert record["persistently_exciting"] and record["hankel_rank"] == 270
+    assert np.load(out)["u_steps"].shape == (1200, 3)
+
+
+def test_console_script_help_and_error_path():
+    exe = [sys.executable, "-m", "services.cli.main"]
+    assert subprocess.run([*exe, "bench", "--help"], capture_output=True).returncode == 0
+    done = subprocess.run([*exe, "evaluate", "--reference", "file:/nonexistent.csv"], capture_output=True, text=True)
+    assert done.returncode == 2 and "cannot read reference file" in done.stderr and "Traceback" not in done.stderr

@@ -1,0 +1,110 @@
+"""Closed-loop behaviour of the event-triggered controller on the twin."""
+
+import numpy as np
+import pytest
+
+from shared.arm.params import ArmParams
+from shared.arm.twin import SimArm
+from shared.controller import build_controller
+from shared.episode import run_episode
+from shared.errors import SolverError
+from shared.metrics import rmse_mm, stage_reward
+from shared.references import circle, multistep
+from shared.trigger.loop import EventTriggeredLoop
+from shared.trigger.policies import PeriodicPolicy, ThresholdPolicy
+
+
+def _run(controller, policy, reference, seed=0, rho=0.5):
+    return run_episode(SimArm(ArmParams(), seed=seed), controller.loop(), policy, reference, rho=rho, seed=seed)
+
+
+def test_periodic_deepc_tracks_the_circle(controller, params):
+    log = _run(controller, PeriodicPolicy(), circle(params))
+    m = log.metrics()
+    assert m["trigger_rate"] == 1.0 and m["steps"] == 200
+    assert 0.12 < m["rmse_mm"] < 0.17  # paper: 0.144 mm
+    err = np.linalg.norm(np.array(log.y_mm) - circle(params), axis=1)
+    assert err[:5].mean() > 1.0 > err[-50:].max()  # the start transient dies out
+
+
+def test_threshold_triggers_less_at_some_cost(controller, params):
+    periodic = _run(controller, PeriodicPolicy(), circle(params)).metrics()
+    thresh = _run(controller, ThresholdPolicy(0.235), circle(params)).metrics()
+    assert 0.35 < thresh["trigger_rate"] < 0.6  # reference: ~44.5 %
+    assert periodic["rmse_mm"] < thresh["rmse_mm"] < 0.3  # reference: 0.240 mm
+
+
+def test_supervisor_never_lets_the_buffer_run_dry(controller, params):
+    never = ThresholdPolicy(1e9)  # a policy that never asks
+    log = _run(controller, never, multistep(params))
+    solved = np.array(log.solved)
+    assert solved[0] and not any(log.proposed)
+    gaps = np.diff(np.flatnonzero(solved))
+    assert gaps.max() == 25 and set(log.reasons[1:]) <= {"skip", "horizon"}  # N - 1 = 24 reuses
+    assert log.metrics()["trigger_rate"] == pytest.approx(8 / 200)
+
+
+def test_reward_uses_the_action_after_the_override(controller, params):
+    rho = 2.0
+    log = _run(controller, ThresholdPolicy(1e9), circle(params), rho=rho)
+    y, r = np.array(log.y_mm), circle(params)
+    expected = [stage_reward(r[t] - y[t], log.solved[t], rho) for t in range(200)]
+    assert log.rewards == pytest.approx(expected)
+    assert log.rewards[0] == pytest.approx(-(3.33 * np.sum((r[0] - y[0]) ** 2) + rho))
+
+
+def test_failed_solves_hold_the_buffer_then_force_a_retry(controller, params):
+    calls = {"n": 0}
+
+    def flaky(u_ini, y_ini, ref):
+        calls["n"] += 1
+        if calls["n"] in (3, 4):
+            raise SolverError("injected failure")
+        return controller.solver.solve(u_ini, y_ini, ref)
+
+    loop = EventTriggeredLoop(flaky, controller.model.config)
+    arm, ref = SimArm(ArmParams(), seed=0), circle(params, 40)
+    loop.reset(arm.reset(0).tip_mm, ref[0])
+    outcomes = []
+    for t in range(40):
+        outcome = loop.step(ref, t, proposed=True)
+        outcomes.append(outcome)
+        loop.observe(arm.step(outcome.command).tip_mm, ref[t])
+    second_plan = np.rint(outcomes[1].plan.u_steps)
+    assert [o.decision.reason for o in outcomes[2:6]] == ["policy", "failed", "failed", "policy"]
+    assert outcomes[2].solve_error == "injected failure" and outcomes[2].plan is None
+    # while the solver fails the loop keeps feeding the last good plan
+    assert np.array_equal(outcomes[2].command, second_plan[1])
+    assert np.array_equal(outcomes[3].command, second_plan[2])
+    assert outcomes[4].plan is not None and outcomes[4].solve_error is None
+
+
+def test_solver_absent_from_the_start_holds_the_rest_pose(controller, params):
+    def absent(*_):
+        raise TimeoutError("no solver")
+
+    loop = EventTriggeredLoop(absent, controller.model.config)
+    log = run_episode(SimArm(ArmParams(), seed=0), loop, PeriodicPolicy(), circle(params, 10))
+    assert all(np.array_equal(c, np.zeros(3)) for c in log.commands)
+    assert log.failures == 10 and log.reasons == ["empty"] * 10  # no plan ever arrived
+
+
+@pytest.mark.parametrize("backend", ["fast", "clarabel"])
+def test_closed_loop_is_the_same_with_either_backend(backend, small_dataset, small_config, params):
+    ref = circle(params, 40)
+    fast = build_controller(small_dataset, small_config, "fast")
+    other = build_controller(small_dataset, small_config, backend)
+    a, b = _run(fast, PeriodicPolicy(), ref), _run(other, PeriodicPolicy(), ref)
+    commands_a, commands_b = np.array(a.commands), np.array(b.commands)
+    # Plans can differ by a fraction of a step in flat directions of the cost; rounding then
+    # differs by at most one step, and the closed loops stay close.
+    assert np.abs(commands_a - commands_b).max() <= 3
+    assert abs(a.metrics()["rmse_full_mm"] - b.metrics()["rmse_full_mm"]) < 0.05
+
+
+def test_rmse_windows():
+    y = np.zeros((200, 3))
+    r = np.zeros((200, 3))
+    r[:56, 0] = 10.0
+    assert rmse_mm(y, r) == 0.0
+    assert rmse_mm(y, r, None) == pytest.approx(np.sqrt(56 * 100 / 200))

@@ -1,0 +1,41 @@
+"""Data set collection and files."""
+
+import json
+
+import numpy as np
+import pytest
+
+from shared.dataset import Dataset, ramp_and_hold_steps
+from shared.errors import DatasetError
+
+
+def test_collection_matches_the_reference_ranges(dataset):
+    assert dataset.u_steps.shape == (1200, 3) and dataset.y_mm.shape == (1200, 3)
+    assert dataset.u_steps.min() == -1378 and dataset.u_steps.max() == 1764  # reference-facts §2
+    assert np.array_equal(dataset.u_steps, np.rint(dataset.u_steps))
+    assert dataset.meta["seed"] == 0 and dataset.meta["fk_branches"].get("linear", 0) <= 1
+
+
+def test_commands_are_deterministic(params, dataset):
+    assert np.array_equal(ramp_and_hold_steps(params), dataset.u_steps)
+
+
+def test_save_load_round_trip(tmp_path, dataset):
+    path = dataset.save(tmp_path / "d.npz")
+    back = Dataset.load(path)
+    assert np.array_equal(back.u_steps, dataset.u_steps) and np.array_equal(back.y_mm, dataset.y_mm)
+    assert back.meta == json.loads(json.dumps(dataset.meta))
+    assert not list(tmp_path.glob("*.part"))
+
+
+def test_unreadable_data_sets(tmp_path, dataset):
+    with pytest.raises(DatasetError, match="no such"):
+        Dataset.load(tmp_path / "missing.npz")
+    junk = tmp_path / "junk.npz"
+    junk.write_bytes(b"not a zip")
+    with pytest.raises(DatasetError, match="not a readable"):
+        Dataset.load(junk)
+    wrong = tmp_path / "wrong.npz"
+    np.savez(wrong, u_steps=np.zeros((10, 2)), y_mm=np.zeros((10, 3)), meta=json.dumps({"format": "etdeepc-dataset/1"}))
+    with pytest.raises(DatasetError, match=r"\(T, 3\)"):
+        Dataset.load(wrong)

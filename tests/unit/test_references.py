@@ -1,0 +1,65 @@
+"""Reference trajectories and reference files."""
+
+import math
+
+import numpy as np
+import pytest
+
+from shared.errors import InputError
+from shared.references import by_name, circle, multistep, preview, ramp_and_hold_poses
+
+
+def test_circle(params):
+    ref = circle(params)
+    assert ref.shape == (200, 3)
+    assert np.hypot(ref[:, 0], ref[:, 1]) == pytest.approx(np.full(200, 34.68), abs=0.01)
+    assert ref[:, 2] == pytest.approx(np.full(200, -83.73), abs=0.01)
+    assert np.array_equal(ref[144], ref[0]) and np.array_equal(ref[199], ref[55])
+    assert math.atan2(ref[36, 1], ref[36, 0]) == pytest.approx(math.pi / 2)
+
+
+def test_multistep_segments(params):
+    ref = multistep(params)
+    for start, (theta_deg, g_deg) in zip(range(0, 200, 40), [(15, 20), (30, 40), (45, 60), (30, 40), (15, 20)],
+                                         strict=True):
+        seg = ref[start:start + 40]
+        assert np.ptp(seg, axis=0).max() == 0.0
+        x, y, z = seg[0]
+        assert math.degrees(math.atan2(y, x)) == pytest.approx(g_deg)
+        assert math.degrees(2 * math.atan2(math.hypot(x, y), -z)) == pytest.approx(theta_deg)
+
+
+def test_ramp_and_hold_breakpoints():
+    t, theta, g = ramp_and_hold_poses()
+    assert len(t) == 1200 and t[0] == 0.25 and t[-1] == 300.0
+    at = {float(k): i for i, k in enumerate(t)}
+    assert math.degrees(theta[at[15.0]]) == pytest.approx(40.0)
+    assert math.degrees(theta[at[270.0]]) == pytest.approx(75.0)
+    assert math.degrees(g[at[45.0]]) == pytest.approx(250.0)  # halfway 320 -> 180
+    assert math.degrees(theta.max()) == pytest.approx(75.0)
+
+
+def test_preview_pads_with_the_last_sample(params):
+    ref = circle(params)
+    window = preview(ref, 190, 25)
+    assert np.array_equal(window[:10], ref[190:200])
+    assert np.array_equal(window[10:], np.tile(ref[-1], (15, 1)))
+
+
+def test_file_reference(tmp_path, params):
+    good = tmp_path / "ref.csv"
+    rows = circle(params, 10)
+    good.write_text("x_mm,y_mm,z_mm\n" + "\n".join(",".join(f"{v:.9f}" for v in r) for r in rows))
+    assert np.allclose(by_name(f"file:{good}", params), rows, atol=1e-8)
+    bad = tmp_path / "bad.csv"
+    bad.write_text("x_mm,y_mm,z_mm\n0,0,-93\n80,0,-20\n")
+    with pytest.raises(InputError, match="row 1.*outside the workspace"):
+        by_name(f"file:{bad}", params)
+    missing = tmp_path / "cols.csv"
+    missing.write_text("x,y,z\n0,0,-93\n")
+    with pytest.raises(InputError, match="missing column"):
+        by_name(f"file:{missing}", params)
+    with pytest.raises(InputError, match="cannot read"):
+        by_name(f"file:{tmp_path / 'nope.csv'}", params)
+    with pytest.raises(InputError, match="unknown reference"):
+        by_name("square", params)

@@ -1,0 +1,88 @@
+"""Both QP backends: exactness by objective and KKT conditions, active bounds, bad input."""
+
+import math
+
+import numpy as np
+import pytest
+
+from shared.arm.kinematics import tip_from_pose
+from shared.controller import build_controller
+from shared.deepc.clarabel_backend import ClarabelSolver
+from shared.deepc.solvers import make_solver
+from shared.errors import InputError
+from shared.references import circle
+
+REST_U = np.zeros((20, 3))
+REST_Y = np.tile([0.0, 0.0, -93.0], (20, 1))
+
+
+def _far_target(theta_deg: float) -> np.ndarray:
+    return np.tile(tip_from_pose(math.radians(theta_deg), 0.3, 93.0), (25, 1))
+
+
+def _instances(params):
+    after_first = REST_U.copy()
+    after_first[-1] = [917, -468, -399]
+    y_first = REST_Y.copy()
+    y_first[-1] = [31.22, -1.385, -85.57]
+    return {
+        "start": (REST_U, REST_Y, circle(params)[:25]),
+        "second": (after_first, y_first, circle(params)[1:26]),
+        "active": (REST_U, REST_Y, _far_target(62.0)),
+    }
+
+
+@pytest.fixture(scope="module")
+def reference_solver(controller):
+    return ClarabelSolver(controller.problem, tol=1e-10)
+
+
+@pytest.mark.parametrize("name", ["start", "second", "active"])
+def test_fast_matches_tight_clarabel_in_objective_and_kkt(controller, reference_solver, params, name):
+    u_ini, y_ini, ref = _instances(params)[name]
+    problem = controller.problem
+    inst = problem.instance(u_ini, y_ini, ref)
+    fast = controller.solver.solve(u_ini, y_ini, ref, want_g=True)
+    slow = reference_solver.solve(u_ini, y_ini, ref, want_g=True)
+    j_fast, j_slow = problem.cost(fast.g, inst), problem.cost(slow.g, inst)
+    assert (j_fast - j_slow) / j_slow <= 1e-6
+    assert problem.feasibility(fast.g, inst) <= 1e-8
+    stationarity, wrong_sign = problem.kkt_stationarity(fast.g, inst)
+    assert stationarity < 1e-6 and wrong_sign < 1e-9
+    # R = 1e-5 leaves the cost flat in u: plans agree to a fraction of a percent of the range
+    assert np.max(np.abs(fast.u_steps - slow.u_steps)) / 2400 < 5e-3
+    if name == "active":
+        assert fast.active_bounds > 0 and np.max(fast.u_steps) == pytest.approx(1200.0, abs=1e-6)
+        assert fast.iterations > 0
+    else:
+        assert fast.active_bounds == 0 and fast.iterations == 0
+
+
+def test_active_set_warm_start_reuses_the_previous_active_set(controller, params):
+    solver = make_solver("fast", controller.problem)
+    first = solver.solve(REST_U, REST_Y, _far_target(62.0))
+    again = solver.solve(REST_U, REST_Y, _far_target(61.5))
+    assert first.iterations > 0 and again.active_bounds > 0
+    assert again.iterations < first.iterations
+
+
+@pytest.mark.parametrize("backend", ["fast", "clarabel"])
+def test_backends_agree_on_a_small_problem(backend, small_dataset, small_config, params):
+    ctrl = build_controller(small_dataset, small_config, backend)
+    fast = build_controller(small_dataset, small_config, "fast").solver
+    u_ini, y_ini = np.zeros((4, 3)), np.tile([0.0, 0.0, -93.0], (4, 1))
+    for ref in (circle(params)[:8], _far_target(62.0)[:8]):
+        a = ctrl.solver.solve(u_ini, y_ini, ref, want_g=True)
+        b = fast.solve(u_ini, y_ini, ref, want_g=True)
+        inst = ctrl.problem.instance(u_ini, y_ini, ref)
+        ja, jb = ctrl.problem.cost(a.g, inst), ctrl.problem.cost(b.g, inst)
+        assert abs(ja - jb) / jb < 1e-6
+        assert a.backend == backend
+
+
+def test_unknown_backend_and_bad_shapes(controller):
+    with pytest.raises(InputError, match="unknown solver backend"):
+        make_solver("quadprog", controller.problem)
+    with pytest.raises(InputError) as info:
+        controller.solver.solve(np.zeros((20, 2)), REST_Y, np.zeros((25, 3)))
+    assert info.value.field == "u_ini"

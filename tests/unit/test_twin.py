@@ -1,0 +1,102 @@
+"""The digital twin and its opt-in non-ideal effects."""
+
+import numpy as np
+import pytest
+
+from shared.arm.effects import NonIdealEffects
+from shared.arm.fk import FKBranch
+from shared.arm.params import ArmParams
+from shared.arm.twin import SimArm
+from shared.errors import InputError
+
+COMMAND = np.array([917.0, -468.0, -399.0])
+
+
+def test_reset_is_the_noise_free_straight_pose():
+    arm = SimArm(seed=3)
+    start = arm.reset(3)
+    assert start.tip_mm.tolist() == [0.0, 0.0, -93.0] and start.fresh
+
+
+def test_noise_is_seeded_and_has_the_documented_spread():
+    params = ArmParams()
+    a, b = SimArm(params, seed=7), SimArm(params, seed=7)
+    tips_a = np.array([a.step(COMMAND).tip_mm for _ in range(400)])
+    tips_b = np.array([b.step(COMMAND).tip_mm for _ in range(400)])
+    assert np.array_equal(tips_a, tips_b)
+    true_tip, _ = SimArm(params.model_copy(update={"noise_std_mm": 0.0})).true_tip(COMMAND)
+    assert np.std(tips_a - true_tip, axis=0) == pytest.approx([0.02] * 3, rel=0.15)
+    assert np.abs(np.mean(tips_a - true_tip, axis=0)).max() < 0.005
+
+
+def test_branch_counter_flags_fallbacks():
+    arm = SimArm(seed=0)
+    arm.step(np.array([100.0, 100.0, 100.0]))
+    measurement = arm.step(COMMAND)
+    assert arm.branch_counts[FKBranch.LINEAR] == 1 and measurement.fk_branch.solved
+
+
+def test_out_of_range_and_nan_commands_raise():
+    arm = SimArm(seed=0)
+    with pytest.raises(InputError, match="actuator range"):
+        arm.step(np.array([4000.0, 0.0, 0.0]))
+    with pytest.raises(InputError, match="non-finite"):
+        arm.step(np.array([np.nan, 0.0, 0.0]))
+
+
+def _quiet(**effects) -> SimArm:
+    return SimArm(ArmParams(noise_std_mm=0.0), NonIdealEffects(**effects), seed=0)
+
+
+def test_effects_off_by_default_reproduce_the_ideal_twin():
+    assert not NonIdealEffects().active
+    ideal, explicit = _quiet(), SimArm(ArmParams(noise_std_mm=0.0), NonIdealEffects(), seed=0)
+    assert np.array_equal(ideal.step(COMMAND).tip_mm, explicit.step(COMMAND).tip_mm)
+
+
+def test_rate_limit_caps_the_motion_per_sample():
+    arm = _quiet(max_rate_steps_per_s=400.0)  # 100 steps per 0.25 s sample
+    arm.step(COMMAND)
+    assert np.abs(arm._dynamics.motor).max() == pytest.approx(100.0)
+    for _ in range(20):
+        arm.step(COMMAND)
+    assert arm._dynamics.motor == pytest.approx(COMMAND)
+
+
+def test_first_order_lag():
+    arm = _quiet(lag_time_constant_s=0.25)
+    arm.step(COMMAND)
+    assert arm._dynamics.motor == pytest.approx(COMMAND * (1 - np.exp(-1.0)))
+
+
+def test_backlash_dead_band():
+    arm = _quiet(backlash_steps=40.0)
+    arm.step(np.array([100.0, 0.0, 0.0]))
+    assert arm._dynamics.tendon[0] == pytest.approx(80.0)  # lags the motor by half the play
+    arm.step(np.array([90.0, 0.0, 0.0]))  # reversing inside the play does not move the tendon
+    assert arm._dynamics.tendon[0] == pytest.approx(80.0)
+    arm.step(np.array([20.0, 0.0, 0.0]))
+    assert arm._dynamics.tendon[0] == pytest.approx(40.0)
+
+
+def test_latency_delays_measurements():
+    delayed, ideal = _quiet(latency_samples=2), _quiet()
+    seq = [COMMAND, COMMAND * 0.5, COMMAND * 0.2, COMMAND * 0.1]
+    out_d = [delayed.step(c).tip_mm for c in seq]
+    out_i = [ideal.step(c).tip_mm for c in seq]
+    assert np.allclose(out_d[2], out_i[0]) and np.allclose(out_d[3], out_i[1])
+    assert np.allclose(out_d[0], [0, 0, -93])
+
+
+def test_dropout_holds_the_last_measurement_and_flags_it():
+    arm = _quiet(dropout_prob=0.5)
+    results = [arm.step(COMMAND * (k % 3) / 2) for k in range(60)]
+    held = [k for k, m in enumerate(results) if not m.fresh]
+    assert 10 < len(held) < 50
+    for k in held:
+        assert np.array_equal(results[k].tip_mm, results[k - 1].tip_mm) or k == 0
+
+
+def test_payload_offset():
+    offset, ideal = _quiet(payload_offset_mm=(0.0, 1.0, -2.0)), _quiet()
+    assert offset.step(COMMAND).tip_mm - ideal.step(COMMAND).tip_mm == pytest.approx([0.0, 1.0, -2.0])
