@@ -1,4 +1,4 @@
-"""`etdeepc bench solver|arm`: benchmarks of the real code paths, printed as JSON."""
+"""`etdeepc bench solver|arm|episode`: benchmarks of the real code paths, printed as JSON."""
 
 from __future__ import annotations
 
@@ -27,6 +27,32 @@ def cmd_bench_arm(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_bench_episode(args: argparse.Namespace) -> int:
+    """Wall time of whole closed-loop episodes (twin + loop + solver), periodic DeePC on the circle."""
+    import time
+
+    import numpy as np
+
+    from services.cli.evaluate import episode
+    from shared.arm.params import ArmParams
+    from shared.references import circle
+    from shared.trigger.policies import PeriodicPolicy
+
+    controller = controller_from_args(args)
+    reference = circle(ArmParams(), args.steps)
+    walls, solve_times = [], []
+    for seed in range(args.repeats):
+        start = time.perf_counter()
+        metrics = episode(controller, PeriodicPolicy(), reference, seed, 0.5).metrics()
+        walls.append(time.perf_counter() - start)
+        solve_times.append(metrics["decision_time_s"])
+    record = {"wall_s_median": float(np.median(walls)), "wall_s_max": float(np.max(walls)),
+              "decision_time_s_median": float(np.median(solve_times)), "steps": args.steps,
+              "repeats": args.repeats, "backend": controller.solver.name}
+    _report(record, args)
+    return 0
+
+
 def _report(record: dict, args: argparse.Namespace) -> None:
     if args.json:
         emit_json(record | {"provenance": provenance()})
@@ -37,7 +63,7 @@ def _report(record: dict, args: argparse.Namespace) -> None:
 
 def register(sub: argparse._SubParsersAction) -> None:
     """Add `bench` and its targets."""
-    bench = sub.add_parser("bench", help="benchmarks (solver, arm)", description=__doc__)
+    bench = sub.add_parser("bench", help="benchmarks of the real code paths", description=__doc__)
     targets = bench.add_subparsers(dest="target", required=True, metavar="TARGET")
     p = targets.add_parser("solver", help="QP backends: speed and exactness", description=cmd_bench_solver.__doc__)
     p.add_argument("--clarabel-instances", type=int, default=60,
@@ -52,3 +78,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--json", action="store_true", help="print one JSON object on the last line")
     add_controller_options(p, backend=False)
     p.set_defaults(func=cmd_bench_arm)
+    p = targets.add_parser("episode", help="wall time of whole periodic episodes",
+                           description=cmd_bench_episode.__doc__)
+    p.add_argument("--steps", type=int, default=200, help="episode length (default 200)")
+    p.add_argument("--repeats", type=int, default=5, help="episodes (seeds 0..n-1; default 5)")
+    p.add_argument("--json", action="store_true", help="print one JSON object on the last line")
+    add_controller_options(p)
+    p.set_defaults(func=cmd_bench_episode)

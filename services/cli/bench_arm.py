@@ -16,6 +16,7 @@ import time
 
 import numpy as np
 
+from shared.arm import statics
 from shared.arm.fk import FKBranch, ForwardKinematics
 from shared.arm.ik import InverseKinematics
 from shared.arm.kinematics import lengths_from_steps, steps_from_lengths, tip_from_pose
@@ -67,6 +68,7 @@ def bench_arm(controller: Controller, poses: int = 4000, random_triples: int = 4
     variants = {"ik_rounded": np.rint(base), "ik_plus_normal_30": np.rint(base + rng.normal(0, 30, base.shape)),
                 "ik_plus_uniform_150": np.rint(base + rng.uniform(-150, 150, base.shape))}
     errors, fast_only, both_fail, mismatched = [], 0, 0, 0
+    fast_only_residual = 0.0
     branches: collections.Counter[str] = collections.Counter()
     for steps in progress(np.vstack(list(variants.values())), desc="FK vs general solve", unit="input"):
         lengths = lengths_from_steps(steps, module, actuator)
@@ -76,6 +78,9 @@ def bench_arm(controller: Controller, poses: int = 4000, random_triples: int = 4
         if general is None:
             fast_only += fast.branch.solved
             both_fail += not fast.branch.solved
+            if fast.branch.solved:  # no reference answer: check all 11 equations at the fast one
+                residual = statics.fk_residuals(fk.full_state(fast, lengths), lengths, module)
+                fast_only_residual = max(fast_only_residual, float(np.max(np.abs(residual))))
             continue
         if not fast.branch.solved:
             mismatched += 1
@@ -96,6 +101,7 @@ def bench_arm(controller: Controller, poses: int = 4000, random_triples: int = 4
         "accuracy_inputs": int(sum(len(v) for v in variants.values())),
         "accuracy_compared": len(errors),
         "accuracy_fast_solved_general_failed": fast_only,
+        "accuracy_fast_only_max_residual": fast_only_residual,
         "accuracy_no_solution_either": both_fail,
         "accuracy_fast_fell_back_general_solved": mismatched,
         "accuracy_branches": dict(branches),

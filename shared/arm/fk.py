@@ -13,7 +13,8 @@ Three solvers, tried in order, and every answer says which one produced it:
    branch the reference code follows.
 3. ``linear``: when equations 1-5 have no solution (any pure common mode, [1200, 0, 0], about
    40 % of random triples), the documented fallback L - l_i = L d k_b cos(a_i - g), least squares,
-   k_b clipped to [0, 0.5 / cm]. It is flagged, never silent.
+   k_b clipped to [0, 0.5 / cm] (``TendonModel.fallback_max_curvature_per_mm``). It is
+   flagged, never silent.
 """
 
 from __future__ import annotations
@@ -27,6 +28,7 @@ from scipy.optimize import root
 
 from shared.arm import statics
 from shared.arm.params import TendonModel
+from shared.errors import InputError
 
 _MAX_NEWTON_ITERATIONS = 40
 # Newton converges quadratically here: once a step moves theta and every t0 by less than this,
@@ -34,7 +36,6 @@ _MAX_NEWTON_ITERATIONS = 40
 _STEP_TOL_RAD = 1e-9
 _GENERAL_RESIDUAL_TOL = 1e-9
 _MIN_THETA_RAD = 1e-7  # below this bending angle the equations are numerically singular
-_LINEAR_KB_MAX_PER_MM = 0.05  # the reference clips k_b to [0, 0.5] per cm
 _CM_PER_MM = 0.1
 
 
@@ -94,8 +95,14 @@ class ForwardKinematics:
     # -- public ---------------------------------------------------------------------------------
 
     def solve(self, lengths_mm: np.ndarray, warm: FKSolution | None = None) -> FKSolution:
-        """Pose for tendon lengths ``lengths_mm`` (3,), trying warm Newton, cold Newton, general, linear."""
+        """Pose for tendon lengths ``lengths_mm`` (3,), trying warm Newton, cold Newton, general, linear.
+
+        Raises:
+            InputError: a length is not finite or not positive.
+        """
         lengths = (float(lengths_mm[0]), float(lengths_mm[1]), float(lengths_mm[2]))
+        if not all(math.isfinite(v) and v > 0.0 for v in lengths):
+            raise InputError("lengths_mm", f"tendon lengths must be finite and positive, got {list(lengths)}")
         if warm is not None and warm.t0 is not None:
             found = self._newton(warm.p, warm.q, list(warm.t0), lengths, FKBranch.WARM)
             if found is not None:
@@ -136,10 +143,24 @@ class ForwardKinematics:
     def solve_linear(self, lengths_mm: np.ndarray) -> FKSolution:
         """The documented fallback for lengths without a static solution (flagged ``linear``)."""
         p, q = self._linear_pq(tuple(float(v) for v in lengths_mm))
-        kb = min(math.hypot(p, q), _LINEAR_KB_MAX_PER_MM)
+        kb = min(math.hypot(p, q), self.module.fallback_max_curvature_per_mm)
         direction = math.atan2(q, p)
         return FKSolution(kb * self.module.length_mm, direction, FKBranch.LINEAR, 0,
                           kb * math.cos(direction), kb * math.sin(direction), None)
+
+    def full_state(self, solution: FKSolution, lengths_mm: np.ndarray) -> np.ndarray:
+        """The 11 unknowns (k_b, g, T, t0, kc) of a Newton or general answer, kc from eq. 5, T from eq. 4."""
+        if solution.t0 is None:
+            raise ValueError("the linear fallback has no static state")
+        m = self.module
+        kb = math.hypot(solution.p, solution.q)
+        g = math.atan2(solution.q, solution.p)
+        t0 = np.asarray(solution.t0)
+        kc = (m.length_mm * kb - 2.0 * t0) / np.asarray(lengths_mm, dtype=float)
+        alpha = 0.5 * m.length_mm * kb
+        di = m.tendon_offset_mm * np.cos(np.asarray(m.tendon_angles_rad) - g)
+        bracket = (1.0 / kb - di) * (1.0 - math.cos(alpha)) - (1.0 - np.cos(alpha - t0)) / kc
+        return np.concatenate(([kb, g], m.contact_stiffness_n_per_mm2 / kc * bracket, t0, kc))
 
     # -- internals ------------------------------------------------------------------------------
 
@@ -286,4 +307,5 @@ def _module_in_cm(module: TendonModel) -> TendonModel:
         bending_stiffness_n_mm2=module.bending_stiffness_n_mm2 * _CM_PER_MM**2,
         contact_stiffness_n_per_mm2=module.contact_stiffness_n_per_mm2 / _CM_PER_MM**2,
         n_tendons=module.n_tendons,
+        fallback_max_curvature_per_mm=module.fallback_max_curvature_per_mm / _CM_PER_MM,
     )

@@ -22,6 +22,9 @@ class TendonModel(BaseModel):
     bending_stiffness_n_mm2: float = Field(2002.0, gt=0, description="bending stiffness K_b")
     contact_stiffness_n_per_mm2: float = Field(0.031, gt=0, description="cable-contact stiffness K_c")
     n_tendons: int = Field(3, ge=3, le=3, description="tendons at angles 2 pi i / n (the solver is written for 3)")
+    fallback_max_curvature_per_mm: float = Field(
+        0.05, gt=0, description="k_b clip of the linear fallback for lengths without a static solution (0.5/cm)"
+    )
 
     @property
     def tendon_angles_rad(self) -> tuple[float, ...]:

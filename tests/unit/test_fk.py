@@ -11,6 +11,7 @@ from shared.arm import statics
 from shared.arm.fk import FKBranch, ForwardKinematics, _module_in_cm
 from shared.arm.ik import InverseKinematics
 from shared.arm.kinematics import lengths_from_steps, steps_from_lengths, tip_from_pose
+from shared.errors import InputError
 
 DATA = Path(__file__).parents[1] / "data"
 
@@ -105,6 +106,12 @@ def test_inputs_without_a_static_solution_take_the_flagged_linear_fallback(fk, p
         assert solution.theta_rad == pytest.approx(0.0, abs=1e-12)  # common mode -> straight pose
     else:
         assert math.degrees(solution.theta_rad) == pytest.approx(36.0, abs=0.5)  # reference: 36 deg
+
+
+@pytest.mark.parametrize("bad", [[np.nan, 93.0, 93.0], [93.0, np.inf, 93.0], [93.0, 93.0, -1.0]])
+def test_non_finite_lengths_raise(fk, bad):
+    with pytest.raises(InputError, match="lengths_mm"):
+        fk.solve(np.array(bad))
 
 
 def test_mm_and_cm_forms_of_the_equations_agree(params, fk):
