@@ -88,7 +88,7 @@ def bench_solver(controller: Controller, clarabel_max: int = 60, seeds: tuple[in
             active += [inst for inst, plan in record_instances(controller, reference, seed)
                        if plan.active_bounds > 0 and _input_bound_active(plan, controller)]
     fast = controller.solver
-    exact = ClarabelSolver(controller.problem, tol=1e-10)
+    exact = ClarabelSolver(controller.problem, tol=1e-12)
     timing = ClarabelSolver(controller.problem)
     rng = np.random.default_rng(0)
     results: dict[str, dict[str, list[float]]] = {"fast": {"closed": [], "active": []},

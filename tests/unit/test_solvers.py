@@ -34,7 +34,7 @@ def _instances(params):
 
 @pytest.fixture(scope="module")
 def reference_solver(controller):
-    return ClarabelSolver(controller.problem, tol=1e-10)
+    return ClarabelSolver(controller.problem, tol=1e-12)
 
 
 @pytest.mark.parametrize("name", ["start", "second", "active"])
@@ -45,7 +45,7 @@ def test_fast_matches_tight_clarabel_in_objective_and_kkt(controller, reference_
     fast = controller.solver.solve(u_ini, y_ini, ref, want_g=True)
     slow = reference_solver.solve(u_ini, y_ini, ref, want_g=True)
     j_fast, j_slow = problem.cost(fast.g, inst), problem.cost(slow.g, inst)
-    assert (j_fast - j_slow) / j_slow <= 1e-6
+    assert abs(j_fast - j_slow) / j_slow <= 1e-6 and j_fast <= j_slow * (1 + 1e-12)
     assert problem.feasibility(fast.g, inst) <= 1e-8
     stationarity, wrong_sign = problem.kkt_stationarity(fast.g, inst)
     assert stationarity < 1e-6 and wrong_sign < 1e-9
