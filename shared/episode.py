@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -9,7 +10,7 @@ import numpy as np
 from shared.arm.plant import Plant
 from shared.metrics import REWARD_WEIGHT, RMSE_WINDOW, rmse_mm, stage_reward
 from shared.progress import progress
-from shared.trigger.loop import EventTriggeredLoop
+from shared.trigger.loop import EventTriggeredLoop, StepOutcome
 from shared.trigger.policies import TriggerPolicy
 
 
@@ -58,8 +59,13 @@ class EpisodeLog:
 
 def run_episode(plant: Plant, loop: EventTriggeredLoop, policy: TriggerPolicy, reference: np.ndarray,
                 rho: float = 0.5, seed: int | None = 0, weight: float = REWARD_WEIGHT,
-                show_progress: bool = False) -> EpisodeLog:
-    """Run one episode over ``reference`` (T, 3) mm; the reward uses ``rho`` and W = weight I."""
+                show_progress: bool = False,
+                on_step: Callable[[int, StepOutcome], None] | None = None) -> EpisodeLog:
+    """Run one episode over ``reference`` (T, 3) mm; the reward uses ``rho`` and W = weight I.
+
+    ``on_step(t, outcome)`` is called after the loop decided step t and before the plant applies
+    the command (the distributed agent publishes its decision message there).
+    """
     start = plant.reset(seed)
     observation = loop.reset(start.tip_mm, reference[0])
     log = EpisodeLog(reference=reference)
@@ -67,6 +73,8 @@ def run_episode(plant: Plant, loop: EventTriggeredLoop, policy: TriggerPolicy, r
     for t in progress(steps, desc=policy.name, unit="step") if show_progress else steps:
         proposed = policy.propose(observation)
         outcome = loop.step(reference, t, proposed)
+        if on_step is not None:
+            on_step(t, outcome)
         measurement = plant.step(outcome.command)
         observation = loop.observe(measurement.tip_mm, reference[t])
         solved = outcome.decision.solve

@@ -1,0 +1,134 @@
+"""The agent: the event-triggered SVD-DeePC loop of the core, driving the plant over the bus.
+
+Inputs: tip poses (``mocap/tip``, latest value), solver replies (``solver/solve`` under a
+deadline), episode requests (``agent/run``) and announced policies (``trainer/policy``). Outputs:
+commands (``plant/command``), one decision per step (``agent/decision``: a_t, delta_t, reason,
+solve time, solve error, buffer left), the episode summary (``agent/episode``) and the verdict on
+each announced policy (``agent/policy``). A failed or late solve keeps the buffer (the loop's
+rule) and the decision message says why.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from typing import Literal
+
+from pydantic import Field
+from pydantic_settings import SettingsConfigDict
+
+from services.shell import POLL_S, ServiceSettings, answer_requests
+from shared.agent_episode import AgentPorts, EpisodePlan, run_remote_episode
+from shared.bus import Bus, Request, Subscription, open_bus
+from shared.deepc.config import DeePCConfig
+from shared.messages import EpisodeRequest, EpisodeSummary, PolicyAnnouncement, PolicyStatus
+from shared.policy_spec import parse_policy
+from shared.policy_swap import SwitchablePolicy
+from shared.remote_plant import PlantPorts, PlantTimeoutError
+from shared.topics import COMMAND, DECISION, EPISODE, POLICY, POLICY_STATUS, RESET, RUN, SOLVE, TIP
+
+log = logging.getLogger(__name__)
+
+
+class AgentSettings(ServiceSettings):
+    """Settings of the agent service (env prefix ETDEEPC_AGENT_)."""
+
+    model_config = SettingsConfigDict(env_prefix="ETDEEPC_AGENT_", cli_prog_name="python -m services.agent")
+
+    policy: str = Field("periodic", description="periodic | threshold:<mm> | <policy file .zip>")
+    reference: str = Field("circle", description="circle | multistep | file:<path.csv>")
+    steps: int = Field(200, ge=1, description="episode length, samples")
+    seed: int = Field(0, description="measurement-noise seed of the plant for an episode")
+    rho: float = Field(0.5, ge=0, description="trigger penalty of the reported return")
+    clock: Literal["lockstep", "wallclock"] = Field("lockstep", description="must match the plant's clock")
+    rate_hz: float = Field(4.0, gt=0, description="control rate of the wall clock, Hz")
+    solve_deadline_s: float = Field(1.0, gt=0, description="a solve not answered by then counts as failed, s")
+    pose_timeout_s: float = Field(5.0, gt=0, description="give up an episode when the plant is silent this long, s")
+    t_ini: int = Field(20, ge=1, description="past window T_ini of the solver's data model")
+    horizon: int = Field(25, ge=2, description="prediction horizon N of the solver's data model")
+    autostart: int = Field(0, ge=0, description="episodes to run on start-up, once `require` are alive")
+    require: list[str] = Field(["plant", "mocap", "solver"], description="services awaited before autostart")
+    peer_timeout_s: float = Field(60.0, gt=0, description="how long to wait for `require`, s")
+    exit_when_done: bool = Field(False, description="exit after the autostart episodes")
+
+
+class Agent:
+    """Episode runner and policy holder of one agent process."""
+
+    def __init__(self, settings: AgentSettings, bus: Bus) -> None:
+        self.settings, self.bus = settings, bus
+        self.policy = SwitchablePolicy(parse_policy(settings.policy))
+        tips: Subscription = bus.latest(TIP)
+        commands, decisions = bus.publisher(COMMAND), bus.publisher(DECISION)
+        reset = bus.client(RESET, settings.pose_timeout_s)
+        solver = bus.client(SOLVE, settings.solve_deadline_s)
+        self.ports = AgentPorts(plant=PlantPorts(reset=reset.call, send=commands.put, wait_pose=tips.recv_where),
+                                solve=solver.call, publish_decision=decisions.put)
+        self.summaries = bus.publisher(EPISODE, express=False)
+        self.statuses = bus.publisher(POLICY_STATUS, express=False)
+        self.announcements: Subscription[PolicyAnnouncement] = bus.fifo(POLICY)
+        self.config = DeePCConfig(t_ini=settings.t_ini, horizon=settings.horizon)
+        self.next_episode = time.time_ns() // 1000  # unique across restarts, so stale poses never match
+
+    def run_episode(self, request: EpisodeRequest) -> EpisodeSummary:
+        """One episode; unset request fields take the settings."""
+        s = self.settings
+        if request.policy is not None:
+            self.policy.set(parse_policy(request.policy))
+        plan = EpisodePlan(reference=request.reference or s.reference, steps=request.steps or s.steps,
+                           seed=s.seed if request.seed is None else request.seed,
+                           rho=s.rho if request.rho is None else request.rho, clock=s.clock, rate_hz=s.rate_hz,
+                           pose_timeout_s=s.pose_timeout_s)
+        episode, self.next_episode = self.next_episode, self.next_episode + 1
+        log.info("episode %d: %s on %s, %d steps, seed %s", episode, self.policy.name, plan.reference,
+                 plan.steps, plan.seed)
+        summary, _ = run_remote_episode(self.ports, self.policy, plan, episode, self.config)
+        self.summaries.put(summary)
+        log.info("episode %d: RMSE %.4f mm, trigger rate %.3f, %d solve failures, %.2f s", episode,
+                 summary.rmse_mm, summary.trigger_rate, summary.solve_failures, summary.wall_time_s)
+        return summary
+
+    def handle(self, request: Request[EpisodeRequest, EpisodeSummary]) -> None:
+        """Answer an ``agent/run`` request with the summary (a silent plant is a ``plant`` error)."""
+        try:
+            summary = self.run_episode(request.message)
+        except PlantTimeoutError as exc:
+            request.fail("plant", str(exc))
+            return
+        request.reply(summary)
+
+    def watch_policies(self, stop: threading.Event) -> None:
+        """Validate every announced policy (blocking loads happen here, not in the loop)."""
+        while not stop.is_set():
+            announcement = self.announcements.recv(POLL_S)
+            if announcement is None:
+                continue
+            offer = self.policy.offer(announcement.path, announcement.sha256)
+            if offer.accepted:
+                log.info("policy %s accepted (%s rho %g seed %d); in use from the next step", announcement.path,
+                         announcement.algorithm, announcement.rho, announcement.seed)
+            else:
+                log.warning("policy %s rejected: %s; keeping %s", announcement.path, offer.reason, self.policy.name)
+            self.statuses.put(PolicyStatus(path=announcement.path, accepted=offer.accepted,
+                                           active_policy=self.policy.name, reason=offer.reason))
+
+
+def run(settings: AgentSettings, stop: threading.Event) -> int:
+    """Serve episode requests (and run ``autostart`` episodes) until ``stop``."""
+    with open_bus(settings, "agent") as bus:
+        agent = Agent(settings, bus)
+        runs = bus.serve(RUN)
+        threading.Thread(target=agent.watch_policies, args=(stop,), daemon=True, name="policies").start()
+        bus.declare_alive()
+        log.info("agent ready (%s, %s)", agent.policy.name, settings.clock)
+        if settings.autostart:
+            bus.wait_alive(settings.require, settings.peer_timeout_s)
+            for _ in range(settings.autostart):
+                if stop.is_set():
+                    break
+                agent.run_episode(EpisodeRequest())
+            if settings.exit_when_done:
+                return 0
+        answer_requests(runs, agent.handle, stop)
+    return 0

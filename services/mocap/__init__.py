@@ -1,0 +1,1 @@
+"""The mocap service (`python -m services.mocap --help`)."""

@@ -1,0 +1,1 @@
+"""The plant service (`python -m services.plant --help`)."""

@@ -1,0 +1,1 @@
+"""The recorder service (`python -m services.recorder --help`)."""

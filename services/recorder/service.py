@@ -1,0 +1,104 @@
+"""The recorder: everything under ``softarm/**`` into one MCAP file, one channel per key.
+
+Samples queue in arrival order (FIFO) and are written by the main thread; the open chunk is
+flushed every ``flush_interval_s`` so a killed recorder loses little, and SIGTERM drains the
+queue and finishes the file (summary and footer). Messages on keys that no model describes are
+not written: they are counted and reported once per key. ``recorder/status`` answers with counts.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from datetime import UTC, datetime
+from pathlib import Path
+
+from pydantic import Field
+from pydantic_settings import SettingsConfigDict
+
+from services.shell import ServiceSettings, serve_in_thread
+from shared.bus import Bus, Raw, Request, open_bus
+from shared.channels import FifoChannel
+from shared.messages import RecorderStatus, StatusRequest
+from shared.recording import RecordingWriter
+from shared.topics import ALL_KEYS, RECORDER_STATUS, UnknownKeyError
+
+log = logging.getLogger(__name__)
+
+
+def default_path() -> Path:
+    """runs/recording-<UTC time>.mcap"""
+    return Path("runs") / f"recording-{datetime.now(UTC).strftime('%Y%m%dT%H%M%SZ')}.mcap"
+
+
+class RecorderSettings(ServiceSettings):
+    """Settings of the recorder service (env prefix ETDEEPC_RECORDER_)."""
+
+    model_config = SettingsConfigDict(env_prefix="ETDEEPC_RECORDER_", cli_prog_name="python -m services.recorder")
+
+    out: Path = Field(default_factory=default_path, description="MCAP file to write")
+    key_expr: str = Field(ALL_KEYS, description="what to record (a Zenoh key expression)")
+    chunk_size_bytes: int = Field(32 * 1024, ge=1024, description="MCAP chunk size, bytes")
+    flush_interval_s: float = Field(0.5, gt=0, description="longest time a message waits before reaching the file, s")
+
+
+class Recorder:
+    """Writer plus counters, shared by the write loop and the status thread."""
+
+    def __init__(self, settings: RecorderSettings, bus: Bus) -> None:
+        self.writer = RecordingWriter(settings.out, settings.chunk_size_bytes,
+                                      {"arm_id": bus.arm_id, "key_expr": settings.key_expr})
+        self.bus = bus
+        self.lock = threading.Lock()
+        self.unknown = 0
+        self._reported: set[str] = set()
+
+    def write(self, item: Raw) -> None:
+        """Write one sample; a key without a model is counted and reported once."""
+        key, payload, _encoding, received_ns = item
+        with self.lock:
+            try:
+                self.writer.write(key, payload, received_ns)
+            except UnknownKeyError as exc:
+                self.unknown += 1
+                if key not in self._reported:
+                    self._reported.add(key)
+                    self.bus.report(exc, key, "unknown_key")
+
+    def status(self, request: Request[StatusRequest, RecorderStatus]) -> None:
+        """Answer ``recorder/status``."""
+        with self.lock:
+            counts = dict(self.writer.counts)
+        request.reply(RecorderStatus(path=str(self.writer.path), messages=sum(counts.values()), per_key=counts,
+                                     unknown_keys=self.unknown))
+
+
+def run(settings: RecorderSettings, stop: threading.Event) -> int:
+    """Record until ``stop``, then drain the queue and finish the file."""
+    with open_bus(settings, "recorder") as bus:
+        recorder = Recorder(settings, bus)
+        inbox: FifoChannel[Raw] = FifoChannel()
+        subscriber = bus.subscribe_raw(settings.key_expr, inbox)
+        serve_in_thread(bus.serve(RECORDER_STATUS), recorder.status, stop)
+        bus.declare_alive()
+        log.info("recording %s to %s", settings.key_expr, settings.out)
+        last_flush = time.monotonic()
+        try:
+            while not stop.is_set():
+                item = inbox.get(settings.flush_interval_s)
+                if item is not None:
+                    recorder.write(item)
+                if time.monotonic() - last_flush >= settings.flush_interval_s:
+                    with recorder.lock:
+                        recorder.writer.flush()
+                    last_flush = time.monotonic()
+        finally:
+            subscriber.undeclare()
+            while (item := inbox.get(0)) is not None:
+                recorder.write(item)
+            with recorder.lock:
+                recorder.writer.close()
+            log.info("recorded %d messages on %d keys to %s (%d on unknown keys)",
+                     sum(recorder.writer.counts.values()), len(recorder.writer.counts), settings.out, recorder.unknown)
+    return 0

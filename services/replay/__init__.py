@@ -1,0 +1,1 @@
+"""The replay service (`python -m services.replay --help`)."""

@@ -1,0 +1,87 @@
+"""Replay: re-publish an MCAP recording on its keys, so any service can run against it.
+
+Pacing follows the recorded receive times divided by ``speed`` (1 = real time, 10 = ten times
+faster, 0 = as fast as possible, never dropping). Payloads go out byte for byte with their
+recorded encoding. ``keys`` selects what to replay (e.g. only ``softarm/arm0/mocap/tip``);
+``wait_for`` names the services to wait for (liveliness) before the first message.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from pathlib import Path
+
+from pydantic import Field
+from pydantic_settings import SettingsConfigDict
+
+from services.shell import ServiceSettings
+from shared.bus import open_bus
+from shared.codec import encoding_of
+from shared.errors import EtdeepcError
+from shared.recording import RecordedMessage, read_recording
+from shared.topics import UnknownKeyError, key_matches, model_for_key
+
+log = logging.getLogger(__name__)
+
+
+class ReplaySettings(ServiceSettings):
+    """Settings of the replay service (env prefix ETDEEPC_REPLAY_)."""
+
+    model_config = SettingsConfigDict(env_prefix="ETDEEPC_REPLAY_", cli_prog_name="python -m services.replay")
+
+    file: Path = Field(description="MCAP recording to replay")
+    speed: float = Field(1.0, ge=0, description="1 = real time, >1 faster, 0 = as fast as possible")
+    keys: list[str] = Field([], description="key expressions to replay (default: every known key)")
+    wait_for: list[str] = Field([], description="services whose liveliness tokens must be present first")
+    peer_timeout_s: float = Field(60.0, gt=0, description="how long to wait for `wait_for`, s")
+
+
+def selected(messages: list[RecordedMessage], patterns: list[str]) -> tuple[list[RecordedMessage], set[str]]:
+    """The messages to replay (known keys matching ``patterns``) and the unknown keys skipped."""
+    unknown: set[str] = set()
+    keep = []
+    for message in messages:
+        if patterns and not any(key_matches(p, message.key) for p in patterns):
+            continue
+        try:
+            model_for_key(message.key)
+        except UnknownKeyError:
+            unknown.add(message.key)
+            continue
+        keep.append(message)
+    return keep, unknown
+
+
+def run(settings: ReplaySettings, stop: threading.Event) -> int:
+    """Publish the recording once, paced, then exit."""
+    if not settings.file.is_file():
+        raise EtdeepcError(f"{settings.file}: no such recording")
+    recording = read_recording(settings.file)
+    messages, unknown = selected(recording.messages, settings.keys)
+    for key in sorted(unknown):
+        log.warning("%s: no model is bound to this key; its messages are not replayed", key)
+    if not recording.complete:
+        log.warning("%s is unfinished (recorder killed?): replaying the %d readable messages", settings.file,
+                    len(recording.messages))
+    with open_bus(settings, "replay") as bus:
+        publishers = {key: bus.raw_publisher(key) for key in dict.fromkeys(m.key for m in messages)}
+        bus.declare_alive()
+        if settings.wait_for:
+            bus.wait_alive(settings.wait_for, settings.peer_timeout_s)
+        log.info("replaying %d messages on %d keys from %s at speed %g", len(messages), len(publishers),
+                 settings.file, settings.speed)
+        start, first = time.monotonic(), messages[0].log_time_ns if messages else 0
+        for sent, message in enumerate(messages):
+            if settings.speed > 0:
+                delay = start + (message.log_time_ns - first) / 1e9 / settings.speed - time.monotonic()
+                if delay > 0 and stop.wait(delay):
+                    log.info("stopped after %d messages", sent)
+                    return 0
+            elif stop.is_set():
+                return 0
+            encoding = message.encoding or encoding_of(model_for_key(message.key))
+            publishers[message.key].put(message.data, encoding)
+        log.info("replayed %d messages", len(messages))
+    return 0

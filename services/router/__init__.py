@@ -1,0 +1,1 @@
+"""The router service (`python -m services.router --help`)."""

@@ -1,0 +1,99 @@
+"""What every service process shares: its settings base class, signal handling and the entry point.
+
+A service is ``run(settings, stop) -> exit status``: open the bus, declare everything, declare
+its liveliness token, then loop until ``stop`` is set (SIGTERM or SIGINT). Tests run the same
+``run`` in a thread with their own ``stop`` event.
+"""
+
+from __future__ import annotations
+
+import logging
+import signal
+import sys
+import threading
+from collections.abc import Callable
+from typing import Literal, TypeVar
+
+from pydantic import Field, ValidationError
+from pydantic_settings import BaseSettings, CliApp, SettingsConfigDict
+
+from shared.bus import Request, Server
+from shared.bus_config import BusConfig
+from shared.errors import EtdeepcError, InputError, SolverError
+
+log = logging.getLogger(__name__)
+
+S = TypeVar("S", bound="ServiceSettings")
+POLL_S = 0.2  # how often a waiting service loop looks at its stop flag
+
+
+class ServiceSettings(BaseSettings, BusConfig):
+    """Bus options plus logging; each service extends it with its own fields and env prefix."""
+
+    model_config = SettingsConfigDict(cli_kebab_case=True, cli_implicit_flags=True, cli_hide_none_type=True,
+                                      cli_avoid_json=True, extra="forbid")
+
+    log_level: Literal["DEBUG", "INFO", "WARNING", "ERROR"] = Field("INFO", description="logging level")
+
+
+def parse_settings(cls: type[S], argv: list[str] | None = None) -> S:
+    """Settings from the command line (``argv``, default sys.argv[1:]) over the environment."""
+    return CliApp.run(cls, cli_args=sys.argv[1:] if argv is None else argv)
+
+
+def install_stop_signals(stop: threading.Event) -> None:
+    """Set ``stop`` on SIGTERM and SIGINT (main thread only)."""
+    def handler(signum: int, _frame: object) -> None:
+        log.info("%s: stopping", signal.Signals(signum).name)
+        stop.set()
+
+    signal.signal(signal.SIGTERM, handler)
+    signal.signal(signal.SIGINT, handler)
+
+
+def main(cls: type[S], run: Callable[[S, threading.Event], int], argv: list[str] | None = None) -> int:
+    """Entry point of ``python -m services.<name>``: parse, configure logging, run until stopped."""
+    try:
+        settings = parse_settings(cls, argv)
+    except ValidationError as exc:
+        print(f"invalid settings: {exc}", file=sys.stderr)
+        return 2
+    logging.basicConfig(level=settings.log_level, stream=sys.stderr,
+                        format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    stop = threading.Event()
+    install_stop_signals(stop)
+    try:
+        return run(settings, stop)
+    except EtdeepcError as exc:
+        log.error("%s", exc)
+        return 2
+    except TimeoutError as exc:
+        log.error("%s", exc)
+        return 3
+
+
+def answer_requests(server: Server, handle: Callable[[Request], None], stop: threading.Event) -> None:
+    """Serve ``server`` until ``stop``: each request goes to ``handle``; its errors become typed error replies."""
+    while not stop.is_set():
+        request = server.next(POLL_S)
+        if request is None:
+            continue
+        try:
+            handle(request)
+        except InputError as exc:
+            request.fail("input", str(exc), exc.field)
+        except SolverError as exc:
+            request.fail("solver", str(exc))
+        except EtdeepcError as exc:
+            request.fail("internal", str(exc))
+        except Exception as exc:  # a bug must not take the service down; it is logged with its trace
+            log.exception("request on %s failed", server.key)
+            request.fail("internal", f"{type(exc).__name__}: {exc}")
+
+
+def serve_in_thread(server: Server, handle: Callable[[Request], None], stop: threading.Event) -> threading.Thread:
+    """:func:`answer_requests` in a daemon thread (started)."""
+    thread = threading.Thread(target=answer_requests, args=(server, handle, stop), daemon=True,
+                              name=f"serve {server.key}")
+    thread.start()
+    return thread

@@ -1,0 +1,1 @@
+"""The solver service (`python -m services.solver --help`)."""

@@ -1,0 +1,59 @@
+"""The solver: SVD-DeePC plans on the ``solver/solve`` queryable.
+
+Stateless per request (the reply depends only on the request and the data set), so several
+replicas can serve the same key; each reply names its replica, backend and solve time. Bad
+requests get a typed error reply (``input`` names the field, ``solver`` for a failed solve).
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import socket
+import threading
+from pathlib import Path
+from typing import Literal
+
+from pydantic import Field
+from pydantic_settings import SettingsConfigDict
+
+from services.shell import ServiceSettings, answer_requests
+from shared.bus import Request, open_bus
+from shared.messages import SolveReply, SolveRequest
+from shared.topics import SOLVE
+
+log = logging.getLogger(__name__)
+
+
+class SolverSettings(ServiceSettings):
+    """Settings of the solver service (env prefix ETDEEPC_SOLVER_)."""
+
+    model_config = SettingsConfigDict(env_prefix="ETDEEPC_SOLVER_", cli_prog_name="python -m services.solver")
+
+    dataset: Path | None = Field(None, description="data set (.npz from `etdeepc collect`); default: collect now")
+    data_seed: int = Field(0, description="noise seed when the data set is collected here")
+    rank: int | Literal["full"] = Field("full", description="SVD truncation r, or 'full' for the numerical rank")
+    backend: Literal["fast", "clarabel"] = Field("fast", description="QP backend")
+    replica: str = Field(f"{socket.gethostname()}-{os.getpid()}", description="name of this replica in replies")
+
+
+def run(settings: SolverSettings, stop: threading.Event) -> int:
+    """Build the controller once, then answer solve requests until ``stop``."""
+    from shared.controller import build_controller, load_dataset
+    from shared.deepc.config import DeePCConfig
+    from shared.remote_solve import answer
+
+    controller = build_controller(load_dataset(settings.dataset, settings.data_seed),
+                                  DeePCConfig(rank=settings.rank), settings.backend)
+    solver = controller.solver
+
+    def handle(request: Request[SolveRequest, SolveReply]) -> None:
+        request.reply(answer(solver, request.message, settings.replica))
+
+    with open_bus(settings, "solver") as bus:
+        server = bus.serve(SOLVE)
+        bus.declare_alive()
+        log.info("solver %s ready on %s (backend %s, r = %d)", settings.replica, server.key, solver.name,
+                 controller.model.r)
+        answer_requests(server, handle, stop)
+    return 0

@@ -1,0 +1,73 @@
+"""One episode of the distributed agent: the core's loop and episode runner over remote ports.
+
+Nothing here is a copy of the core: the loop is :class:`shared.trigger.loop.EventTriggeredLoop`
+with a :class:`shared.remote_solve.RemoteSolve` callable, the plant is a link of
+:mod:`shared.remote_plant`, and the steps are :func:`shared.episode.run_episode`, so the metrics
+are those of ``etdeepc evaluate``.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Literal
+
+from shared.arm.params import ArmParams
+from shared.deepc.config import DeePCConfig
+from shared.episode import EpisodeLog, run_episode
+from shared.messages import EpisodeSummary, SolveReply, SolveRequest, TriggerDecision
+from shared.references import by_name
+from shared.remote_plant import LockstepLink, PlantPorts, WallClockLink
+from shared.remote_solve import RemoteSolve
+from shared.trigger.loop import EventTriggeredLoop, StepOutcome
+from shared.trigger.policies import TriggerPolicy
+from shared.wire import decision
+
+
+@dataclass(frozen=True)
+class EpisodePlan:
+    """What to run: reference spec, length, noise seed, reward weight rho and the plant's clock."""
+
+    reference: str = "circle"
+    steps: int = 200
+    seed: int | None = 0
+    rho: float = 0.5
+    clock: Literal["lockstep", "wallclock"] = "lockstep"
+    rate_hz: float = 4.0
+    pose_timeout_s: float = 5.0
+
+
+@dataclass
+class AgentPorts:
+    """Transport of the agent: the plant's ports, the solver call and the decision publisher."""
+
+    plant: PlantPorts
+    solve: Callable[[SolveRequest], SolveReply]
+    publish_decision: Callable[[TriggerDecision], None]
+
+
+def run_remote_episode(ports: AgentPorts, policy: TriggerPolicy, plan: EpisodePlan, episode: int,
+                       config: DeePCConfig | None = None) -> tuple[EpisodeSummary, EpisodeLog]:
+    """Run one episode over the bus; returns the summary message and the per-step log."""
+    config = config or DeePCConfig()
+    reference = by_name(plan.reference, ArmParams(), plan.steps)
+    loop = EventTriggeredLoop(RemoteSolve(ports.solve, config.horizon), config)
+    if plan.clock == "lockstep":
+        link = LockstepLink(ports.plant, episode, plan.pose_timeout_s)
+    else:
+        link = WallClockLink(ports.plant, episode, plan.rate_hz, plan.pose_timeout_s)
+
+    def publish(t: int, outcome: StepOutcome) -> None:
+        ports.publish_decision(decision(outcome, t, episode, policy.name, reference[t]))
+
+    start = time.perf_counter()
+    log = run_episode(link, loop, policy, reference, rho=plan.rho, seed=plan.seed, on_step=publish)
+    metrics = log.metrics()
+    summary = EpisodeSummary(
+        episode=episode, policy=policy.name, reference=plan.reference, seed=plan.seed, rho=plan.rho,
+        clock=plan.clock, steps=metrics["steps"], rmse_mm=metrics["rmse_mm"], rmse_full_mm=metrics["rmse_full_mm"],
+        trigger_rate=metrics["trigger_rate"], decision_time_s=metrics["decision_time_s"],
+        return_=metrics["return"], solves=metrics["solves"], solve_failures=metrics["solve_failures"],
+        wall_time_s=time.perf_counter() - start)
+    return summary, log

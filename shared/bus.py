@@ -1,0 +1,324 @@
+"""The bus adapter: the only module of ``shared`` that imports zenoh.
+
+A :class:`Bus` is one Zenoh session of one service, opened from :class:`BusConfig`, with typed
+helpers for the keys of :mod:`shared.topics`: publishers, subscriptions (latest-value or FIFO),
+queryables and queriers, liveliness tokens for readiness. Zenoh callbacks only hand samples to a
+:mod:`shared.channels` channel; decoding happens in the service's thread, where a payload that
+fails validation becomes a :class:`shared.codec.MessageError` that is logged and published on the
+service's ``<service>/error`` key, never an exception that stops the service.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections.abc import Callable, Iterable
+from typing import Generic, TypeVar
+
+import zenoh
+
+from shared.bus_config import BusConfig, router_config
+from shared.channels import Channel, FifoChannel, LatestChannel
+from shared.codec import MessageError, RemoteError, decode, encode, encoding_of
+from shared.errors import EtdeepcError
+from shared.messages import ErrorKind, ErrorReply, Message, ServiceError
+from shared.topics import ERRORS, QueryTopic, Topic, alive_key, alive_pattern, service_of_alive_key
+
+log = logging.getLogger(__name__)
+
+M = TypeVar("M", bound=Message)
+Q = TypeVar("Q", bound=Message)
+R = TypeVar("R", bound=Message)
+Raw = tuple[str, bytes, str, int]  # key, payload, encoding, receive time (ns since the epoch)
+
+
+class BusError(EtdeepcError):
+    """The session could not be opened (no router at the endpoints, unreadable Zenoh config)."""
+
+
+def zenoh_config(config: BusConfig) -> zenoh.Config:
+    """The Zenoh configuration of ``config`` (file first, then the typed options)."""
+    zconf = zenoh.Config.from_file(str(config.zenoh_config)) if config.zenoh_config else zenoh.Config()
+    for path, value in config.zenoh_entries().items():
+        zconf.insert_json5(path, value)
+    return zconf
+
+
+def _raw(sample: zenoh.Sample) -> Raw:
+    return str(sample.key_expr), sample.payload.to_bytes(), str(sample.encoding), time.time_ns()
+
+
+class Publisher(Generic[M]):
+    """Typed publisher of one key."""
+
+    def __init__(self, session: zenoh.Session, topic: Topic[M], key: str, express: bool, block: bool) -> None:
+        self.topic, self.key = topic, key
+        congestion = zenoh.CongestionControl.BLOCK if block else zenoh.CongestionControl.DROP
+        self._pub = session.declare_publisher(key, encoding=encoding_of(topic.model), express=express,
+                                              congestion_control=congestion)
+
+    def put(self, message: M) -> None:
+        """Publish ``message`` (must be the topic's model)."""
+        if type(message) is not self.topic.model:
+            raise TypeError(f"{self.key} carries {self.topic.model.__name__}, not {type(message).__name__}")
+        self._pub.put(encode(message))
+
+
+class RawPublisher:
+    """Publishes recorded payloads verbatim (replay)."""
+
+    def __init__(self, session: zenoh.Session, key: str, block: bool = True) -> None:
+        self.key = key
+        congestion = zenoh.CongestionControl.BLOCK if block else zenoh.CongestionControl.DROP
+        self._pub = session.declare_publisher(key, congestion_control=congestion)
+
+    def put(self, payload: bytes, encoding: str) -> None:
+        """Publish ``payload`` with its original encoding."""
+        self._pub.put(payload, encoding=encoding)
+
+
+class Subscription(Generic[M]):
+    """Typed subscription: samples wait in ``channel``; :meth:`recv` decodes them."""
+
+    def __init__(self, bus: Bus, model: type[M], key_expr: str, channel: Channel) -> None:
+        self.bus, self.model, self.key_expr, self.channel = bus, model, key_expr, channel
+        self.invalid = 0
+        self._sub = bus.session.declare_subscriber(key_expr, self._on_sample)
+
+    def _on_sample(self, sample: zenoh.Sample) -> None:
+        if sample.kind == zenoh.SampleKind.PUT:
+            self.channel.put(_raw(sample))
+
+    def recv(self, timeout_s: float | None) -> M | None:
+        """The next valid message within ``timeout_s`` (None: wait forever), else None."""
+        return self.recv_where(None, timeout_s)
+
+    def recv_where(self, accept: Callable[[M], bool] | None, timeout_s: float | None) -> M | None:
+        """The next valid message for which ``accept`` holds; others are skipped."""
+        deadline = None if timeout_s is None else time.monotonic() + timeout_s
+        while True:
+            remaining = None if deadline is None else max(0.0, deadline - time.monotonic())
+            item = self.channel.get(remaining)
+            if item is None:
+                return None
+            key, payload, encoding, _ = item
+            try:
+                message = decode(self.model, payload, key, encoding)
+            except MessageError as exc:
+                self.invalid += 1
+                self.bus.report(exc, key, "invalid_message")
+                continue
+            if accept is None or accept(message):
+                return message
+
+    def close(self) -> None:
+        """Stop receiving."""
+        self._sub.undeclare()
+
+
+class Request(Generic[Q, R]):
+    """One decoded query, to be answered once with :meth:`reply` or :meth:`fail`."""
+
+    def __init__(self, query: zenoh.Query, key: str, message: Q, reply_model: type[R]) -> None:
+        self._query, self.key, self.message, self._reply_model = query, key, message, reply_model
+
+    def reply(self, reply: R) -> None:
+        """Answer with the reply model."""
+        if type(reply) is not self._reply_model:
+            raise TypeError(f"{self.key} replies {self._reply_model.__name__}, not {type(reply).__name__}")
+        with self._query as query:
+            query.reply(self.key, encode(reply), encoding=encoding_of(self._reply_model))
+
+    def fail(self, kind: ErrorKind, message: str, field: str | None = None) -> None:
+        """Answer with a typed :class:`ErrorReply`."""
+        reply_error(self._query, ErrorReply(kind=kind, field=field, message=message))
+
+
+def reply_error(query: zenoh.Query, error: ErrorReply) -> None:
+    """Send ``error`` as the error reply of ``query`` and finalise the query."""
+    with query:
+        query.reply_err(encode(error), encoding=encoding_of(ErrorReply))
+
+
+class Server(Generic[Q, R]):
+    """A queryable whose queries wait in a FIFO; :meth:`next` decodes them in the service thread."""
+
+    def __init__(self, bus: Bus, topic: QueryTopic[Q, R]) -> None:
+        self.bus, self.topic, self.key = bus, topic, topic.key(bus.arm_id)
+        self.channel: FifoChannel[zenoh.Query] = FifoChannel()
+        self._queryable = bus.session.declare_queryable(self.key, self.channel.put)
+
+    def next(self, timeout_s: float | None) -> Request[Q, R] | None:
+        """The next well-formed request within ``timeout_s``; malformed ones get an error reply."""
+        deadline = None if timeout_s is None else time.monotonic() + timeout_s
+        while True:
+            remaining = None if deadline is None else max(0.0, deadline - time.monotonic())
+            query = self.channel.get(remaining)
+            if query is None:
+                return None
+            payload = query.payload
+            encoding = str(query.encoding) if query.encoding is not None else None
+            try:
+                message = decode(self.topic.request, payload.to_bytes() if payload else b"", self.key, encoding)
+            except MessageError as exc:
+                self.bus.report(exc, self.key, "invalid_request")
+                reply_error(query, ErrorReply(kind="invalid_request", message=str(exc)))
+                continue
+            return Request(query, self.key, message, self.topic.reply)
+
+
+class Client(Generic[Q, R]):
+    """Queries one queryable key with a fixed deadline.
+
+    :meth:`call` returns the reply model or raises :class:`TimeoutError` (no queryable, or none
+    answered within the deadline), :class:`RemoteError` (typed error reply) or
+    :class:`MessageError` (a reply that is not the reply model).
+    """
+
+    def __init__(self, bus: Bus, topic: QueryTopic[Q, R], timeout_s: float, every_replica: bool = False) -> None:
+        self.topic, self.key, self.timeout_s = topic, topic.key(bus.arm_id), timeout_s
+        target = zenoh.QueryTarget.ALL if every_replica else zenoh.QueryTarget.BEST_MATCHING
+        self._querier = bus.session.declare_querier(self.key, timeout=timeout_s, target=target)
+
+    def call(self, request: Q) -> R:
+        """Send ``request`` and return the first reply."""
+        replies = self._querier.get(payload=encode(request), encoding=encoding_of(type(request)))
+        try:
+            reply = replies.recv()
+        except zenoh.ZError:
+            raise TimeoutError(f"{self.key}: no queryable answered") from None
+        return self._result(reply)
+
+    def call_all(self, request: Q) -> list[R | EtdeepcError | TimeoutError]:
+        """Every reply (use with ``every_replica=True``), each a reply model or the error it stands for."""
+        results: list[R | EtdeepcError | TimeoutError] = []
+        for reply in self._querier.get(payload=encode(request), encoding=encoding_of(type(request))):
+            try:
+                results.append(self._result(reply))
+            except (EtdeepcError, TimeoutError) as exc:
+                results.append(exc)
+        return results
+
+    def _result(self, reply: zenoh.Reply) -> R:
+        sample = reply.ok
+        if sample is not None:
+            return decode(self.topic.reply, sample.payload.to_bytes(), self.key, str(sample.encoding))
+        if reply.replier_id is None:  # Zenoh's own answer when the deadline passed
+            raise TimeoutError(f"{self.key}: no reply within {self.timeout_s:g} s")
+        error = reply.err
+        raise RemoteError(self.key, decode(ErrorReply, error.payload.to_bytes(), self.key, str(error.encoding)))
+
+
+class Bus:
+    """One service's Zenoh session. Use as a context manager; :meth:`close` undeclares everything."""
+
+    def __init__(self, config: BusConfig, service: str) -> None:
+        self.config, self.service, self.arm_id = config, service, config.arm_id
+        try:
+            self.session = zenoh.open(zenoh_config(config))
+        except zenoh.ZError as exc:
+            where = f"listening on {config.listen}" if config.mode == "router" else f"connecting to {config.connect}"
+            raise BusError(f"{service}: cannot open a {config.mode} session {where}: {exc}") from None
+        self._error_key = ERRORS[service].key(self.arm_id)
+        self._errors = Publisher(self.session, ERRORS[service], self._error_key, express=False, block=False)
+        self._tokens: list[zenoh.LivelinessToken] = []
+
+    def __enter__(self) -> Bus:
+        return self
+
+    def __exit__(self, *_exc: object) -> None:
+        self.close()
+
+    def key(self, topic: Topic | QueryTopic) -> str:
+        """The concrete key of ``topic`` for this bus's arm."""
+        return topic.key(self.arm_id)
+
+    def publisher(self, topic: Topic[M], *, express: bool = True, block: bool = False) -> Publisher[M]:
+        """Declare a typed publisher (``express``: send at once, no batching; ``block``: never drop)."""
+        return Publisher(self.session, topic, self.key(topic), express, block)
+
+    def raw_publisher(self, key: str, block: bool = True) -> RawPublisher:
+        """Declare a publisher of recorded payloads on ``key``."""
+        return RawPublisher(self.session, key, block)
+
+    def latest(self, topic: Topic[M]) -> Subscription[M]:
+        """Subscribe keeping only the newest message (control inputs)."""
+        return Subscription(self, topic.model, self.key(topic), LatestChannel())
+
+    def fifo(self, topic: Topic[M]) -> Subscription[M]:
+        """Subscribe keeping every message in order."""
+        return Subscription(self, topic.model, self.key(topic), FifoChannel())
+
+    def subscribe_raw(self, key_expr: str, channel: Channel) -> zenoh.Subscriber:
+        """Hand every sample matching ``key_expr`` to ``channel`` as :data:`Raw` tuples."""
+        def on_sample(sample: zenoh.Sample) -> None:
+            if sample.kind == zenoh.SampleKind.PUT:
+                channel.put(_raw(sample))
+        return self.session.declare_subscriber(key_expr, on_sample)
+
+    def serve(self, topic: QueryTopic[Q, R]) -> Server[Q, R]:
+        """Declare a queryable; take its requests with :meth:`Server.next`."""
+        return Server(self, topic)
+
+    def client(self, topic: QueryTopic[Q, R], timeout_s: float, every_replica: bool = False) -> Client[Q, R]:
+        """Declare a querier with deadline ``timeout_s``."""
+        return Client(self, topic, timeout_s, every_replica)
+
+    def declare_alive(self) -> None:
+        """Declare this service's liveliness token (after everything else is declared)."""
+        self._tokens.append(self.session.liveliness().declare_token(alive_key(self.service, self.arm_id)))
+
+    def wait_alive(self, services: Iterable[str], timeout_s: float) -> None:
+        """Block until every named service has its token; raises TimeoutError naming the missing ones."""
+        wanted, present = set(services), set()
+        cond = threading.Condition()
+
+        def on_token(sample: zenoh.Sample) -> None:
+            name = service_of_alive_key(str(sample.key_expr))
+            with cond:
+                (present.add if sample.kind == zenoh.SampleKind.PUT else present.discard)(name)
+                cond.notify_all()
+
+        sub = self.session.liveliness().declare_subscriber(alive_pattern(self.arm_id), on_token, history=True)
+        try:
+            with cond:
+                ready = cond.wait_for(lambda: wanted <= present, timeout_s)
+                missing = sorted(wanted - present)
+        finally:
+            sub.undeclare()
+        if not ready:
+            raise TimeoutError(f"not alive after {timeout_s:g} s: {', '.join(missing)}")
+
+    def alive(self, timeout_s: float = 1.0) -> set[str]:
+        """Names of the services whose tokens are present now."""
+        replies = self.session.liveliness().get(alive_pattern(self.arm_id), timeout=timeout_s)
+        return {service_of_alive_key(str(r.ok.key_expr)) for r in replies if r.ok is not None}
+
+    def report(self, error: Exception, key: str, kind: str) -> None:
+        """Log a rejected input and publish it on ``<service>/error``; never raises."""
+        log.warning("%s rejected input on %s: %s", self.service, key, error)
+        try:
+            self._errors.put(ServiceError(service=self.service, key=key, kind=kind, message=str(error)))
+        except zenoh.ZError as exc:
+            log.debug("could not publish the error report: %s", exc)
+
+    def close(self) -> None:
+        """Undeclare the tokens and close the session (idempotent)."""
+        for token in self._tokens:
+            token.undeclare()
+        self._tokens.clear()
+        if not self.session.is_closed():
+            self.session.close()
+
+
+def open_bus(config: BusConfig, service: str) -> Bus:
+    """Open ``service``'s session (``config`` may be a service's settings object)."""
+    return Bus(config.bus_config(), service)
+
+
+def open_router(listen: list[str], arm_id: str = "arm0") -> Bus:
+    """An embedded Zenoh router listening on ``listen``; its token is ``alive/router``."""
+    bus = Bus(router_config(listen, arm_id), "router")
+    bus.declare_alive()
+    return bus

@@ -1,0 +1,66 @@
+"""Typed settings of one Zenoh session, turned into Zenoh configuration entries (no zenoh import here)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field, field_validator
+
+from shared.topics import DEFAULT_ARM, check_arm_id
+
+DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+
+
+class BusConfig(BaseModel):
+    """How a service joins the bus. Every service's settings class extends this.
+
+    Without ``zenoh_config`` every option applies; with it, the file comes first and only the
+    options given explicitly (command line, environment, constructor) override it.
+    """
+
+    model_config = ConfigDict(extra="forbid")
+
+    mode: Literal["client", "peer", "router"] = Field("client", description="Zenoh session mode")
+    connect: list[str] = Field([DEFAULT_ENDPOINT], description="endpoints to connect to, e.g. tcp/host:7447")
+    listen: list[str] = Field([], description="endpoints to listen on (routers and peers)")
+    multicast_scouting: bool = Field(False, description="discover peers by UDP multicast (off: explicit endpoints)")
+    connect_timeout_s: float = Field(10.0, gt=0, description="give up connecting to the router after this long, s")
+    zenoh_config: Path | None = Field(None, description="Zenoh JSON5 file applied before the options above")
+    arm_id: str = Field(DEFAULT_ARM, description="arm the keys belong to: softarm/<arm_id>/...")
+
+    @field_validator("arm_id")
+    @classmethod
+    def _arm(cls, value: str) -> str:
+        return check_arm_id(value)
+
+    def bus_config(self) -> BusConfig:
+        """Just the bus fields (settings classes carry more)."""
+        fields = set(BusConfig.model_fields)
+        config = BusConfig.model_validate(self.model_dump(include=fields))
+        object.__setattr__(config, "__pydantic_fields_set__", self.model_fields_set & fields)
+        return config
+
+    def zenoh_entries(self) -> dict[str, str]:
+        """Configuration entries (path -> JSON5 value) to insert into the Zenoh config, in order."""
+        given = self.model_fields_set if self.zenoh_config is not None else set(BusConfig.model_fields)
+        entries: dict[str, str] = {}
+        if "mode" in given:
+            entries["mode"] = json.dumps(self.mode)
+        if "multicast_scouting" in given:
+            entries["scouting/multicast/enabled"] = json.dumps(self.multicast_scouting)
+        # A router only dials out when told to (meshing with other routers), never to the client default.
+        dial = "connect" in self.model_fields_set if self.mode == "router" else "connect" in given
+        if dial and self.connect:
+            entries["connect/endpoints"] = json.dumps(self.connect)
+            if self.mode != "router":
+                entries["connect/timeout_ms"] = json.dumps(int(self.connect_timeout_s * 1000))
+        if "listen" in given and self.listen:
+            entries["listen/endpoints"] = json.dumps(self.listen)
+        return entries
+
+
+def router_config(listen: list[str], arm_id: str = DEFAULT_ARM) -> BusConfig:
+    """Settings of an embedded router listening on ``listen`` (no multicast, dials nowhere)."""
+    return BusConfig(mode="router", listen=listen, arm_id=arm_id, multicast_scouting=False)

@@ -1,0 +1,115 @@
+"""The arm as the agent sees it across the bus: a :class:`shared.arm.plant.Plant` made of messages.
+
+The agent runs the core's :func:`shared.episode.run_episode` against one of these links, so the
+distributed loop is the in-process loop with the plant call replaced:
+
+* :class:`LockstepLink`: each command is answered by the tip pose of that very step (the plant
+  applies it, the mocap measures it). Deterministic: a run reproduces the in-process run exactly.
+* :class:`WallClockLink`: commands go out on the control clock (``rate_hz``); each step reads the
+  newest pose, as on the hardware (4 Hz in the paper).
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from shared.arm.plant import TipMeasurement
+from shared.errors import EtdeepcError
+from shared.messages import ArmCommand, ArmState, ResetRequest, TipPose
+from shared.wire import measurement, vec3
+
+PoseWait = Callable[[Callable[[TipPose], bool] | None, float], TipPose | None]
+
+
+class PlantTimeoutError(EtdeepcError):
+    """The plant (or the mocap) did not answer in time."""
+
+
+@dataclass
+class PlantPorts:
+    """The transport behind a link.
+
+    Attributes:
+        reset: sends a reset request and returns the plant's reply (raises TimeoutError or an EtdeepcError).
+        send: publishes one command.
+        wait_pose: next tip pose accepted by a predicate within a timeout (s), or None.
+    """
+
+    reset: Callable[[ResetRequest], ArmState]
+    send: Callable[[ArmCommand], None]
+    wait_pose: PoseWait
+
+
+class LockstepLink:
+    """Plant protocol over the bus, one pose per command (see the module docstring)."""
+
+    def __init__(self, ports: PlantPorts, episode: int, pose_timeout_s: float) -> None:
+        self.ports, self.episode, self.pose_timeout_s = ports, episode, pose_timeout_s
+        self.t = 0
+
+    def reset(self, seed: int | None = None) -> TipMeasurement:
+        """Reset the plant with ``seed`` and return the start pose as measured by the mocap."""
+        self.ports.reset(ResetRequest(episode=self.episode, seed=seed))
+        self.t = 0
+        return self._pose(-1)
+
+    def step(self, steps: np.ndarray) -> TipMeasurement:
+        """Send u_t and wait for the pose that answers it."""
+        self.ports.send(ArmCommand(episode=self.episode, step=self.t, motor_steps=vec3(steps)))
+        pose = self._pose(self.t)
+        self.t += 1
+        return pose
+
+    def _pose(self, step: int) -> TipMeasurement:
+        pose = self.ports.wait_pose(lambda p: p.episode == self.episode and p.step == step, self.pose_timeout_s)
+        if pose is None:
+            raise PlantTimeoutError(
+                f"no tip pose for episode {self.episode} step {step} within {self.pose_timeout_s:g} s")
+        return measurement(pose)
+
+    def close(self) -> None:
+        """Nothing to release."""
+
+
+class WallClockLink:
+    """Plant protocol on a wall clock: send, wait for the next tick, read the newest pose."""
+
+    def __init__(self, ports: PlantPorts, episode: int, rate_hz: float, pose_timeout_s: float,
+                 clock: Callable[[], float] = time.monotonic, sleep: Callable[[float], None] = time.sleep) -> None:
+        self.ports, self.episode, self.pose_timeout_s = ports, episode, pose_timeout_s
+        self.period_s = 1.0 / rate_hz
+        self.clock, self.sleep = clock, sleep
+        self.t = 0
+        self.next_tick = 0.0
+        self.last: TipMeasurement | None = None
+
+    def reset(self, seed: int | None = None) -> TipMeasurement:
+        """Reset the plant and wait for its first pose of this episode."""
+        self.ports.reset(ResetRequest(episode=self.episode, seed=seed))
+        pose = self.ports.wait_pose(lambda p: p.episode == self.episode, self.pose_timeout_s)
+        if pose is None:
+            raise PlantTimeoutError(f"no tip pose after the reset of episode {self.episode}")
+        self.t, self.next_tick, self.last = 0, self.clock(), measurement(pose)
+        return self.last
+
+    def step(self, steps: np.ndarray) -> TipMeasurement:
+        """Send u_t, sleep to the next tick of the control clock, return the newest pose (held if none)."""
+        self.ports.send(ArmCommand(episode=self.episode, step=self.t, motor_steps=vec3(steps)))
+        self.t += 1
+        self.next_tick += self.period_s
+        wait = self.next_tick - self.clock()
+        if wait > 0:
+            self.sleep(wait)
+        pose = self.ports.wait_pose(None, 0.0)
+        if pose is not None:
+            self.last = measurement(pose)
+        elif self.last is not None:
+            self.last = TipMeasurement(self.last.tip_mm, fresh=False, fk_branch=None)
+        return self.last
+
+    def close(self) -> None:
+        """Nothing to release."""
