@@ -1,0 +1,47 @@
+"""Greedy evaluation of trigger policies on the twin (metrics of reference-facts §5)."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+
+import numpy as np
+
+from shared.arm.params import ArmParams
+from shared.arm.twin import SimArm
+from shared.controller import Controller
+from shared.episode import EpisodeLog, run_episode
+from shared.rl.normalisation import Scales
+from shared.trigger.loop import EventTriggeredLoop, SolveFn
+from shared.trigger.policies import TriggerPolicy
+
+
+def episode(controller: Controller, policy: TriggerPolicy, reference: np.ndarray, seed: int, rho: float,
+            solve: SolveFn | None = None, params: ArmParams | None = None) -> EpisodeLog:
+    """One closed-loop episode on the nominal twin with noise ``seed``; ``solve`` replaces the solver call."""
+    loop = controller.loop() if solve is None else EventTriggeredLoop(solve, controller.model.config)
+    return run_episode(SimArm(params or ArmParams(), seed=seed), loop, policy, reference, rho=rho, seed=seed)
+
+
+def evaluate(controller: Controller, policy: TriggerPolicy, references: Mapping[str, np.ndarray],
+             seeds: Sequence[int], rho: float, solve: SolveFn | None = None) -> dict[str, list[dict]]:
+    """Metrics of every (reference, seed) episode, by reference name."""
+    return {name: [episode(controller, policy, ref, seed, rho, solve).metrics() for seed in seeds]
+            for name, ref in references.items()}
+
+
+def score(metrics: dict, rho: float, scales: Scales | None = None) -> float:
+    """The training objective of one episode: its return, in scaled units when normalisation is on.
+
+    ``metrics["return"]`` = -(sum ||e||^2_W + rho * solves); with scales the tracking part is
+    divided by the calibrated stage cost, as in the normalised reward.
+    """
+    if scales is None:
+        return float(metrics["return"])
+    tracking = -(metrics["return"] + rho * metrics["solves"])
+    return -(tracking / scales.stage_cost + rho * metrics["solves"])
+
+
+def mean_metrics(runs: Sequence[dict]) -> dict[str, float]:
+    """Mean of every numeric metric over episodes."""
+    keys = [k for k, v in runs[0].items() if isinstance(v, (int, float))]
+    return {k: float(np.mean([r[k] for r in runs])) for k in keys}

@@ -1,0 +1,106 @@
+"""Policy files: an SB3 ``.zip`` with an ``etdeepc.json`` entry describing how to run it.
+
+The entry records the algorithm, rho, the environment settings and, when the policy was
+trained with normalisation, the nominal observation scales, so a loaded policy sees exactly the
+observations it was trained on. SB3's loader ignores the extra entry.
+"""
+
+from __future__ import annotations
+
+import json
+import zipfile
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from shared.errors import InputError
+from shared.rl.normalisation import Scales
+from shared.trigger.policies import LearnedPolicy
+
+FORMAT = "etdeepc-policy/1"
+META_ENTRY = "etdeepc.json"
+
+
+def save_policy(model, path: Path, meta: dict[str, Any]) -> Path:
+    """Write ``model`` to ``path`` (.zip) with the metadata entry; atomic (written aside, then renamed)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    part = path.with_name(path.stem + ".part.zip")
+    model.save(part)
+    with zipfile.ZipFile(part, "a") as archive:
+        archive.writestr(META_ENTRY, json.dumps({"format": FORMAT, **meta}, indent=2, default=str))
+    part.replace(path)
+    return path
+
+
+def read_meta(path: Path) -> dict[str, Any]:
+    """The metadata entry of a policy file; :class:`InputError` naming the file when absent or unreadable."""
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(str(path), "no such policy file")
+    try:
+        with zipfile.ZipFile(path) as archive:
+            meta = json.loads(archive.read(META_ENTRY))
+    except zipfile.BadZipFile:
+        raise InputError(str(path), "not a policy file (not a zip archive)") from None
+    except KeyError:
+        raise InputError(str(path), f"not an etdeepc policy file (no {META_ENTRY} entry)") from None
+    except (OSError, ValueError) as exc:
+        raise InputError(str(path), f"unreadable policy file ({exc})") from None
+    if meta.get("format") != FORMAT:
+        raise InputError(str(path), f"policy format {meta.get('format')!r}, expected {FORMAT!r}")
+    return meta
+
+
+def load_model(path: Path):
+    """(SB3 model on CPU, metadata) of a policy file; checks it acts on our 6-D observation with 2 actions."""
+    from gymnasium import spaces
+
+    from shared.rl.agents import ALGO_CLASSES
+
+    meta = read_meta(path)
+    algo = meta.get("algo")
+    if algo not in ALGO_CLASSES:
+        raise InputError(str(path), f"unknown algorithm {algo!r} in the policy file")
+    try:
+        model = ALGO_CLASSES[algo].load(path, device="cpu")
+    except Exception as exc:  # SB3 raises many types for a damaged or foreign archive
+        raise InputError(str(path), f"cannot load the {algo} policy ({type(exc).__name__}: {exc})") from None
+    obs, act = model.observation_space, model.action_space
+    if not (isinstance(obs, spaces.Box) and obs.shape == (6,) and isinstance(act, spaces.Discrete) and act.n == 2):
+        raise InputError(str(path), f"incompatible policy: observation {obs}, action {act}; "
+                                    "expected a (6,) box and 2 discrete actions")
+    return model, meta
+
+
+def scales_of(meta: dict[str, Any]) -> Scales | None:
+    """Nominal observation scales stored with a normalised policy."""
+    return None if meta.get("scales") is None else Scales(**meta["scales"])
+
+
+def greedy_act(model, scales: Scales | None = None, clip: float = 10.0) -> Callable[[np.ndarray], int]:
+    """obs (6,) raw mm -> greedy action in {0, 1}: argmax of the logits (PPO, A2C) or of Q (DQN)."""
+    policy = model.policy
+
+    def act(observation: np.ndarray) -> int:
+        obs = np.asarray(observation, dtype=np.float64)
+        if scales is not None:
+            obs = scales.observation(obs, clip)
+        action, _ = policy.predict(obs.astype(np.float32), deterministic=True)
+        return int(action)
+
+    return act
+
+
+def learned(model, meta: dict[str, Any], name: str) -> LearnedPolicy:
+    """The trigger policy that runs ``model`` greedily, scaled as in training."""
+    clip = float(meta.get("env", {}).get("normalisation", {}).get("clip", 10.0))
+    return LearnedPolicy(greedy_act(model, scales_of(meta), clip), name=name)
+
+
+def load_policy(path: Path) -> LearnedPolicy:
+    """A trained policy file as a :class:`LearnedPolicy`; :class:`InputError` naming the file otherwise."""
+    model, meta = load_model(path)
+    return learned(model, meta, f"{meta['algo']}:{Path(path).stem}")

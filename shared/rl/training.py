@@ -1,0 +1,157 @@
+"""Train one RL trigger (DQN, A2C or PPO from stable-baselines3) on ``SoftArmTrigger-v0``.
+
+``run_training(config, out_dir)`` writes into ``out_dir``:
+
+* ``policy.zip``: the selected policy (see ``selection``), loadable by ``etdeepc evaluate --policy``;
+* ``final.zip``: the weights at the end of training;
+* ``curve.csv``: one row per training episode (return, trigger rate, RMSE, validation columns);
+* ``config.json``: the full configuration, resolved hyperparameters, seed, versions, git revision,
+  the selected checkpoint and the wall time.
+
+Checkpoint selection (``selection="validation"``) evaluates the greedy policy every
+``validate_every`` episodes on :func:`shared.rl.curriculum.validation_references` (never the test
+circle) and keeps the best mean score; ``"last"`` keeps the final weights.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import shutil
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any, Literal
+
+import torch as th
+from pydantic import BaseModel, ConfigDict, Field
+from stable_baselines3.common.callbacks import CallbackList
+
+from shared.rl.agents import Algo, hyperparameters, make_model
+from shared.rl.callbacks import CurveRecorder, PhaseTimer, ProgressReporter, TimedEnv, Timings
+from shared.rl.config import EnvConfig, NormalisationConfig, RandomisationConfig, ReferenceConfig
+from shared.rl.curriculum import VALIDATION_SEED_BASE, validation_references
+from shared.rl.env import SoftArmTriggerEnv, default_controller
+from shared.rl.evaluation import evaluate, mean_metrics, score
+from shared.rl.policy_io import learned, save_policy
+from shared.trigger.loop import SolveFn
+
+log = logging.getLogger(__name__)
+
+
+class TrainConfig(BaseModel):
+    """Everything that defines a training run (recorded in ``config.json``)."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    algo: Algo = Field(description="dqn | a2c | ppo")
+    rho: float = Field(gt=0, description="price of one solve in the reward")
+    seed: int = Field(0, ge=0, description="seed of the networks, exploration, references and noise")
+    steps: int = Field(50_000, ge=1, description="environment steps (250 episodes of 200 by default)")
+    episode_steps: int = Field(200, ge=2, description="steps per episode")
+    reference: ReferenceConfig = ReferenceConfig()
+    randomisation: RandomisationConfig = RandomisationConfig()
+    normalisation: NormalisationConfig = NormalisationConfig()
+    selection: Literal["validation", "last"] = Field(
+        "validation", description="keep the best checkpoint on the validation references, or the last")
+    validate_every: int = Field(10, ge=1, description="episodes between validations")
+    validation_seeds: int = Field(1, ge=1, description="noise seeds per validation reference")
+    hyper: dict[str, Any] = Field(default_factory=dict, description="overrides of the algorithm's settings")
+    data_seed: int = Field(0, ge=0, description="noise seed of the ramp-and-hold data set")
+    torch_threads: int = Field(1, ge=1, description="torch intra-op threads (1: small nets, parallel runs)")
+
+    def env_config(self) -> EnvConfig:
+        """The MDP this run trains on."""
+        return EnvConfig(rho=self.rho, episode_steps=self.episode_steps, reference=self.reference,
+                         randomisation=self.randomisation, normalisation=self.normalisation)
+
+
+class _Validator:
+    """Scores the current greedy policy on the validation references and keeps the best weights."""
+
+    def __init__(self, model, env: SoftArmTriggerEnv, meta: dict, out_dir: Path, config: TrainConfig,
+                 solve: SolveFn | None, timings: Timings) -> None:
+        self.model, self.env, self.meta, self.config, self.solve = model, env, meta, config, solve
+        self.references = validation_references(env.params, config.episode_steps)
+        self.seeds = [VALIDATION_SEED_BASE + k for k in range(config.validation_seeds)]
+        self.best_path = out_dir / "best.part.zip"
+        self.best: dict[str, Any] | None = None
+        self.timings = timings
+
+    def __call__(self, episode: int, timesteps: int) -> dict | None:
+        if episode % self.config.validate_every:
+            return None
+        return self.check(episode, timesteps)
+
+    def check(self, episode: int, timesteps: int) -> dict:
+        start = time.perf_counter()
+        policy = learned(self.model, self.meta, "candidate")
+        runs = [r for rs in evaluate(self.env.controller, policy, self.references, self.seeds, self.config.rho,
+                                     self.solve).values() for r in rs]
+        value = float(sum(score(r, self.config.rho, self.env.nominal_scales()) for r in runs) / len(runs))
+        means = mean_metrics(runs)
+        row = {"val_score": value, "val_trigger_rate": means["trigger_rate"], "val_rmse_mm": means["rmse_mm"]}
+        if self.best is None or value > self.best["val_score"]:
+            self.model.save(self.best_path)
+            self.best = {"episode": episode, "timesteps": timesteps} | row
+        self.timings.validation_s += time.perf_counter() - start
+        return row
+
+
+def run_training(config: TrainConfig, out_dir: Path, on_progress: Callable[[int, int], None] | None = None,
+                 solve: SolveFn | None = None, *, timings: Timings | None = None) -> Path:
+    """Train as ``config`` says and write the run's files (module docstring); returns the policy file.
+
+    Args:
+        config: the run.
+        out_dir: output directory (created).
+        on_progress: called with (steps done, steps total) every 100 steps.
+        solve: replaces the in-process DeePC solver call (``Solver.solve`` without ``want_g``).
+        timings: filled with where the wall time went (env, rollouts, updates, validation).
+    """
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    timings = timings if timings is not None else Timings()
+    th.set_num_threads(config.torch_threads)
+    hyper = hyperparameters(config.algo, config.hyper)
+    env = SoftArmTriggerEnv(config.env_config(), controller=default_controller(config.data_seed), solve=solve)
+    model = make_model(config.algo, TimedEnv(env, timings), hyper, config.seed)
+    scales = env.nominal_scales()
+    meta = {"algo": config.algo, "rho": config.rho, "seed": config.seed, "env": config.env_config().model_dump(),
+            "scales": None if scales is None else scales.to_dict(), "hyper": hyper.model_dump()}
+    validator = _Validator(model, env, meta, out_dir, config, solve, timings)
+    curve = CurveRecorder(out_dir / "curve.csv", validator if config.selection == "validation" else None)
+    callbacks = [curve, PhaseTimer(timings)]
+    if on_progress is not None:
+        callbacks.append(ProgressReporter(on_progress, config.steps))
+    start = time.perf_counter()
+    model.learn(total_timesteps=config.steps, callback=CallbackList(callbacks))
+    final_check = validator.check(curve.episodes, model.num_timesteps) if config.selection == "validation" else None
+    timings.total_s = time.perf_counter() - start
+    save_policy(model, out_dir / "final.zip", meta | {"checkpoint": "final", "timesteps": model.num_timesteps})
+    policy_path = out_dir / "policy.zip"
+    if validator.best is None:
+        shutil.copyfile(out_dir / "final.zip", policy_path)
+    else:
+        best = type(model).load(validator.best_path, device="cpu")
+        save_policy(best, policy_path, meta | {"checkpoint": "validation", **validator.best})
+        validator.best_path.unlink(missing_ok=True)
+    record = {"config": config.model_dump(mode="json"), "hyperparameters": hyper.model_dump(),
+              "seed": config.seed, "selected": validator.best or {"checkpoint": "final"},
+              "final_validation": final_check, "validation_references": list(validator.references),
+              "validation_seeds": validator.seeds, "scales": meta["scales"], "episodes": curve.episodes,
+              "timings": timings.summary(), "files": {"policy": policy_path.name, "final": "final.zip",
+                                                      "curve": "curve.csv"},
+              "provenance": _provenance(config.seed)}
+    (out_dir / "config.json").write_text(json.dumps(record, indent=2, default=str) + "\n")
+    log.info("%s rho=%g seed=%d: %d steps in %.1f s, selected %s", config.algo, config.rho, config.seed,
+             model.num_timesteps, timings.total_s, record["selected"])
+    return policy_path
+
+
+def _provenance(seed: int) -> dict[str, object]:
+    # Provenance (command, versions, git revision) is the CLI's; the import stays local so the
+    # core package loads without the shell.
+    from services.cli.provenance import provenance
+
+    return provenance(seed=seed)

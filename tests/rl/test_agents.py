@@ -1,0 +1,67 @@
+"""SB3 agents: reference settings, separate actor/critic rates through learn() and save/load."""
+
+from __future__ import annotations
+
+import pytest
+from stable_baselines3 import A2C, DQN, PPO
+from stable_baselines3.common.base_class import BaseAlgorithm
+
+from shared.errors import InputError
+from shared.rl.agents import hyperparameters, make_model
+from shared.rl.env import SoftArmTriggerEnv
+from shared.rl.split_rate import SplitRateA2C, SplitRatePPO
+
+
+def rates(model) -> dict[str, float]:
+    return {group["name"]: group["lr"] for group in model.policy.optimizer.param_groups}
+
+
+@pytest.fixture
+def env(small_controller) -> SoftArmTriggerEnv:
+    return SoftArmTriggerEnv({"rho": 1.0}, controller=small_controller)
+
+
+@pytest.mark.parametrize("algo, cls", [("ppo", SplitRatePPO), ("a2c", SplitRateA2C)])
+def test_actor_and_critic_rates_survive_learn_and_save_load(env, tmp_path, algo, cls) -> None:
+    model = make_model(algo, env, hyperparameters(algo), seed=0)
+    assert rates(model) == {"actor": 1e-3, "critic": 1e-2}
+    model.learn(400)  # two updates: SB3 would reset every group to one rate here
+    assert rates(model) == {"actor": 1e-3, "critic": 1e-2}
+    assert model.logger.name_to_value["train/critic_lr"] == 1e-2
+    model.save(tmp_path / "model.zip")
+    loaded = cls.load(tmp_path / "model.zip", env=env, device="cpu")
+    assert rates(loaded) == {"actor": 1e-3, "critic": 1e-2}
+    loaded.learn(200, reset_num_timesteps=False)
+    assert rates(loaded) == {"actor": 1e-3, "critic": 1e-2}
+
+
+def test_plain_sb3_would_overwrite_the_critic_rate(env) -> None:
+    """Why the subclass exists: SB3's own rate update puts one rate in every group."""
+    model = make_model("ppo", env, hyperparameters("ppo"), seed=0)
+    model._setup_learn(10)
+    BaseAlgorithm._update_learning_rate(model, model.policy.optimizer)
+    assert rates(model) == {"actor": 1e-3, "critic": 1e-3}
+
+
+def test_settings_follow_the_reference(env) -> None:
+    ppo = make_model("ppo", env, hyperparameters("ppo"), seed=0)
+    assert isinstance(ppo, PPO) and ppo.n_steps == 200 and ppo.batch_size == 200 and ppo.n_epochs == 10
+    assert ppo.gamma == 0.98 and ppo.gae_lambda == 0.95 and ppo.clip_range(1.0) == 0.2 and ppo.ent_coef == 0.0
+    assert not ppo.normalize_advantage
+    assert ppo.policy.mlp_extractor.policy_net[0].out_features == 128
+    assert ppo.policy.mlp_extractor.value_net[0].out_features == 128
+    a2c = make_model("a2c", env, hyperparameters("a2c"), seed=0)
+    assert isinstance(a2c, A2C) and a2c.ent_coef == 0.01 and a2c.normalize_advantage and a2c.max_grad_norm == 0.5
+    assert type(a2c.policy.optimizer).__name__ == "Adam"
+    dqn = make_model("dqn", env, hyperparameters("dqn"), seed=0)
+    assert isinstance(dqn, DQN) and dqn.learning_rate == 2e-3 and dqn.buffer_size == 5000
+    assert dqn.learning_starts == 500 and dqn.batch_size == 64 and dqn.target_update_interval == 10
+    assert dqn.exploration_schedule(1.0) == dqn.exploration_schedule(0.0) == 0.02
+    assert dqn.q_net.q_net[0].out_features == 128
+
+
+def test_unknown_algorithm_and_misspelt_setting_are_named() -> None:
+    with pytest.raises(InputError, match="algo: unknown algorithm 'sac'"):
+        hyperparameters("sac")
+    with pytest.raises(InputError, match="hyper.gama"):
+        hyperparameters("ppo", {"gama": 0.9})

@@ -1,0 +1,144 @@
+"""SoftArmTrigger-v0: API checkers, reward and override, determinism, agreement with run_episode."""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from gymnasium.utils.env_checker import check_env as gym_check_env
+from stable_baselines3.common.env_checker import check_env as sb3_check_env
+
+from shared.arm.effects import NonIdealEffects
+from shared.arm.params import ArmParams
+from shared.errors import InputError, SolverError
+from shared.metrics import REWARD_WEIGHT
+from shared.references import circle
+from shared.rl import ENV_ID
+from shared.rl.config import RandomisationConfig
+from shared.rl.env import SoftArmTriggerEnv
+from shared.rl.evaluation import episode
+from shared.rl.randomisation import sample_effects
+from shared.trigger.policies import ThresholdPolicy
+
+
+def rollout(env: SoftArmTriggerEnv, act, **reset) -> tuple[list[float], list[dict], list[np.ndarray]]:
+    obs, _ = env.reset(**reset)
+    rewards, infos, observations = [], [], [obs]
+    truncated = False
+    while not truncated:
+        obs, reward, terminated, truncated, info = env.step(act(obs))
+        assert not terminated
+        rewards.append(reward)
+        infos.append(info)
+        observations.append(obs)
+    return rewards, infos, observations
+
+
+@pytest.mark.parametrize("config", [{}, {"reference": {"kind": "curriculum"}, "randomisation": {"enabled": True}},
+                                    {"normalisation": {"enabled": True}}])
+def test_env_passes_gymnasium_and_sb3_checkers(controller, config) -> None:
+    env = SoftArmTriggerEnv(config, controller=controller)
+    gym_check_env(env, skip_render_check=True)
+    sb3_check_env(env, warn=True)
+
+
+def test_registered_id_builds_the_env(controller) -> None:
+    env = gym.make(ENV_ID, config={"rho": 1.0, "episode_steps": 30}, controller=controller)
+    obs, _ = env.reset(seed=0)
+    assert obs.shape == (6,) and obs.dtype == np.float32
+    assert env.unwrapped.config.rho == 1.0
+    assert len(rollout(env.unwrapped, lambda o: 1, seed=0)[0]) == 30
+
+
+def test_forced_solves_are_paid_for_in_the_reward(controller) -> None:
+    rho = 0.7
+    env = SoftArmTriggerEnv({"rho": rho}, controller=controller)
+    rewards, infos, observations = rollout(env, lambda o: 0, seed=1)
+    horizon = controller.model.config.horizon
+    solved = np.array([i["solved"] for i in infos])
+    # Never proposed: the supervisor solves at the start and after N - 1 = 24 reuses.
+    np.testing.assert_array_equal(np.flatnonzero(solved), np.arange(0, 200, horizon))
+    assert all(i["forced"] == i["solved"] for i in infos)
+    assert [i["reason"] for i in infos][:2] == ["empty", "skip"] and infos[horizon]["reason"] == "horizon"
+    for reward, info, obs in zip(rewards, infos, observations[1:], strict=True):
+        tracking = REWARD_WEIGHT * float(obs[:3].astype(float) @ obs[:3].astype(float))
+        assert reward + tracking == pytest.approx(-rho * info["solved"], abs=1e-4)
+    stats = infos[-1]["episode_stats"]
+    assert stats["trigger_rate"] == pytest.approx(8 / 200) and stats["proposed_rate"] == 0.0
+
+
+def test_failed_solve_forces_the_next_step_and_is_paid_for(controller) -> None:
+    calls = {"n": 0}
+
+    def flaky(u_ini, y_ini, ref):
+        calls["n"] += 1
+        if calls["n"] == 2:
+            raise SolverError("injected failure")
+        return controller.solver.solve(u_ini, y_ini, ref)
+
+    env = SoftArmTriggerEnv({"rho": 1.0, "episode_steps": 6}, controller=controller, solve=flaky)
+    actions = iter([1, 1, 0, 0, 0, 0])
+    rewards, infos, observations = rollout(env, lambda o: next(actions), seed=0)
+    assert infos[1]["solve_failed"] and infos[2]["reason"] == "failed" and infos[2]["forced"]
+    assert infos[2]["solved"] and not infos[3]["solved"]
+    tracking = REWARD_WEIGHT * float(observations[3][:3].astype(float) @ observations[3][:3].astype(float))
+    assert rewards[2] == pytest.approx(-(tracking + 1.0), rel=1e-5)
+
+
+def test_env_episode_equals_the_core_closed_loop(controller) -> None:
+    """The env composes the core: same plant seed and policy -> the same episode as run_episode."""
+    threshold = ThresholdPolicy(0.235)
+    env = SoftArmTriggerEnv({"rho": 0.5}, controller=controller)
+    rewards, infos, _ = rollout(env, lambda o: int(threshold.propose(o.astype(float))),
+                                seed=0, options={"plant_seed": 3})
+    core = episode(controller, threshold, circle(ArmParams()), seed=3, rho=0.5)
+    assert [i["solved"] for i in infos] == core.solved
+    np.testing.assert_allclose(rewards, core.rewards, rtol=1e-9, atol=1e-9)
+
+
+def test_seeded_resets_are_reproducible_and_seeds_differ(controller) -> None:
+    env = SoftArmTriggerEnv({"reference": {"kind": "curriculum"}, "randomisation": {"enabled": True}},
+                            controller=controller)
+    first = rollout(env, lambda o: int(o[0] > 0), seed=5)
+    ref_first, effects_first = env.reference.copy(), env.arm.effects
+    again = rollout(env, lambda o: int(o[0] > 0), seed=5)
+    np.testing.assert_array_equal(env.reference, ref_first)
+    assert env.arm.effects == effects_first
+    assert first[0] == again[0]
+    rollout(env, lambda o: 1, seed=6)
+    assert not np.array_equal(env.reference, ref_first)
+
+
+def test_randomisation_draws_within_ranges() -> None:
+    rng = np.random.default_rng(0)
+    assert sample_effects(rng, RandomisationConfig()) == NonIdealEffects()
+    config = RandomisationConfig(enabled=True, effect_probability=1.0, latency_samples=(0, 2))
+    for _ in range(20):
+        effects = sample_effects(rng, config)
+        assert effects.active
+        assert config.lag_time_constant_s[0] <= effects.lag_time_constant_s <= config.lag_time_constant_s[1]
+        assert config.backlash_steps[0] <= effects.backlash_steps <= config.backlash_steps[1]
+        assert 0 <= effects.latency_samples <= 2
+        offset = np.hypot(*effects.payload_offset_mm[:2])
+        assert config.payload_offset_mm[0] - 1e-9 <= offset <= config.payload_offset_mm[1] + 1e-9
+
+
+def test_normalisation_scales_reward_to_the_periodic_cost(controller) -> None:
+    env = SoftArmTriggerEnv({"normalisation": {"enabled": True}}, controller=controller)
+    rewards, infos, observations = rollout(env, lambda o: 1, seed=2)
+    assert env.observation_space.high[0] == 10.0
+    assert all(np.all(np.abs(o) <= 10.0) for o in observations)
+    # Periodic DeePC in its own domain: the scaled tracking cost per step is about 1 by construction.
+    tracking = -np.array(rewards[-144:]) - 0.5
+    assert 0.6 < tracking.mean() < 1.6
+    stats = infos[-1]["episode_stats"]
+    solves = 200 * stats["trigger_rate"]
+    raw_tracking = -(stats["raw_return"] + 0.5 * solves)
+    assert stats["return"] == pytest.approx(-(raw_tracking / env.scales.stage_cost + 0.5 * solves))
+
+
+@pytest.mark.parametrize("config, field", [({"rho": 0}, "rho"), ({"rho": -1.0}, "rho"), ({"reward": 1}, "reward"),
+                                           ({"reference": {"kind": "spiral"}}, "reference.kind")])
+def test_bad_env_config_names_the_field(controller, config, field) -> None:
+    with pytest.raises(InputError, match=field):
+        SoftArmTriggerEnv(config, controller=controller)

@@ -1,0 +1,112 @@
+"""Training runs, policy files and the `train`/`evaluate` commands."""
+
+from __future__ import annotations
+
+import csv
+import json
+import zipfile
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+from stable_baselines3 import PPO
+
+from services.cli.main import main
+from shared.arm.params import ArmParams
+from shared.errors import InputError
+from shared.references import circle
+from shared.rl.agents import hyperparameters, make_model
+from shared.rl.env import SoftArmTriggerEnv
+from shared.rl.evaluation import episode
+from shared.rl.policy_io import greedy_act, load_model, load_policy, save_policy
+from shared.rl.training import TrainConfig, run_training
+from shared.trigger.policies import LearnedPolicy
+
+
+def mean_return(controller, policy, rho: float, seeds=(0, 1, 2)) -> float:
+    ref = circle(ArmParams())
+    return float(np.mean([episode(controller, policy, ref, s, rho).metrics()["return"] for s in seeds]))
+
+
+def test_short_ppo_run_beats_a_random_trigger(small_controller) -> None:
+    """Small problem (N = 8), expensive solves (rho = 2): 2000 steps of PPO already pay off."""
+    rho = 2.0
+    rng = np.random.default_rng(0)
+    random_return = mean_return(small_controller, LearnedPolicy(lambda o: int(rng.random() < 0.5), "random"), rho)
+    env = SoftArmTriggerEnv({"rho": rho}, controller=small_controller)
+    model = make_model("ppo", env, hyperparameters("ppo"), seed=0)
+    model.learn(2000)
+    learned_return = mean_return(small_controller, LearnedPolicy(greedy_act(model), "ppo"), rho)
+    assert learned_return > random_return + 50.0
+
+
+@pytest.mark.parametrize("algo", ["dqn", "a2c", "ppo"])
+def test_policy_file_round_trip_gives_identical_actions(small_controller, tmp_path, algo) -> None:
+    env = SoftArmTriggerEnv({"rho": 1.0}, controller=small_controller)
+    model = make_model(algo, env, hyperparameters(algo, {"learning_starts": 100} if algo == "dqn" else {}), seed=1)
+    model.learn(400)
+    path = save_policy(model, tmp_path / "p.zip", {"algo": algo, "rho": 1.0, "scales": None})
+    loaded = load_policy(path)
+    observations = np.random.default_rng(2).normal(0.0, 0.5, (300, 6))
+    observations[:20] *= 60.0  # start-transient sized errors too
+    before = [greedy_act(model)(o) for o in observations]
+    assert [int(loaded.propose(o)) for o in observations] == before
+    reloaded, meta = load_model(path)
+    assert meta["algo"] == algo
+    for name, tensor in model.policy.state_dict().items():
+        assert torch.equal(tensor, reloaded.policy.state_dict()[name]), name
+
+
+def test_run_training_writes_policy_curve_and_provenance(tmp_path) -> None:
+    config = TrainConfig(algo="ppo", rho=1.0, seed=0, steps=600, validate_every=1)
+    progress: list[tuple[int, int]] = []
+    policy = run_training(config, tmp_path, on_progress=lambda done, total: progress.append((done, total)))
+    assert policy == tmp_path / "policy.zip" and (tmp_path / "final.zip").is_file()
+    assert progress[-1] == (600, 600)
+    rows = list(csv.DictReader((tmp_path / "curve.csv").open()))
+    assert [int(r["episode"]) for r in rows] == [1, 2, 3] and all(r["val_score"] for r in rows)
+    record = json.loads((tmp_path / "config.json").read_text())
+    assert record["config"]["algo"] == "ppo" and record["seed"] == 0
+    assert record["hyperparameters"]["critic_lr"] == 1e-2
+    assert record["provenance"]["git_revision"] and "stable-baselines3" in record["provenance"]["versions"]
+    assert "circle" not in json.dumps(record["validation_references"]).replace("circle_", "")
+    assert record["selected"]["checkpoint"] if "checkpoint" in record["selected"] else record["selected"]["episode"]
+    with zipfile.ZipFile(policy) as archive:
+        meta = json.loads(archive.read("etdeepc.json"))
+    assert meta["algo"] == "ppo" and meta["rho"] == 1.0
+
+
+def test_cli_train_then_evaluate(tmp_path, capsys) -> None:
+    out = tmp_path / "run"
+    assert main(["-q", "train", "--algo", "a2c", "--rho", "0.5", "--steps", "400", "--selection", "last",
+                 "--out", str(out)]) == 0
+    assert main(["-q", "evaluate", "--policy", str(out / "policy.zip"), "--steps", "60", "--json"]) == 0
+    record = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert record["policy"] == "a2c:policy" and record["steps"] == 60 and 0 < record["trigger_rate"] <= 1
+
+
+@pytest.mark.parametrize("argv, needle", [
+    (["train", "--algo", "sac", "--rho", "1", "--out", "x"], "algo: unknown algorithm 'sac'"),
+    (["train", "--algo", "ppo", "--rho", "0", "--out", "x"], "rho: must be a finite number > 0"),
+    (["train", "--algo", "ppo", "--rho", "-0.5", "--out", "x"], "rho: must be a finite number > 0"),
+    (["evaluate", "--policy", "missing/policy.zip"], "missing/policy.zip"),
+])
+def test_cli_bad_input_is_one_line_naming_it(argv, needle, capsys) -> None:
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip()
+    assert needle in err and len(err.splitlines()) == 1 and "Traceback" not in err
+
+
+def test_incompatible_or_foreign_policy_files_are_named(tmp_path, capsys) -> None:
+    cartpole = PPO("MlpPolicy", gym.make("CartPole-v1"), n_steps=64, batch_size=64, device="cpu")
+    foreign = save_policy(cartpole, tmp_path / "cartpole.zip", {"algo": "ppo"})
+    with pytest.raises(InputError, match="incompatible policy"):
+        load_policy(foreign)
+    plain = tmp_path / "plain.zip"
+    cartpole.save(plain)
+    with pytest.raises(InputError, match="no etdeepc.json"):
+        load_policy(plain)
+    assert main(["evaluate", "--policy", str(foreign)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert str(foreign) in err and len(err.splitlines()) == 1
