@@ -1,4 +1,4 @@
-"""`etdeepc bench solver|arm|episode`: benchmarks of the real code paths, printed as JSON."""
+"""`etdeepc bench solver|arm|episode|train`: benchmarks of the real code paths, printed as JSON."""
 
 from __future__ import annotations
 
@@ -53,6 +53,18 @@ def cmd_bench_episode(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_bench_train(args: argparse.Namespace) -> int:
+    """Steps per second of one RL training run (default: PPO, 50k steps) and where the time goes."""
+    from services.cli.bench_train import bench_train
+    from services.cli.train import check_rho
+    from shared.rl.agents import check_algo
+
+    record = bench_train(check_algo(args.algo), steps=args.steps, rho=check_rho(args.rho), seed=args.seed,
+                         ablation_steps=args.ablation)
+    _report(record, args)
+    return 0
+
+
 def _report(record: dict, args: argparse.Namespace) -> None:
     if args.json:
         emit_json(record | {"provenance": provenance()})
@@ -85,3 +97,13 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--json", action="store_true", help="print one JSON object on the last line")
     add_controller_options(p)
     p.set_defaults(func=cmd_bench_episode)
+    p = targets.add_parser("train", help="RL training speed (steps/s, seconds for 50k) and its breakdown",
+                           description=cmd_bench_train.__doc__)
+    p.add_argument("--algo", default="ppo", help="dqn | a2c | ppo (default ppo)")
+    p.add_argument("--steps", type=int, default=50_000, help="steps of the timed run (default 50000)")
+    p.add_argument("--rho", type=float, default=1.0, help="trigger price of the run (default 1.0)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the run (default 0)")
+    p.add_argument("--ablation", type=int, default=0, metavar="STEPS",
+                   help="also time STEPS-step runs with SB3's rollout forward and with 2 torch threads")
+    p.add_argument("--json", action="store_true", help="print one JSON object on the last line")
+    p.set_defaults(func=cmd_bench_train)

@@ -44,6 +44,7 @@ class PPOHyper(_Hyper):
     ent_coef: float = Field(0.0, ge=0, description="entropy bonus (none in the reference)")
     normalize_advantage: bool = Field(False, description="advantage normalisation (off in the reference)")
     max_grad_norm: float | None = Field(None, gt=0, description="gradient-norm clip; None = none (reference)")
+    fast_rollout: bool = Field(True, description="lean rollout forward, same law as SB3's (speed only)")
 
 
 class A2CHyper(_Hyper):
@@ -57,6 +58,7 @@ class A2CHyper(_Hyper):
     normalize_advantage: bool = Field(True, description="advantage normalisation")
     max_grad_norm: float | None = Field(0.5, gt=0, description="gradient-norm clip")
     optimizer: Literal["adam", "rmsprop"] = Field("adam", description="adam as the reference (SB3's default: rmsprop)")
+    fast_rollout: bool = Field(True, description="lean rollout forward, same law as SB3's (speed only)")
 
 
 class DQNHyper(_Hyper):
@@ -107,7 +109,7 @@ def make_model(algo: str, env, hyper: _Hyper, seed: int, verbose: int = 0) -> Ba
                    exploration_final_eps=hyper.epsilon, max_grad_norm=_clip(hyper.max_grad_norm),
                    policy_kwargs={"net_arch": [hyper.hidden], "activation_fn": th.nn.ReLU}, **common)
     policy_kwargs = {"net_arch": {"pi": [hyper.hidden], "vf": [hyper.hidden]}, "activation_fn": th.nn.ReLU,
-                     "actor_lr": hyper.actor_lr, "critic_lr": hyper.critic_lr}
+                     "actor_lr": hyper.actor_lr, "critic_lr": hyper.critic_lr, "fast_rollout": hyper.fast_rollout}
     if isinstance(hyper, PPOHyper):
         return SplitRatePPO(SplitRatePolicy, env, learning_rate=hyper.actor_lr, n_steps=hyper.n_steps,
                             batch_size=hyper.batch_size, n_epochs=hyper.n_epochs, gae_lambda=hyper.gae_lambda,

@@ -81,15 +81,27 @@ def scales_of(meta: dict[str, Any]) -> Scales | None:
 
 
 def greedy_act(model, scales: Scales | None = None, clip: float = 10.0) -> Callable[[np.ndarray], int]:
-    """obs (6,) raw mm -> greedy action in {0, 1}: argmax of the logits (PPO, A2C) or of Q (DQN)."""
+    """obs (6,) raw mm -> greedy action in {0, 1}: argmax of the logits (PPO, A2C) or of Q (DQN).
+
+    Calls the network directly (no SB3 ``predict`` wrapper, no torch distribution): the same
+    action as ``model.predict(obs, deterministic=True)`` at a third of the cost.
+    """
+    import torch as th
+
+    from shared.rl.split_rate import SplitRatePolicy
+
     policy = model.policy
+    policy.set_training_mode(False)
+    lean = isinstance(policy, SplitRatePolicy) and policy.fast_rollout
 
     def act(observation: np.ndarray) -> int:
         obs = np.asarray(observation, dtype=np.float64)
         if scales is not None:
             obs = scales.observation(obs, clip)
-        action, _ = policy.predict(obs.astype(np.float32), deterministic=True)
-        return int(action)
+        tensor = th.as_tensor(obs, dtype=th.float32).reshape(1, -1)
+        with th.no_grad():
+            action = policy(tensor, deterministic=True)[0] if lean else policy._predict(tensor, deterministic=True)
+        return int(action[0])
 
     return act
 

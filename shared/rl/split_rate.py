@@ -33,11 +33,14 @@ class SplitRatePolicy(ActorCriticPolicy):
     Args:
         actor_lr: learning rate of the policy network and its softmax head.
         critic_lr: learning rate of the value network and its head.
+        fast_rollout: use the lean rollout ``forward`` (same law as SB3's; False: SB3's own).
         *args, **kwargs: as :class:`ActorCriticPolicy`.
     """
 
-    def __init__(self, *args: Any, actor_lr: float = 1e-3, critic_lr: float = 1e-2, **kwargs: Any) -> None:
+    def __init__(self, *args: Any, actor_lr: float = 1e-3, critic_lr: float = 1e-2, fast_rollout: bool = True,
+                 **kwargs: Any) -> None:
         self._rates = {"actor": float(actor_lr), "critic": float(critic_lr)}
+        self.fast_rollout = fast_rollout
         super().__init__(*args, **kwargs)
 
     def _build(self, lr_schedule: Schedule) -> None:
@@ -55,6 +58,8 @@ class SplitRatePolicy(ActorCriticPolicy):
 
     def forward(self, obs: th.Tensor, deterministic: bool = False) -> tuple[th.Tensor, th.Tensor, th.Tensor]:
         """(actions (n,), values (n, 1), log pi(action) (n,)) for a batch of observations (n, 6)."""
+        if not self.fast_rollout:
+            return super().forward(obs, deterministic)
         features = self.extract_features(obs)
         if self.share_features_extractor:
             latent_pi, latent_vf = self.mlp_extractor(features)
@@ -72,7 +77,7 @@ class SplitRatePolicy(ActorCriticPolicy):
 
     def _get_constructor_parameters(self) -> dict[str, Any]:
         data = super()._get_constructor_parameters()
-        data.update(actor_lr=self._rates["actor"], critic_lr=self._rates["critic"])
+        data.update(actor_lr=self._rates["actor"], critic_lr=self._rates["critic"], fast_rollout=self.fast_rollout)
         return data
 
 

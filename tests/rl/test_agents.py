@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 from stable_baselines3 import A2C, DQN, PPO
 from stable_baselines3.common.base_class import BaseAlgorithm
@@ -65,3 +66,21 @@ def test_unknown_algorithm_and_misspelt_setting_are_named() -> None:
         hyperparameters("sac")
     with pytest.raises(InputError, match="hyper.gama"):
         hyperparameters("ppo", {"gama": 0.9})
+
+
+def test_lean_rollout_forward_has_the_law_of_sb3s(env) -> None:
+    import torch as th
+
+    model = make_model("ppo", env, hyperparameters("ppo"), seed=0)
+    model.learn(400)
+    policy = model.policy
+    obs = th.as_tensor(np.random.default_rng(0).normal(0, 0.5, (256, 6)), dtype=th.float32)
+    with th.no_grad():
+        actions, values, log_prob = policy(obs)
+        distribution = policy.get_distribution(obs)
+        np.testing.assert_allclose(log_prob, distribution.log_prob(actions), rtol=1e-6, atol=1e-6)
+        np.testing.assert_allclose(values, policy.predict_values(obs), rtol=1e-6)
+        greedy, _, _ = policy(obs, deterministic=True)
+        np.testing.assert_array_equal(greedy, distribution.get_actions(deterministic=True))
+        policy.fast_rollout = False  # SB3's own forward: same greedy actions
+        np.testing.assert_array_equal(policy(obs, deterministic=True)[0], greedy)

@@ -52,6 +52,7 @@ def test_policy_file_round_trip_gives_identical_actions(small_controller, tmp_pa
     observations[:20] *= 60.0  # start-transient sized errors too
     before = [greedy_act(model)(o) for o in observations]
     assert [int(loaded.propose(o)) for o in observations] == before
+    assert before == [int(model.predict(o.astype(np.float32), deterministic=True)[0]) for o in observations]
     reloaded, meta = load_model(path)
     assert meta["algo"] == algo
     for name, tensor in model.policy.state_dict().items():

@@ -1,0 +1,177 @@
+"""`etdeepc sweep`: train and evaluate every (algorithm, rho, seed) cell in parallel -> Table I.
+
+Cells run in ``--jobs`` worker processes (one torch thread each) and are resumable: a cell with
+a ``result.json`` of the same configuration is skipped. The parent then adds periodic DeePC
+(fast and Clarabel backends) and the threshold rule tuned to PPO's trigger rate at each rho,
+and writes ``table1.md``, ``table1.csv`` and ``table1.json`` into ``--out``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import multiprocessing
+import sys
+from concurrent.futures import Future, ProcessPoolExecutor, as_completed
+from pathlib import Path
+
+from tqdm import tqdm
+
+from services.cli.options import parse_seeds
+from services.cli.provenance import provenance
+from services.cli.train import add_train_options, check_rho
+from shared.errors import EtdeepcError, InputError
+from shared.rl.agents import check_algo
+from shared.rl.config import validated
+
+log = logging.getLogger(__name__)
+
+
+def _worker_init(level: int) -> None:
+    import torch
+
+    logging.basicConfig(level=level, format="%(levelname)s %(processName)s %(name)s: %(message)s", stream=sys.stderr)
+    torch.set_num_threads(1)
+
+
+def _cell_task(cell, sweep, out: Path) -> dict:
+    from shared.rl.sweep import run_cell
+
+    return run_cell(cell, sweep, out)
+
+
+def _periodic_task(seed: int, backend: str, data_seed: int, out: Path) -> dict:
+    from shared.rl.sweep import periodic_baseline
+
+    path = out / "baselines" / f"periodic_{backend}_seed{seed}.json"
+    if path.is_file():
+        return json.loads(path.read_text())
+    result = periodic_baseline([seed], backend, data_seed)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(result, indent=2) + "\n")
+    return result
+
+
+def sweep_config(args: argparse.Namespace):
+    """The :class:`SweepConfig` the options describe."""
+    from shared.rl.sweep import SweepConfig
+
+    algos = [check_algo(a.strip()) for a in args.algos.split(",") if a.strip()]
+    try:
+        rhos = [float(r) for r in args.rhos.split(",") if r.strip()]
+    except ValueError:
+        raise InputError("rhos", f"{args.rhos!r} is not a comma-separated list of numbers") from None
+    rhos = [check_rho(r) for r in rhos]
+    train = {"reference": {"kind": args.reference}, "randomisation": {"enabled": args.randomise},
+             "normalisation": {"enabled": args.normalise}, "selection": args.selection,
+             "data_seed": args.data_seed}
+    if args.hyper:
+        raise InputError("hyper", "per-algorithm overrides are not supported in a sweep; use `etdeepc train`")
+    return validated(SweepConfig, {"algos": algos, "rhos": rhos, "seeds": parse_seeds(args.seeds), "steps": args.steps,
+                                   "eval_seeds": parse_seeds(args.eval_seeds), "train": train,
+                                   "clarabel_algos": ["ppo"] if args.clarabel_seeds != "none" else []})
+
+
+def _run_pool(sweep, out: Path, clarabel_seeds: list[int], jobs: int) -> tuple[list[dict], list[dict], list[str]]:
+    from shared.rl.sweep import cells
+
+    grid = cells(sweep)
+    data_seed = sweep.train.get("data_seed", 0)
+    results, periodic, failures = [], [], []
+    context = multiprocessing.get_context("spawn")
+    level = logging.getLogger().getEffectiveLevel()
+    with ProcessPoolExecutor(max_workers=jobs, mp_context=context, initializer=_worker_init,
+                             initargs=(level,)) as pool:
+        futures: dict[Future, str] = {pool.submit(_cell_task, cell, sweep, out): cell.name for cell in grid}
+        for seed in clarabel_seeds:
+            futures[pool.submit(_periodic_task, seed, "clarabel", data_seed, out)] = f"periodic_clarabel_seed{seed}"
+        with tqdm(total=len(futures), desc="sweep", unit="task", disable=not sys.stderr.isatty()) as bar:
+            for future in as_completed(futures):
+                name = futures[future]
+                try:
+                    result = future.result()
+                except Exception as exc:  # a failed cell must not stop the others
+                    log.error("%s failed: %s: %s", name, type(exc).__name__, exc)
+                    failures.append(name)
+                else:
+                    (periodic if name.startswith("periodic") else results).append(result)
+                    log.info("%s %s", name, "skipped (done)" if result.get("skipped") else "done")
+                bar.update()
+    return results, periodic, failures
+
+
+def _thresholds(results: list[dict], sweep, out: Path) -> dict[float, dict]:
+    from services.cli.evaluate import tune_threshold
+    from shared.arm.params import ArmParams
+    from shared.references import circle
+    from shared.rl.sweep import _controller, evaluate_policy
+    from shared.trigger.policies import ThresholdPolicy
+
+    data_seed = sweep.train.get("data_seed", 0)
+    found = {}
+    for rho in sweep.rhos:
+        rates = [r["fast"]["mean"]["trigger_rate"] for r in results if r["algo"] == "ppo" and r["rho"] == rho]
+        if not rates:
+            continue
+        target = sum(rates) / len(rates)
+        path = out / "baselines" / f"threshold_rho{rho:g}.json"
+        if path.is_file() and json.loads(path.read_text())["target_rate"] == target:
+            found[rho] = json.loads(path.read_text())
+            continue
+        tuned = tune_threshold(_controller("fast", data_seed), target, circle(ArmParams()), sweep.eval_seeds)
+        found[rho] = tuned | evaluate_policy(ThresholdPolicy(tuned["threshold_mm"]), rho, sweep.eval_seeds,
+                                             "fast", data_seed)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(json.dumps(found[rho], indent=2) + "\n")
+    return found
+
+
+def cmd_sweep(args: argparse.Namespace) -> int:
+    """Train and evaluate the grid in parallel; write table1.md/.csv/.json (Table I of the paper)."""
+    from shared.rl import table
+    from shared.rl.sweep import periodic_baseline
+
+    sweep = sweep_config(args)
+    if args.jobs < 1:
+        raise InputError("jobs", f"must be >= 1, got {args.jobs}")
+    clarabel_seeds = [] if args.clarabel_seeds == "none" else parse_seeds(args.clarabel_seeds)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    results, periodic_clarabel, failures = _run_pool(sweep, out, clarabel_seeds, args.jobs)
+    data_seed = sweep.train.get("data_seed", 0)
+    periodic_fast = periodic_baseline(sweep.eval_seeds, "fast", data_seed)
+    clarabel = {"runs": [r for p in periodic_clarabel for r in p["runs"]]} if periodic_clarabel else None
+    rows = table.learned_rows(results) + table.baseline_rows(periodic_fast, clarabel, _thresholds(results, sweep, out))
+    found = table.checks(rows)
+    header = (f"# Table I: {', '.join(sweep.algos)} x rho {sweep.rhos} x seeds {sweep.seeds}, {sweep.steps} steps\n\n"
+              f"Test: the paper's circle, greedy policies, noise seeds {sweep.eval_seeds}; RMSE over the last 144 "
+              "steps; mean ± std over training seeds (periodic and threshold: over noise seeds). Return = sum of "
+              "-(3.33 ||e||² + ρ δ) over 200 steps. Time = summed solve time per episode, fast backend, and "
+              f"Clarabel (noise seed {sweep.eval_seeds[0]} for RL rows). Checkpoints selected on validation "
+              "circles, never on the test circle.")
+    (out / "table1.md").write_text(table.markdown(rows, found, header))
+    (out / "table1.csv").write_text(table.csv_text(rows))
+    record = {"rows": rows, "checks": found, "sweep": sweep.model_dump(mode="json"), "failures": failures,
+              "clarabel_seeds": clarabel_seeds, "provenance": provenance(seeds=sweep.seeds)}
+    (out / "table1.json").write_text(json.dumps(record, indent=2) + "\n")
+    print((out / "table1.md").read_text())
+    if failures:
+        raise EtdeepcError(f"{len(failures)} task(s) failed: {', '.join(failures)} (rerun to retry them)")
+    return 0
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    """Add `sweep`."""
+    p = sub.add_parser("sweep", help="train + evaluate algos x rhos x seeds in parallel; write Table I",
+                       description=cmd_sweep.__doc__)
+    p.add_argument("--algos", default="dqn,a2c,ppo", help="comma-separated algorithms (default dqn,a2c,ppo)")
+    p.add_argument("--rhos", default="0.1,0.5,1.0", help="comma-separated trigger prices (default 0.1,0.5,1.0)")
+    p.add_argument("--seeds", default="0-4", help="training seeds, e.g. 0-4 (default 0-4)")
+    p.add_argument("--eval-seeds", default="0-4", help="noise seeds of the test episodes (default 0-4)")
+    p.add_argument("--clarabel-seeds", default="0-4",
+                   help="noise seeds of periodic DeePC timed with Clarabel (~1 min each), or none (default 0-4)")
+    p.add_argument("--jobs", type=int, default=2, help="parallel worker processes (default 2)")
+    p.add_argument("--out", type=Path, default=Path("results"), help="output directory (default results)")
+    add_train_options(p)
+    p.set_defaults(func=cmd_sweep)

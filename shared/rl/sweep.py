@@ -1,0 +1,133 @@
+"""Table I sweep: one cell = train one (algorithm, rho, seed) and evaluate it on the test circle.
+
+A cell's directory holds the training run's files and ``result.json``, written last and
+atomically, so an interrupted sweep resumes by skipping the cells that have one. Evaluation is
+greedy on the paper's circle over ``eval_seeds`` (noise seeds) with the fast backend; for PPO
+the decision time is also measured with the Clarabel backend (the paper's cost profile).
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+import logging
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+
+from shared.arm.params import ArmParams
+from shared.controller import Controller
+from shared.errors import InputError
+from shared.references import circle
+from shared.rl.agents import Algo
+from shared.rl.env import default_controller
+from shared.rl.evaluation import episode, mean_metrics
+from shared.rl.policy_io import load_policy
+from shared.rl.training import TrainConfig, run_training
+
+log = logging.getLogger(__name__)
+
+METRICS = ("return", "trigger_rate", "rmse_mm", "rmse_full_mm", "decision_time_s", "solves")
+
+
+class SweepConfig(BaseModel):
+    """The grid and how each cell is evaluated."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    algos: list[Algo] = Field(["dqn", "a2c", "ppo"], min_length=1, description="algorithms")
+    rhos: list[float] = Field([0.1, 0.5, 1.0], min_length=1, description="trigger prices (> 0)")
+    seeds: list[int] = Field([0, 1, 2, 3, 4], min_length=1, description="training seeds")
+    steps: int = Field(50_000, ge=1, description="environment steps per run")
+    eval_seeds: list[int] = Field([0, 1, 2, 3, 4], min_length=1, description="noise seeds of test episodes")
+    clarabel_algos: list[Algo] = Field(["ppo"], description="algorithms also timed with the Clarabel backend")
+    train: dict[str, Any] = Field(default_factory=dict, description="further TrainConfig fields for every cell")
+
+
+@dataclass(frozen=True)
+class Cell:
+    """One (algorithm, rho, seed) of the grid."""
+
+    algo: str
+    rho: float
+    seed: int
+
+    @property
+    def name(self) -> str:
+        return f"{self.algo}_rho{self.rho:g}_seed{self.seed}"
+
+    def train_config(self, sweep: SweepConfig) -> TrainConfig:
+        return TrainConfig(algo=self.algo, rho=self.rho, seed=self.seed, steps=sweep.steps, **sweep.train)
+
+
+def cells(sweep: SweepConfig) -> list[Cell]:
+    """Every cell, DQN first (the slowest), so parallel workers finish together."""
+    order = sorted(sweep.algos, key=lambda a: {"dqn": 0, "a2c": 1, "ppo": 2}[a])
+    return [Cell(a, r, s) for a in order for r in sweep.rhos for s in sweep.seeds]
+
+
+def finished(directory: Path, config: TrainConfig) -> dict | None:
+    """The cell's result when it was completed with the same configuration; None when not done yet."""
+    path = directory / "result.json"
+    if not path.is_file():
+        return None
+    result = json.loads(path.read_text())
+    if result.get("train_config") != config.model_dump(mode="json"):
+        raise InputError(str(path), "was produced with another configuration; use another --out or delete it")
+    return result
+
+
+@functools.lru_cache(maxsize=2)
+def _controller(backend: str, data_seed: int) -> Controller:
+    controller = default_controller(data_seed)
+    return controller if backend == "fast" else controller.with_backend(backend)
+
+
+def evaluate_policy(policy, rho: float, seeds: list[int], backend: str = "fast", data_seed: int = 0) -> dict:
+    """Mean metrics (and the per-seed ones) of a policy on the paper's circle."""
+    controller = _controller(backend, data_seed)
+    reference = circle(ArmParams())
+    runs = [episode(controller, policy, reference, seed, rho).metrics() for seed in seeds]
+    return {"mean": {k: v for k, v in mean_metrics(runs).items() if k in METRICS}, "runs": runs,
+            "seeds": seeds, "backend": backend}
+
+
+def run_cell(cell: Cell, sweep: SweepConfig, out: Path) -> dict:
+    """Train (unless done) and evaluate one cell; writes and returns its ``result.json``."""
+    directory = Path(out) / "runs" / cell.name
+    config = cell.train_config(sweep)
+    done = finished(directory, config)
+    if done is not None:
+        return done | {"skipped": True}
+    policy_path = run_training(config, directory)
+    policy = load_policy(policy_path)
+    result: dict[str, Any] = {"cell": cell.name, "algo": cell.algo, "rho": cell.rho, "seed": cell.seed,
+                              "train_config": config.model_dump(mode="json"),
+                              "fast": evaluate_policy(policy, cell.rho, sweep.eval_seeds, "fast", config.data_seed)}
+    if cell.algo in sweep.clarabel_algos:
+        result["clarabel"] = evaluate_policy(policy, cell.rho, sweep.eval_seeds[:1], "clarabel", config.data_seed)
+    training = json.loads((directory / "config.json").read_text())
+    result |= {"selected": training["selected"], "training_s": training["timings"]["total_s"],
+               "provenance": training["provenance"]}
+    part = directory / "result.json.part"
+    part.write_text(json.dumps(result, indent=2) + "\n")
+    part.replace(directory / "result.json")
+    log.info("%s: trigger %.1f %%, RMSE %.3f mm", cell.name, 100 * result["fast"]["mean"]["trigger_rate"],
+             result["fast"]["mean"]["rmse_mm"])
+    return result
+
+
+def periodic_baseline(seeds: list[int], backend: str, data_seed: int = 0) -> dict:
+    """Periodic DeePC on the circle over ``seeds`` with ``backend`` (return at rho = 0: tracking only)."""
+    from shared.trigger.policies import PeriodicPolicy
+
+    return evaluate_policy(PeriodicPolicy(), 0.0, seeds, backend, data_seed)
+
+
+def mean_std(values: list[float]) -> tuple[float, float]:
+    """Mean and population standard deviation (the paper's mean +- std over seeds)."""
+    array = np.asarray(values, dtype=float)
+    return float(array.mean()), float(array.std())

@@ -1,0 +1,59 @@
+"""The Table I sweep: a tiny grid end to end (parallel, resumable) and the acceptance checks."""
+
+from __future__ import annotations
+
+import csv
+import json
+
+import pytest
+
+from services.cli.main import main
+from shared.errors import InputError
+from shared.rl import table
+from shared.rl.sweep import Cell, SweepConfig, finished
+
+
+def test_tiny_sweep_writes_table_and_resumes(tmp_path, capsys) -> None:
+    argv = ["-q", "sweep", "--algos", "ppo", "--rhos", "0.5,1.0", "--seeds", "0", "--steps", "400",
+            "--eval-seeds", "0", "--clarabel-seeds", "none", "--jobs", "2", "--out", str(tmp_path)]
+    assert main(argv) == 0
+    record = json.loads((tmp_path / "table1.json").read_text())
+    methods = [(r["method"], r["rho"]) for r in record["rows"]]
+    assert methods[:2] == [("PPO", 0.5), ("PPO", 1.0)] and ("DeePC (periodic)", None) in methods
+    assert sum(m.startswith("Threshold") for m, _ in methods) == 2
+    assert record["provenance"]["git_revision"] and record["failures"] == []
+    assert "PPO rho=1.0 <= 40 % triggers, RMSE <= 0.35 mm" in record["checks"]
+    rows = list(csv.DictReader((tmp_path / "table1.csv").open()))
+    assert rows[0]["paper_trigger_pct_mean"] == "44.4" and float(rows[0]["trigger_pct_mean"]) > 0
+    assert "| PPO | 0.5 |" in (tmp_path / "table1.md").read_text()
+    stamp = (tmp_path / "runs" / "ppo_rho0.5_seed0" / "result.json").stat().st_mtime_ns
+    capsys.readouterr()
+    assert main(argv) == 0  # resumed: the finished cells are not trained again
+    assert (tmp_path / "runs" / "ppo_rho0.5_seed0" / "result.json").stat().st_mtime_ns == stamp
+
+
+def test_a_cell_done_with_another_configuration_is_refused(tmp_path) -> None:
+    cell = Cell("ppo", 0.5, 0)
+    directory = tmp_path / "runs" / cell.name
+    directory.mkdir(parents=True)
+    other = cell.train_config(SweepConfig(steps=1000))
+    (directory / "result.json").write_text(json.dumps({"train_config": other.model_dump(mode="json")}))
+    assert finished(directory, other) is not None
+    with pytest.raises(InputError, match="another configuration"):
+        finished(directory, cell.train_config(SweepConfig(steps=2000)))
+
+
+def _row(method: str, rho, trigger: float, rmse: float) -> dict:
+    return {"method": method, "rho": rho, "trigger_pct": [trigger, 0.0], "rmse_mm": [rmse, 0.0]}
+
+
+def test_checks_follow_the_acceptance_criteria() -> None:
+    rows = [_row("PPO", 0.1, 100.0, 0.144), _row("PPO", 0.5, 45.0, 0.23), _row("PPO", 1.0, 36.0, 0.28),
+            _row("DQN", 0.1, 80.0, 0.16), _row("DQN", 0.5, 85.0, 0.20),
+            _row("Threshold 0.3 mm", 1.0, 36.0, 0.29), _row("Threshold 0.2 mm", 0.5, 45.0, 0.22)]
+    found = table.checks(rows)
+    assert found["PPO monotone in rho"]["passed"]
+    assert not found["DQN monotone in rho"]["passed"]  # trigger rate rose with rho
+    assert found["PPO rho=1.0 <= 40 % triggers, RMSE <= 0.35 mm"]["passed"]
+    assert found["PPO rho=1 RMSE <= threshold at equal rate"]["passed"]
+    assert not found["PPO rho=0.5 RMSE <= threshold at equal rate"]["passed"]
