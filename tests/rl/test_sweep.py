@@ -30,6 +30,12 @@ def test_tiny_sweep_writes_table_and_resumes(tmp_path, capsys) -> None:
     capsys.readouterr()
     assert main(argv) == 0  # resumed: the finished cells are not trained again
     assert (tmp_path / "runs" / "ppo_rho0.5_seed0" / "result.json").stat().st_mtime_ns == stamp
+    figures = tmp_path / "figures"
+    assert main(["-q", "figures", "--runs", str(tmp_path / "runs"), "--out", str(figures), "--eval-seeds", "0"]) == 0
+    for name in ("fig3_rho_effect", "fig4_multistep", "training_curves", "path3d", "learned_vs_threshold"):
+        assert (figures / f"{name}.png").stat().st_size > 10_000, name
+    shown = json.loads((figures / "figures.json").read_text())["equal_rate"]
+    assert len(shown) == 2 and all(0 < v["rmse_mm"][0] < 1 for v in shown.values())
 
 
 def test_a_cell_done_with_another_configuration_is_refused(tmp_path) -> None:

@@ -1,0 +1,119 @@
+"""`etdeepc figures`: the RL figures from trained runs (a sweep's ``runs/`` or the committed ``models/``).
+
+Writes into ``--out``: ``fig3_rho_effect.png`` (error and triggers per rho on the circle),
+``fig4_multistep.png`` (the unseen multi-step in bending angle and direction, with triggers),
+``training_curves.png``, ``path3d.png`` (periodic, PPO and threshold against the circle) and
+``learned_vs_threshold.png`` (PPO and the threshold tuned to its trigger rate), plus
+``figures.json`` with the numbers shown and the provenance.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import re
+from pathlib import Path
+
+import numpy as np
+
+from services.cli import rl_plots
+from services.cli.evaluate import episode, tune_threshold
+from services.cli.options import parse_seeds
+from services.cli.provenance import provenance
+from shared.arm.params import ArmParams
+from shared.errors import InputError
+from shared.references import circle, multistep
+from shared.rl.env import default_controller
+from shared.rl.policy_io import load_policy
+from shared.trigger.policies import PeriodicPolicy, ThresholdPolicy
+
+RUN_NAME = re.compile(r"^(dqn|a2c|ppo)_rho([0-9.]+)_seed(\d+)$")
+
+
+def discover(runs: Path) -> dict[tuple[str, float, int], Path]:
+    """Run directories under ``runs`` by (algo, rho, seed)."""
+    found = {}
+    for directory in sorted(runs.glob("*_rho*_seed*")) if runs.is_dir() else []:
+        match = RUN_NAME.match(directory.name)
+        if match and (directory / "policy.zip").is_file():
+            found[(match[1], float(match[2]), int(match[3]))] = directory
+    return found
+
+
+def _source(args: argparse.Namespace) -> dict[tuple[str, float, int], Path]:
+    for candidate in [args.runs] if args.runs else [args.out / "runs", Path("models")]:
+        found = discover(candidate)
+        if any(key[0] == "ppo" and key[2] == args.seed for key in found):
+            return found
+    where = args.runs or f"{args.out / 'runs'} or models"
+    raise InputError("runs", f"no PPO run with seed {args.seed} in {where} (train with `etdeepc train` or `sweep`)")
+
+
+def cmd_figures(args: argparse.Namespace) -> int:
+    """Write the RL figures (see the module docstring) from PPO runs and all training curves."""
+    runs = _source(args)
+    seeds = parse_seeds(args.eval_seeds)
+    controller = default_controller(args.data_seed)
+    params = ArmParams()
+    ppo = {rho: load_policy(d / "policy.zip") for (algo, rho, seed), d in sorted(runs.items())
+           if algo == "ppo" and seed == args.seed}
+    out = Path(args.out)
+    written = []
+    for name, reference, plot in (("fig3_rho_effect.png", circle(params), rl_plots.rho_effect),
+                                  ("fig4_multistep.png", multistep(params), rl_plots.multistep_poses)):
+        logs = {f"PPO rho={rho:g}": episode(controller, policy, reference, args.seed, rho)
+                for rho, policy in ppo.items()}
+        written.append(plot(logs, out / name, f"PPO-based RL-ET-DeePC, {name[5:-4].replace('_', ' ')} "
+                                              f"(noise seed {args.seed})"))
+    curves: dict[str, dict[float, list[Path]]] = {}
+    for (algo, rho, _), directory in runs.items():
+        if (directory / "curve.csv").is_file():
+            curves.setdefault(algo, {}).setdefault(rho, []).append(directory / "curve.csv")
+    written.append(rl_plots.training_curves(curves, out / "training_curves.png"))
+    rho = args.compare_rho if args.compare_rho is not None else max(ppo)
+    if rho not in ppo:
+        raise InputError("compare_rho", f"no PPO run with rho={rho:g} (have {sorted(ppo)})")
+    reference = circle(params)
+    learned = [episode(controller, ppo[rho], reference, s, rho).metrics() for s in seeds]
+    rate = float(np.mean([m["trigger_rate"] for m in learned]))
+    tuned = tune_threshold(controller, rate, reference, seeds)
+    threshold = ThresholdPolicy(tuned["threshold_mm"])
+    matched = [episode(controller, threshold, reference, s, rho).metrics() for s in seeds]
+    summary = {f"PPO rho={rho:g}": _mean_std(learned), f"threshold {tuned['threshold_mm']:.3f} mm": _mean_std(matched)}
+    logs = {name: episode(controller, policy, reference, args.seed, rho)
+            for name, policy in ((f"PPO rho={rho:g}", ppo[rho]), (f"threshold {tuned['threshold_mm']:.3f} mm",
+                                                                    threshold))}
+    title = f"equal trigger rate ({100 * rate:.1f} % vs {100 * tuned['trigger_rate']:.1f} %)"
+    written.append(rl_plots.equal_rate(logs, {k: v["rmse_mm"] for k, v in summary.items()},
+                                       out / "learned_vs_threshold.png", title))
+    logs = {"periodic": episode(controller, PeriodicPolicy(), reference, args.seed, rho)} | logs
+    written.append(rl_plots.path_3d(logs, out / "path3d.png", f"circle, noise seed {args.seed}"))
+    record = {"figures": [str(p) for p in written], "equal_rate": summary, "eval_seeds": seeds,
+              "threshold_mm": tuned["threshold_mm"], "runs": sorted(str(d) for d in runs.values()),
+              "provenance": provenance(seed=args.seed)}
+    (out / "figures.json").write_text(json.dumps(record, indent=2) + "\n")
+    for name, stats in summary.items():
+        print(f"{name:<24} trigger {100 * stats['trigger_rate'][0]:5.1f} %  RMSE {stats['rmse_mm'][0]:.4f} "
+              f"+- {stats['rmse_mm'][1]:.4f} mm  (noise seeds {seeds})")
+    print("\n".join(str(p) for p in written))
+    return 0
+
+
+def _mean_std(runs: list[dict]) -> dict[str, list[float]]:
+    return {k: [float(np.mean([r[k] for r in runs])), float(np.std([r[k] for r in runs]))]
+            for k in ("trigger_rate", "rmse_mm", "return")}
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    """Add `figures`."""
+    p = sub.add_parser("figures", help="RL figures (Figs. 3-4, curves, 3-D path, learned vs threshold)",
+                       description=cmd_figures.__doc__)
+    p.add_argument("--out", type=Path, default=Path("results"), help="output directory (default results)")
+    p.add_argument("--runs", type=Path, default=None,
+                   help="directory of <algo>_rho<R>_seed<S> runs (default <out>/runs, else models)")
+    p.add_argument("--seed", type=int, default=0,
+                   help="training seed of the PPO runs shown, and their noise seed (default 0)")
+    p.add_argument("--compare-rho", type=float, default=None, help="rho of the equal-rate comparison (default largest)")
+    p.add_argument("--eval-seeds", default="0-4", help="noise seeds of the equal-rate comparison (default 0-4)")
+    p.add_argument("--data-seed", type=int, default=0, help="noise seed of the data set (default 0)")
+    p.set_defaults(func=cmd_figures)
