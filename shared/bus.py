@@ -178,8 +178,11 @@ class Client(Generic[Q, R]):
 
     def __init__(self, bus: Bus, topic: QueryTopic[Q, R], timeout_s: float, every_replica: bool = False) -> None:
         self.topic, self.key, self.timeout_s = topic, topic.key(bus.arm_id), timeout_s
-        target = zenoh.QueryTarget.ALL if every_replica else zenoh.QueryTarget.BEST_MATCHING
-        self._querier = bus.session.declare_querier(self.key, timeout=timeout_s, target=target)
+        if every_replica:  # all queryables, and no consolidation: replicas answer on the same key
+            self._querier = bus.session.declare_querier(self.key, timeout=timeout_s, target=zenoh.QueryTarget.ALL,
+                                                        consolidation=zenoh.ConsolidationMode.NONE)
+        else:
+            self._querier = bus.session.declare_querier(self.key, timeout=timeout_s)
 
     def call(self, request: Q) -> R:
         """Send ``request`` and return the first reply."""

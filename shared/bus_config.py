@@ -50,6 +50,8 @@ class BusConfig(BaseModel):
             entries["mode"] = json.dumps(self.mode)
         if "multicast_scouting" in given:
             entries["scouting/multicast/enabled"] = json.dumps(self.multicast_scouting)
+            if not self.multicast_scouting:
+                entries["scouting/delay"] = "0"  # nothing to wait for when nobody is scouted
         # A router only dials out when told to (meshing with other routers), never to the client default.
         dial = "connect" in self.model_fields_set if self.mode == "router" else "connect" in given
         if dial and self.connect:

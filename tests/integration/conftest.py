@@ -104,7 +104,7 @@ def settings_for(cls: type, config: BusConfig, **fields: object):
 
 
 def start_loop_services(start: Callable[..., RunningService], config: BusConfig, dataset: Path,
-                        **agent_fields: object) -> None:
+                        **agent_fields: object) -> list[RunningService]:
     """Plant, mocap, solver and agent (lockstep) on ``config``'s router."""
     from services.agent.service import AgentSettings
     from services.agent.service import run as run_agent
@@ -115,7 +115,7 @@ def start_loop_services(start: Callable[..., RunningService], config: BusConfig,
     from services.solver.service import SolverSettings
     from services.solver.service import run as run_solver
 
-    start(run_plant, settings_for(PlantSettings, config), "plant")
-    start(run_mocap, settings_for(MocapSettings, config), "mocap")
-    start(run_solver, settings_for(SolverSettings, config, dataset=dataset, replica="solver-a"), "solver")
-    start(run_agent, settings_for(AgentSettings, config, **agent_fields), "agent")
+    return [start(run_plant, settings_for(PlantSettings, config), "plant"),
+            start(run_mocap, settings_for(MocapSettings, config), "mocap"),
+            start(run_solver, settings_for(SolverSettings, config, dataset=dataset, replica="solver-a"), "solver"),
+            start(run_agent, settings_for(AgentSettings, config, **agent_fields), "agent")]

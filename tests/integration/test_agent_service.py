@@ -1,0 +1,127 @@
+"""The agent over the bus: no solver, a late solver, bad requests, bad policy files."""
+
+from __future__ import annotations
+
+import threading
+
+import pytest
+
+from services.agent.service import AgentSettings
+from services.agent.service import run as run_agent
+from services.mocap.service import MocapSettings
+from services.mocap.service import run as run_mocap
+from services.plant.service import PlantSettings
+from services.plant.service import run as run_plant
+from shared.bus import Bus
+from shared.codec import RemoteError
+from shared.messages import ArmCommand, EpisodeRequest, PolicyAnnouncement, TipPose
+from shared.remote_solve import answer
+from shared.topics import COMMAND, DECISION, ERRORS, POLICY, POLICY_STATUS, RUN, SOLVE, STATE, TIP
+from tests.integration.conftest import settings_for, start_loop_services
+
+
+@pytest.fixture
+def loop_without_solver(services, bus: Bus, bus_config):
+    services(run_plant, settings_for(PlantSettings, bus_config), "plant")
+    services(run_mocap, settings_for(MocapSettings, bus_config), "mocap")
+    services(run_agent, settings_for(AgentSettings, bus_config, solve_deadline_s=0.3), "agent")
+    bus.wait_alive(["plant", "mocap", "agent"], 30)
+    return bus.client(RUN, 60)
+
+
+def test_without_a_solver_the_agent_holds_and_says_why(loop_without_solver, bus: Bus):
+    decisions = bus.fifo(DECISION)
+    summary = loop_without_solver.call(EpisodeRequest(steps=6))
+    assert (summary.steps, summary.solve_failures, summary.trigger_rate) == (6, 6, 1.0)
+    got = [decisions.recv(5) for _ in range(6)]
+    assert all(d.solve and d.solve_error and "no queryable" in d.solve_error for d in got)
+    assert all(d.motor_steps == (0.0, 0.0, 0.0) for d in got)  # nothing planned: the start command is held
+    assert [d.reason for d in got] == ["empty"] * 6
+
+
+def test_a_late_solve_keeps_the_buffer(services, bus: Bus, bus_config, controller):
+    services(run_plant, settings_for(PlantSettings, bus_config), "plant")
+    services(run_mocap, settings_for(MocapSettings, bus_config), "mocap")
+    services(run_agent, settings_for(AgentSettings, bus_config, solve_deadline_s=0.25), "agent")
+    server = bus.serve(SOLVE)  # a real queryable on the router, answering the third request too late
+    stop = threading.Event()
+
+    def solver() -> None:
+        count = 0
+        while not stop.is_set():
+            request = server.next(0.1)
+            if request is None:
+                continue
+            count += 1
+            reply = answer(controller.solver, request.message, "test-solver")
+            if count == 3:
+                threading.Timer(0.6, request.reply, (reply,)).start()
+            else:
+                request.reply(reply)
+
+    worker = threading.Thread(target=solver, daemon=True)
+    worker.start()
+    bus.wait_alive(["plant", "mocap", "agent"], 30)
+    decisions = bus.fifo(DECISION)
+    try:
+        summary = bus.client(RUN, 60).call(EpisodeRequest(steps=5))
+    finally:
+        stop.set()
+        worker.join(5)
+    got = [decisions.recv(5) for _ in range(5)]
+    assert [d.solve_error is None for d in got] == [True, True, False, True, True]
+    assert "no reply within 0.25 s" in got[2].solve_error
+    assert got[2].buffer_left == got[1].buffer_left - 1  # the buffered input was used
+    assert got[3].reason == "failed"  # the supervisor forces the next solve
+    assert summary.solve_failures == 1
+
+
+def test_bad_episode_request_and_bad_commands_leave_services_running(services, bus: Bus, bus_config, dataset_file):
+    start_loop_services(services, bus_config, dataset_file)
+    bus.wait_alive(["plant", "mocap", "solver", "agent"], 30)
+    run = bus.client(RUN, 60)
+    with pytest.raises(RemoteError) as info:
+        run.call(EpisodeRequest(policy="sometimes"))
+    assert info.value.reply.kind == "input" and info.value.reply.field == "policy"
+    with pytest.raises(RemoteError) as info:
+        run.call(EpisodeRequest(reference="square"))
+    assert info.value.reply.field == "reference"
+
+    plant_errors, states = bus.fifo(ERRORS["plant"]), bus.fifo(STATE)
+    with Bus(bus_config, "replay") as other:
+        other.publisher(COMMAND).put(ArmCommand(step=0, motor_steps=(9000.0, 0.0, 0.0)))  # beyond the actuator
+        other.raw_publisher(bus.key(COMMAND)).put(b'{"step": "zero"}', "application/json;ArmCommand")
+        report = plant_errors.recv(5)
+        assert report.kind == "invalid_command" and "motor_steps" in report.message
+        assert plant_errors.recv(5).kind == "invalid_message"
+    assert states.recv(0.3) is None  # neither produced a measurement
+    assert run.call(EpisodeRequest(steps=3)).steps == 3  # everything still serves
+
+
+def test_bad_policy_files_are_rejected_and_the_old_policy_stays(loop_without_solver, bus: Bus, tmp_path):
+    statuses = bus.fifo(POLICY_STATUS)
+    announce = bus.publisher(POLICY)
+    broken = tmp_path / "broken.zip"
+    broken.write_bytes(b"not a zip archive")
+    from shared.policy_swap import sha256_of
+
+    for path, sha in ((tmp_path / "missing.zip", "0" * 64), (broken, "1" * 64), (broken, sha256_of(broken))):
+        announce.put(PolicyAnnouncement(job_id="j", path=str(path), sha256=sha, algorithm="ppo", rho=0.5, seed=0,
+                                        steps=10))
+    verdicts = [statuses.recv(10) for _ in range(3)]
+    assert [v.accepted for v in verdicts] == [False, False, False]
+    assert "no such file" in verdicts[0].reason and "SHA-256" in verdicts[1].reason
+    assert "broken.zip" in verdicts[2].reason
+    assert {v.active_policy for v in verdicts} == {"periodic"}
+    assert loop_without_solver.call(EpisodeRequest(steps=2)).policy == "periodic"
+
+
+def test_stale_or_foreign_poses_do_not_confuse_lockstep(services, bus: Bus, bus_config, dataset_file):
+    start_loop_services(services, bus_config, dataset_file)
+    bus.wait_alive(["plant", "mocap", "solver", "agent"], 30)
+    with Bus(bus_config, "replay") as other:
+        tips = other.publisher(TIP)
+        for step in range(5):  # poses of some other episode
+            tips.put(TipPose(episode=1, step=step, x_mm=50.0, y_mm=50.0, z_mm=-50.0))
+        summary = bus.client(RUN, 60).call(EpisodeRequest(steps=20, seed=1))
+    assert summary.steps == 20 and summary.solve_failures == 0 and summary.rmse_full_mm < 40

@@ -1,0 +1,150 @@
+"""Every key round-trips through a real router; bad payloads become typed, reported errors."""
+
+from __future__ import annotations
+
+import logging
+
+import pytest
+
+from shared import messages as m
+from shared.bus import Bus
+from shared.codec import MessageError, RemoteError, encoding_of
+from shared.topics import ERRORS, QUERIES, TOPICS, QueryTopic, Topic
+
+EXAMPLES: dict[type[m.Message], m.Message] = {
+    m.TipPose: m.TipPose(episode=7, step=3, frame=11, x_mm=1.25, y_mm=-2.5e-3, z_mm=-92.999999999999, fresh=False),
+    m.ArmCommand: m.ArmCommand(episode=7, step=3, motor_steps=(1020.0, -500.0, -499.0)),
+    m.ArmState: m.ArmState(episode=7, step=3, motor_steps=(1.0, 2.0, 3.0), sim_tip_mm=(0.1, 0.2, -90.3),
+                           fk_branch="warm"),
+    m.TriggerDecision: m.TriggerDecision(episode=7, step=3, policy="threshold:0.235", proposed=False, solve=True,
+                                         reason="horizon", solve_time_s=2.5e-5, solve_error=None, buffer_left=24,
+                                         motor_steps=(1.0, 2.0, 3.0), ref_mm=(34.68, 0.0, -83.73), backend="fast"),
+    m.EpisodeSummary: m.EpisodeSummary(episode=7, policy="periodic", reference="circle", seed=0, rho=0.5,
+                                       clock="lockstep", steps=200, rmse_mm=0.1486, rmse_full_mm=0.42,
+                                       trigger_rate=1.0, decision_time_s=0.01, return_=-219.46, solves=200,
+                                       solve_failures=0, wall_time_s=0.6),
+    m.PolicyStatus: m.PolicyStatus(path="runs/p.zip", accepted=False, active_policy="periodic", reason="no such file"),
+    m.PolicyAnnouncement: m.PolicyAnnouncement(job_id="j1", path="runs/p.zip", sha256="0" * 64, algorithm="ppo",
+                                               rho=0.5, seed=1, steps=1000),
+    m.TrainProgress: m.TrainProgress(job_id="j1", step=500, total_steps=1000, metrics={"return": -180.5}),
+    m.ServiceError: m.ServiceError(service="plant", key="softarm/arm0/plant/command", kind="invalid_command",
+                                   message="motor_steps: out of range"),
+}
+REQUESTS: dict[type[m.Message], m.Message] = {
+    m.ResetRequest: m.ResetRequest(episode=7, seed=3),
+    m.SolveRequest: m.SolveRequest(request_id=1, u_ini_steps=[(0.0, 0.0, 0.0)] * 2, y_ini_mm=[(0.0, 0.0, -93.0)] * 2,
+                                   ref_mm=[(1.0, 2.0, -90.0)] * 3),
+    m.EpisodeRequest: m.EpisodeRequest(policy="periodic", steps=10),
+    m.TrainRequest: m.TrainRequest(algorithm="ppo", rho=1.0, seed=2, steps=2000),
+    m.StatusRequest: m.StatusRequest(),
+}
+REPLIES: dict[type[m.Message], m.Message] = {
+    m.ArmState: EXAMPLES[m.ArmState],
+    m.SolveReply: m.SolveReply(request_id=1, u_steps=[(1.0, 2.0, 3.0)] * 3, y_mm=[(0.0, 0.0, -93.0)] * 3,
+                               active_bounds=0, backend="fast", iterations=0, solve_time_s=2e-5, solver_id="a"),
+    m.EpisodeSummary: EXAMPLES[m.EpisodeSummary],
+    m.TrainAccepted: m.TrainAccepted(job_id="j1", out_dir="runs/train/j1"),
+    m.RecorderStatus: m.RecorderStatus(path="r.mcap", messages=3, per_key={"softarm/arm0/mocap/tip": 3}),
+}
+
+
+def example(topic: Topic) -> m.Message:
+    return EXAMPLES[topic.model]
+
+
+@pytest.mark.parametrize("topic", TOPICS, ids=lambda t: t.path)
+def test_every_topic_round_trips(bus: Bus, topic: Topic) -> None:
+    sub = bus.fifo(topic)
+    bus.publisher(topic).put(example(topic))
+    assert sub.recv(5) == example(topic)
+
+
+@pytest.mark.parametrize("topic", QUERIES, ids=lambda t: t.path)
+def test_every_query_round_trips(bus: Bus, topic: QueryTopic) -> None:
+    server = bus.serve(topic)
+    client = bus.client(topic, 5)
+    replies = []
+
+    import threading
+
+    def answer() -> None:
+        request = server.next(5)
+        replies.append(request.message)
+        request.reply(REPLIES[topic.reply])
+
+    worker = threading.Thread(target=answer)
+    worker.start()
+    assert client.call(REQUESTS[topic.request]) == REPLIES[topic.reply]
+    worker.join(5)
+    assert replies == [REQUESTS[topic.request]]
+
+
+def test_malformed_and_wrong_typed_payloads_are_reported_not_raised(bus: Bus, bus_config, caplog) -> None:
+    from shared.topics import TIP
+
+    errors = bus.fifo(ERRORS["agent"])
+    tips = bus.fifo(TIP)
+    with Bus(bus_config, "mocap") as sender:
+        raw = sender.raw_publisher(bus.key(TIP))
+        raw.put(b"{not json", encoding_of(m.TipPose))
+        raw.put(b'{"x_mm": "far", "y_mm": 0, "z_mm": 0}', encoding_of(m.TipPose))
+        raw.put(m.ArmCommand(step=0, motor_steps=(0, 0, 0)).model_dump_json().encode(), encoding_of(m.ArmCommand))
+        sender.publisher(TIP).put(EXAMPLES[m.TipPose])
+        with caplog.at_level(logging.WARNING, logger="shared.bus"):
+            assert tips.recv(5) == EXAMPLES[m.TipPose]  # the three bad ones were skipped
+    assert tips.invalid == 3
+    reports = [errors.recv(5) for _ in range(3)]
+    assert [r.kind for r in reports] == ["invalid_message"] * 3
+    assert "ArmCommand" in reports[2].message and "x_mm" in reports[1].message
+    assert sum("rejected input" in r.message for r in caplog.records) == 3
+
+
+def test_malformed_request_gets_a_typed_error_reply(bus: Bus, bus_config) -> None:
+    from shared.topics import SOLVE
+
+    server = bus.serve(SOLVE)
+    with Bus(bus_config, "agent") as other:
+        replies = other.session.get(other.key(SOLVE), payload=b'{"request_id": -4}', timeout=5)
+        assert server.next(0.5) is None  # the bad request is answered inside next() and not handed out
+        reply = next(iter(replies))
+    assert reply.err is not None
+    error = m.ErrorReply.model_validate_json(reply.err.payload.to_bytes())
+    assert error.kind == "invalid_request" and "u_ini_steps" in error.message
+
+
+def test_query_without_server_times_out_and_error_reply_raises(bus: Bus) -> None:
+    from shared.topics import RESET
+
+    client = bus.client(RESET, 0.5)
+    with pytest.raises(TimeoutError, match="no queryable"):
+        client.call(REQUESTS[m.ResetRequest])
+    server = bus.serve(RESET)
+    import threading
+
+    threading.Thread(target=lambda: server.next(5).fail("plant", "arm is not homed", "seed")).start()
+    with pytest.raises(RemoteError) as info:
+        client.call(REQUESTS[m.ResetRequest])
+    assert (info.value.reply.kind, info.value.reply.field) == ("plant", "seed")
+
+
+def test_publisher_rejects_the_wrong_model(bus: Bus) -> None:
+    from shared.topics import TIP
+
+    with pytest.raises(TypeError, match="TipPose"):
+        bus.publisher(TIP).put(EXAMPLES[m.ArmCommand])
+
+
+def test_decode_names_the_problem() -> None:
+    from shared.codec import decode
+
+    with pytest.raises(MessageError, match="motor_steps"):
+        decode(m.ArmCommand, b'{"step": 1, "motor_steps": [1, 2]}', "softarm/arm0/plant/command")
+
+
+def test_liveliness_readiness(bus: Bus, bus_config) -> None:
+    with pytest.raises(TimeoutError, match="plant"):
+        bus.wait_alive(["plant"], 0.3)
+    with Bus(bus_config, "plant") as plant:
+        plant.declare_alive()
+        bus.wait_alive(["plant"], 5)
+        assert "plant" in bus.alive()

@@ -1,0 +1,157 @@
+"""Recorder and replay: real MCAP files, one channel per key, byte-identical round trip, crash safety."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from services.recorder.service import RecorderSettings
+from services.recorder.service import run as run_recorder
+from services.replay.service import ReplaySettings
+from services.replay.service import run as run_replay
+from shared.bus import Bus
+from shared.messages import EpisodeRequest, StatusRequest, TipPose
+from shared.recorded_episode import rebuild_episode
+from shared.recording import read_recording, summarize
+from shared.topics import DECISION, EPISODE, RECORDER_STATUS, RUN, STATE, TIP
+from tests.integration.conftest import settings_for, start_loop_services
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def wait_recorded(bus: Bus, count: int, timeout_s: float = 20.0) -> dict[str, int]:
+    """Poll ``recorder/status`` until it has written ``count`` messages."""
+    status = bus.client(RECORDER_STATUS, 2)
+    deadline = time.monotonic() + timeout_s
+    while True:
+        reply = status.call(StatusRequest())
+        if reply.messages >= count or time.monotonic() > deadline:
+            return reply.per_key
+        time.sleep(0.02)
+
+
+@pytest.fixture
+def recorded_episode(services, bus: Bus, bus_config, dataset_file, tmp_path):
+    """A 30-step lockstep episode recorded to MCAP; returns (file, summary)."""
+    path = tmp_path / "episode.mcap"
+    recorder = services(run_recorder, settings_for(RecorderSettings, bus_config, out=path), "recorder")
+    loop = start_loop_services(services, bus_config, dataset_file)
+    bus.wait_alive(["plant", "mocap", "solver", "agent", "recorder"], 30)
+    summaries = bus.fifo(EPISODE)
+    summary = bus.client(RUN, 60).call(EpisodeRequest(policy="threshold:0.3", steps=30, seed=2))
+    assert summaries.recv(5) == summary
+    wait_recorded(bus, 30 * 4 + 2 + 1)  # decision, command, state, tip per step; start state and tip; summary
+    for service in (*loop, recorder):
+        service.stop()
+    return path, summary
+
+
+def test_recording_has_a_channel_per_key_with_json_schemas(recorded_episode):
+    path, summary = recorded_episode
+    recording = read_recording(path)
+    assert recording.complete
+    counts = summarize(recording)["per_key"]
+    assert counts == {"softarm/arm0/agent/decision": 30, "softarm/arm0/agent/episode": 1,
+                      "softarm/arm0/mocap/tip": 31, "softarm/arm0/plant/command": 30, "softarm/arm0/plant/state": 31}
+    from mcap.reader import make_reader
+
+    with path.open("rb") as handle:
+        info = make_reader(handle).get_summary()
+    assert {c.message_encoding for c in info.channels.values()} == {"json"}
+    schemas = {s.name: s for s in info.schemas.values()}
+    assert set(schemas) == {"TriggerDecision", "EpisodeSummary", "TipPose", "ArmCommand", "ArmState"}
+    assert all(s.encoding == "jsonschema" for s in schemas.values())
+    assert "x_mm" in json.loads(schemas["TipPose"].data)["properties"]
+    log, recorded_summary = rebuild_episode(recording)
+    assert recorded_summary == summary
+    metrics = log.metrics()
+    assert metrics["steps"] == 30
+    for key in ("rmse_mm", "rmse_full_mm", "trigger_rate", "return"):
+        assert metrics[key] == pytest.approx(getattr(summary, "return_" if key == "return" else key), abs=1e-12)
+
+
+def test_replay_round_trip_is_byte_identical(recorded_episode, services, bus: Bus, bus_config, tmp_path):
+    path, _ = recorded_episode
+    again = tmp_path / "again.mcap"
+    recorder = services(run_recorder, settings_for(RecorderSettings, bus_config, out=again), "recorder-2")
+    bus.wait_alive(["recorder"], 30)
+    replay = services(run_replay, settings_for(ReplaySettings, bus_config, file=path, speed=0, wait_for=["recorder"]))
+    original = read_recording(path)
+    wait_recorded(bus, len(original.messages))
+    assert replay.stop() == 0
+    recorder.stop()
+    copy = read_recording(again)
+    assert [(m.key, m.data) for m in copy.messages] == [(m.key, m.data) for m in original.messages]
+    assert summarize(copy)["per_key"] == summarize(original)["per_key"]
+
+
+def test_replay_selected_keys_in_real_time_drives_a_subscriber(recorded_episode, services, bus: Bus, bus_config):
+    path, _ = recorded_episode
+    tips = bus.fifo(TIP)
+    states = bus.fifo(STATE)
+    start = time.monotonic()
+    replay = services(run_replay, settings_for(ReplaySettings, bus_config, file=path, speed=20.0,
+                                               keys=["softarm/*/mocap/**"]))
+    got = [tips.recv(5) for _ in range(31)]
+    assert replay.stop() == 0
+    recorded = [m for m in read_recording(path).messages if m.key.endswith("mocap/tip")]
+    assert [TipPose.model_validate_json(m.data) for m in recorded] == got
+    span_s = (recorded[-1].log_time_ns - recorded[0].log_time_ns) / 1e9
+    assert time.monotonic() - start >= span_s / 20 * 0.9  # paced, not dumped
+    assert states.recv(0.2) is None  # keys outside the selection stay quiet
+
+
+def _recorder_process(endpoint: str, out: Path, *extra: str) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, "-m", "services.recorder", "--connect", endpoint, "--out", str(out),
+                             "--flush-interval-s", "0.1", *extra], cwd=ROOT, stderr=subprocess.PIPE, text=True)
+
+
+@pytest.mark.parametrize("how", ["sigterm", "sigkill"])
+def test_recorder_process_finishes_on_sigterm_and_loses_little_when_killed(endpoint, bus: Bus, tmp_path, how):
+    out = tmp_path / f"{how}.mcap"
+    process = _recorder_process(endpoint, out)
+    try:
+        bus.wait_alive(["recorder"], 30)
+        tips = bus.publisher(TIP, express=False, block=True)
+        for frame in range(500):
+            tips.put(TipPose(frame=frame, x_mm=frame * 1e-3, y_mm=0.0, z_mm=-93.0))
+        bus.publisher(DECISION)  # declared, never used: no channel appears for it
+        assert wait_recorded(bus, 500) == {"softarm/arm0/mocap/tip": 500}
+        time.sleep(0.4)  # a few flush intervals: everything is on disk
+        os.kill(process.pid, signal.SIGTERM if how == "sigterm" else signal.SIGKILL)
+        process.wait(15)
+    finally:
+        if process.poll() is None:
+            process.kill()
+            process.wait()
+    recording = read_recording(out)
+    assert len(recording.messages) == 500
+    assert [TipPose.model_validate_json(m.data).frame for m in recording.messages] == list(range(500))
+    assert recording.complete is (how == "sigterm")
+    assert process.returncode == (0 if how == "sigterm" else -signal.SIGKILL)
+
+
+def test_unknown_keys_are_reported_and_not_recorded(services, bus: Bus, bus_config, tmp_path):
+    from shared.topics import ERRORS
+
+    out = tmp_path / "unknown.mcap"
+    recorder = services(run_recorder, settings_for(RecorderSettings, bus_config, out=out), "recorder")
+    bus.wait_alive(["recorder"], 30)
+    errors = bus.fifo(ERRORS["recorder"])
+    with Bus(bus_config, "replay") as other:
+        other.raw_publisher("softarm/arm0/plant/temperature").put(b'{"celsius": 21}', "application/json")
+        other.raw_publisher("softarm/arm0/plant/temperature").put(b'{"celsius": 22}', "application/json")
+        other.publisher(TIP).put(TipPose(x_mm=0.0, y_mm=0.0, z_mm=-93.0))
+        assert errors.recv(5).kind == "unknown_key"
+        counts = wait_recorded(bus, 2)
+    assert counts == {"softarm/arm0/mocap/tip": 1, "softarm/arm0/recorder/error": 1}
+    assert bus.client(RECORDER_STATUS, 2).call(StatusRequest()).unknown_keys == 2
+    recorder.stop()
+    assert sorted(read_recording(out).keys()) == ["softarm/arm0/mocap/tip", "softarm/arm0/recorder/error"]
