@@ -37,9 +37,13 @@ RAW_BOUND_MM = 1000.0  # |e| and |de| cannot exceed the workspace size (~200 mm)
 FORCED = frozenset({Reason.EMPTY, Reason.HORIZON, Reason.FAILED})
 
 
-@functools.lru_cache(maxsize=4)
 def default_controller(data_seed: int = 0) -> Controller:
-    """The paper's controller on a fresh ramp-and-hold data set, built once per process."""
+    """The paper's controller on a fresh ramp-and-hold data set, built once per process and seed."""
+    return _controller(int(data_seed))
+
+
+@functools.lru_cache(maxsize=4)
+def _controller(data_seed: int) -> Controller:
     return build_controller(load_dataset(None, data_seed))
 
 

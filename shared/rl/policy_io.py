@@ -115,4 +115,6 @@ def learned(model, meta: dict[str, Any], name: str) -> LearnedPolicy:
 def load_policy(path: Path) -> LearnedPolicy:
     """A trained policy file as a :class:`LearnedPolicy`; :class:`InputError` naming the file otherwise."""
     model, meta = load_model(path)
-    return learned(model, meta, f"{meta['algo']}:{Path(path).stem}")
+    path = Path(path)
+    label = path.parent.name if path.stem in ("policy", "final") and path.parent.name else path.stem
+    return learned(model, meta, f"{meta['algo']}:{label}")

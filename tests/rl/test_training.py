@@ -84,7 +84,7 @@ def test_cli_train_then_evaluate(tmp_path, capsys) -> None:
                  "--out", str(out)]) == 0
     assert main(["-q", "evaluate", "--policy", str(out / "policy.zip"), "--steps", "60", "--json"]) == 0
     record = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
-    assert record["policy"] == "a2c:policy" and record["steps"] == 60 and 0 < record["trigger_rate"] <= 1
+    assert record["policy"] == "a2c:run" and record["steps"] == 60 and 0 < record["trigger_rate"] <= 1
 
 
 @pytest.mark.parametrize("argv, needle", [
