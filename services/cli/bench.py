@@ -57,7 +57,7 @@ def cmd_bench_train(args: argparse.Namespace) -> int:
     """Steps per second of one RL training run (default: PPO, 50k steps) and where the time goes."""
     from services.cli.bench_train import bench_train
     from services.cli.train import check_rho
-    from shared.rl.agents import check_algo
+    from shared.rl.config import check_algo
 
     record = bench_train(check_algo(args.algo), steps=args.steps, rho=check_rho(args.rho), seed=args.seed,
                          ablation_steps=args.ablation)

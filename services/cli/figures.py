@@ -23,8 +23,6 @@ from services.cli.provenance import provenance
 from shared.arm.params import ArmParams
 from shared.errors import InputError
 from shared.references import circle, multistep
-from shared.rl.env import default_controller
-from shared.rl.policy_io import load_policy
 from shared.trigger.policies import PeriodicPolicy, ThresholdPolicy
 
 RUN_NAME = re.compile(r"^(dqn|a2c|ppo)_rho([0-9.]+)_seed(\d+)$")
@@ -51,6 +49,9 @@ def _source(args: argparse.Namespace) -> dict[tuple[str, float, int], Path]:
 
 def cmd_figures(args: argparse.Namespace) -> int:
     """Write the RL figures (see the module docstring) from PPO runs and all training curves."""
+    from shared.rl.env import default_controller
+    from shared.rl.policy_io import load_policy
+
     runs = _source(args)
     seeds = parse_seeds(args.eval_seeds)
     controller = default_controller(args.data_seed)

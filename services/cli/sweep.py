@@ -22,8 +22,7 @@ from services.cli.options import parse_seeds
 from services.cli.provenance import provenance
 from services.cli.train import add_train_options, check_rho
 from shared.errors import EtdeepcError, InputError
-from shared.rl.agents import check_algo
-from shared.rl.config import validated
+from shared.rl.config import check_algo, validated
 
 log = logging.getLogger(__name__)
 

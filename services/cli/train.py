@@ -10,8 +10,7 @@ from pathlib import Path
 from tqdm import tqdm
 
 from shared.errors import InputError
-from shared.rl.agents import check_algo, hyperparameters
-from shared.rl.config import validated
+from shared.rl.config import check_algo, validated
 
 
 def check_rho(rho: float) -> float:
@@ -36,6 +35,8 @@ def config_from_args(args: argparse.Namespace):
               "randomisation": {"enabled": args.randomise}, "normalisation": {"enabled": args.normalise},
               "selection": args.selection, "hyper": hyper, "data_seed": args.data_seed}
     config = validated(TrainConfig, fields)
+    from shared.rl.agents import hyperparameters
+
     hyperparameters(config.algo, config.hyper)  # names a misspelt override before any work
     return config
 

@@ -17,11 +17,12 @@ from stable_baselines3 import DQN
 from stable_baselines3.common.base_class import BaseAlgorithm
 
 from shared.errors import InputError
-from shared.rl.config import validated
+from shared.rl.config import ALGOS, Algo, check_algo, validated
 from shared.rl.split_rate import SplitRateA2C, SplitRatePolicy, SplitRatePPO
 
-ALGOS = ("dqn", "a2c", "ppo")
-Algo = Literal["dqn", "a2c", "ppo"]
+__all__ = ["ALGOS", "ALGO_CLASSES", "HYPER", "A2CHyper", "Algo", "DQNHyper", "PPOHyper", "check_algo",
+           "hyperparameters", "make_model"]
+
 
 
 class _Hyper(BaseModel):
@@ -76,13 +77,6 @@ class DQNHyper(_Hyper):
 
 HYPER: dict[str, type[_Hyper]] = {"dqn": DQNHyper, "a2c": A2CHyper, "ppo": PPOHyper}
 ALGO_CLASSES: dict[str, type[BaseAlgorithm]] = {"dqn": DQN, "a2c": SplitRateA2C, "ppo": SplitRatePPO}
-
-
-def check_algo(algo: str) -> str:
-    """``algo`` if it is one of dqn, a2c, ppo; else a one-line :class:`InputError` naming it."""
-    if algo not in ALGOS:
-        raise InputError("algo", f"unknown algorithm {algo!r}; choose one of {', '.join(ALGOS)}")
-    return algo
 
 
 def hyperparameters(algo: str, overrides: dict | None = None) -> _Hyper:

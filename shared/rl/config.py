@@ -15,6 +15,15 @@ from shared.references import EPISODE_STEPS
 
 Range = tuple[float, float]
 M = TypeVar("M", bound=BaseModel)
+ALGOS = ("dqn", "a2c", "ppo")
+Algo = Literal["dqn", "a2c", "ppo"]
+
+
+def check_algo(algo: str) -> str:
+    """``algo`` if it is one of dqn, a2c, ppo; else a one-line :class:`InputError` naming it."""
+    if algo not in ALGOS:
+        raise InputError("algo", f"unknown algorithm {algo!r}; choose one of {', '.join(ALGOS)}")
+    return algo
 
 
 class _Frozen(BaseModel):

@@ -111,3 +111,20 @@ def test_incompatible_or_foreign_policy_files_are_named(tmp_path, capsys) -> Non
     assert main(["evaluate", "--policy", str(foreign)]) == 2
     err = capsys.readouterr().err.strip()
     assert str(foreign) in err and len(err.splitlines()) == 1
+
+
+def test_normalised_randomised_curriculum_run_applies_its_scales_when_loaded(tmp_path) -> None:
+    config = TrainConfig(algo="ppo", rho=1.0, steps=400, selection="last", reference={"kind": "curriculum"},
+                         randomisation={"enabled": True}, normalisation={"enabled": True})
+    policy_path = run_training(config, tmp_path)
+    model, meta = load_model(policy_path)
+    assert meta["scales"]["stage_cost"] > 0 and meta["env"]["randomisation"]["enabled"]
+    # On the nominal twin the loaded policy, fed raw errors, acts as the network on scaled ones.
+    env = SoftArmTriggerEnv({"rho": 1.0, "normalisation": {"enabled": True}})
+    policy = load_policy(policy_path)
+    scaled, _ = env.reset(seed=0)
+    for _ in range(60):
+        raw = env.loop.observation
+        expected = int(model.predict(scaled, deterministic=True)[0])
+        assert int(policy.propose(raw)) == expected
+        scaled = env.step(expected)[0]
