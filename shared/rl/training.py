@@ -106,7 +106,8 @@ def run_training(config: TrainConfig, out_dir: Path, on_progress: Callable[[int,
         config: the run.
         out_dir: output directory (created).
         on_progress: called with (steps done, steps total) every 100 steps.
-        solve: replaces the in-process DeePC solver call (``Solver.solve`` without ``want_g``).
+        solve: replaces the in-process DeePC solver call (``Solver.solve`` without ``want_g``) in the
+            training and validation episodes (normalisation calibration stays in-process).
         timings: filled with where the wall time went (env, rollouts, updates, validation).
     """
     out_dir = Path(out_dir)

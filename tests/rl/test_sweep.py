@@ -23,7 +23,7 @@ def test_tiny_sweep_writes_table_and_resumes(tmp_path, capsys) -> None:
     assert sum(m.startswith("Threshold") for m, _ in methods) == 2
     assert record["provenance"]["git_revision"] and record["failures"] == []
     assert "PPO rho=1.0 <= 40 % triggers, RMSE <= 0.35 mm" in record["checks"]
-    rows = list(csv.DictReader((tmp_path / "table1.csv").open()))
+    rows = list(csv.DictReader((tmp_path / "table1.csv").read_text().splitlines()))
     assert rows[0]["paper_trigger_pct_mean"] == "44.4" and float(rows[0]["trigger_pct_mean"]) > 0
     assert "| PPO | 0.5 |" in (tmp_path / "table1.md").read_text()
     stamp = (tmp_path / "runs" / "ppo_rho0.5_seed0" / "result.json").stat().st_mtime_ns

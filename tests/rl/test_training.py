@@ -65,17 +65,18 @@ def test_run_training_writes_policy_curve_and_provenance(tmp_path) -> None:
     policy = run_training(config, tmp_path, on_progress=lambda done, total: progress.append((done, total)))
     assert policy == tmp_path / "policy.zip" and (tmp_path / "final.zip").is_file()
     assert progress[-1] == (600, 600)
-    rows = list(csv.DictReader((tmp_path / "curve.csv").open()))
+    rows = list(csv.DictReader((tmp_path / "curve.csv").read_text().splitlines()))
     assert [int(r["episode"]) for r in rows] == [1, 2, 3] and all(r["val_score"] for r in rows)
     record = json.loads((tmp_path / "config.json").read_text())
     assert record["config"]["algo"] == "ppo" and record["seed"] == 0
     assert record["hyperparameters"]["critic_lr"] == 1e-2
     assert record["provenance"]["git_revision"] and "stable-baselines3" in record["provenance"]["versions"]
     assert "circle" not in json.dumps(record["validation_references"]).replace("circle_", "")
-    assert record["selected"]["checkpoint"] if "checkpoint" in record["selected"] else record["selected"]["episode"]
+    assert record["selected"]["episode"] in (1, 2, 3) and "val_score" in record["selected"]
     with zipfile.ZipFile(policy) as archive:
         meta = json.loads(archive.read("etdeepc.json"))
-    assert meta["algo"] == "ppo" and meta["rho"] == 1.0
+    assert meta["algo"] == "ppo" and meta["rho"] == 1.0 and meta["checkpoint"] == "validation"
+    assert meta["episode"] == record["selected"]["episode"]
 
 
 def test_cli_train_then_evaluate(tmp_path, capsys) -> None:
