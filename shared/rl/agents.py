@@ -46,6 +46,7 @@ class PPOHyper(_Hyper):
     normalize_advantage: bool = Field(False, description="advantage normalisation (off in the reference)")
     max_grad_norm: float | None = Field(None, gt=0, description="gradient-norm clip; None = none (reference)")
     fast_rollout: bool = Field(True, description="lean rollout forward, same law as SB3's (speed only)")
+    ortho_init: bool = Field(True, description="SB3's orthogonal init (False: PyTorch's default, as the reference)")
 
 
 class A2CHyper(_Hyper):
@@ -60,6 +61,7 @@ class A2CHyper(_Hyper):
     max_grad_norm: float | None = Field(0.5, gt=0, description="gradient-norm clip")
     optimizer: Literal["adam", "rmsprop"] = Field("adam", description="adam as the reference (SB3's default: rmsprop)")
     fast_rollout: bool = Field(True, description="lean rollout forward, same law as SB3's (speed only)")
+    ortho_init: bool = Field(True, description="SB3's orthogonal init (False: PyTorch's default, as the reference)")
 
 
 class DQNHyper(_Hyper):
@@ -103,7 +105,8 @@ def make_model(algo: str, env, hyper: _Hyper, seed: int, verbose: int = 0) -> Ba
                    exploration_final_eps=hyper.epsilon, max_grad_norm=_clip(hyper.max_grad_norm),
                    policy_kwargs={"net_arch": [hyper.hidden], "activation_fn": th.nn.ReLU}, **common)
     policy_kwargs = {"net_arch": {"pi": [hyper.hidden], "vf": [hyper.hidden]}, "activation_fn": th.nn.ReLU,
-                     "actor_lr": hyper.actor_lr, "critic_lr": hyper.critic_lr, "fast_rollout": hyper.fast_rollout}
+                     "actor_lr": hyper.actor_lr, "critic_lr": hyper.critic_lr, "fast_rollout": hyper.fast_rollout,
+                     "ortho_init": hyper.ortho_init}
     if isinstance(hyper, PPOHyper):
         return SplitRatePPO(SplitRatePolicy, env, learning_rate=hyper.actor_lr, n_steps=hyper.n_steps,
                             batch_size=hyper.batch_size, n_epochs=hyper.n_epochs, gae_lambda=hyper.gae_lambda,

@@ -5,6 +5,7 @@ from __future__ import annotations
 import csv
 import json
 import zipfile
+from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
@@ -129,3 +130,10 @@ def test_normalised_randomised_curriculum_run_applies_its_scales_when_loaded(tmp
         expected = int(model.predict(scaled, deterministic=True)[0])
         assert int(policy.propose(raw)) == expected
         scaled = env.step(expected)[0]
+
+
+@pytest.mark.parametrize("folder, rho, max_rate", [("ppo_rho0.5_seed0", 0.5, 0.7), ("ppo_rho1_seed0", 1.0, 0.5)])
+def test_committed_models_load_and_trigger_sparsely(controller, folder, rho, max_rate) -> None:
+    policy = load_policy(Path(__file__).parents[2] / "models" / folder / "policy.zip")
+    metrics = episode(controller, policy, circle(ArmParams()), 0, rho).metrics()
+    assert 0.2 < metrics["trigger_rate"] < max_rate and metrics["rmse_mm"] < 0.35
