@@ -15,13 +15,13 @@ from shared.validate import finite_array
 
 def vec3(values: np.ndarray) -> Vec3:
     """A (3,) array as a tuple of Python floats (exact)."""
-    x, y, z = (float(v) for v in values)
+    x, y, z = np.asarray(values, dtype=float).tolist()
     return (x, y, z)
 
 
 def rows(values: np.ndarray) -> list[Vec3]:
-    """A (n, 3) array as a list of 3-tuples (exact)."""
-    return [vec3(row) for row in np.asarray(values, dtype=float)]
+    """A (n, 3) array as rows of Python floats (exact; the message model makes them 3-tuples)."""
+    return np.asarray(values, dtype=float).tolist()
 
 
 def solve_request(u_ini: np.ndarray, y_ini: np.ndarray, ref: np.ndarray, request_id: int) -> SolveRequest:

@@ -1,4 +1,4 @@
-"""`etdeepc bench solver|arm|episode|train`: benchmarks of the real code paths, printed as JSON."""
+"""`etdeepc bench solver|arm|episode|train|loop|recorder`: benchmarks of the real code paths, printed as JSON."""
 
 from __future__ import annotations
 
@@ -65,6 +65,22 @@ def cmd_bench_train(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_bench_loop(args: argparse.Namespace) -> int:
+    """Pose -> decision -> (solve) -> command round trip through the real agent and solver processes."""
+    from services.cli.bench_loop import bench_loop
+
+    _report(bench_loop(args.steps, args.policy, args.backend), args)
+    return 0
+
+
+def cmd_bench_recorder(args: argparse.Namespace) -> int:
+    """Sustained write rate of the recorder process and messages lost."""
+    from services.cli.bench_recorder import bench_recorder
+
+    _report(bench_recorder(args.messages), args)
+    return 0
+
+
 def _report(record: dict, args: argparse.Namespace) -> None:
     if args.json:
         emit_json(record | {"provenance": provenance()})
@@ -107,3 +123,14 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="also time STEPS-step runs with SB3's rollout forward and with 2 torch threads")
     p.add_argument("--json", action="store_true", help="print one JSON object on the last line")
     p.set_defaults(func=cmd_bench_train)
+    p = targets.add_parser("loop", help="distributed loop round trip over the router",
+                           description=cmd_bench_loop.__doc__)
+    p.add_argument("--steps", type=int, default=1000, help="control steps timed (default 1000)")
+    p.add_argument("--policy", default="periodic", help="trigger policy of the agent (default periodic)")
+    p.add_argument("--backend", choices=("fast", "clarabel"), default="fast", help="solver backend (default fast)")
+    p.add_argument("--json", action="store_true", help="print one JSON object on the last line")
+    p.set_defaults(func=cmd_bench_loop)
+    p = targets.add_parser("recorder", help="recorder write rate and loss", description=cmd_bench_recorder.__doc__)
+    p.add_argument("--messages", type=int, default=100_000, help="messages to publish (default 100000)")
+    p.add_argument("--json", action="store_true", help="print one JSON object on the last line")
+    p.set_defaults(func=cmd_bench_recorder)

@@ -1,0 +1,107 @@
+"""`etdeepc bench loop`: pose -> decision -> (solve) -> command round trip over the router.
+
+An embedded router on loopback; the solver and the agent run as their own processes; this process
+stands in for plant and mocap (it declares their liveliness tokens, answers ``plant/reset`` and
+steps the twin on each command). The timed span starts when a tip pose is published and ends when
+the command it causes arrives, so it holds the agent's policy, supervisor, the solver query (two
+router round trips) and the command; the twin's step is outside it.
+"""
+
+from __future__ import annotations
+
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+from services.cli.processes import ProcessGroup
+from services.cli.up import free_endpoint
+from shared.arm.params import ArmParams
+from shared.arm.twin import SimArm
+from shared.bus import Bus, Request, open_router
+from shared.bus_config import BusConfig
+from shared.errors import EtdeepcError
+from shared.messages import ArmState, EpisodeRequest, ResetRequest, TipPose
+from shared.topics import COMMAND, RESET, RUN, TIP
+from shared.wire import vec3
+
+
+class TwinStandIn:
+    """Plant and mocap in one: reset on request, one tip pose per command, time stamps kept."""
+
+    def __init__(self, bus: Bus) -> None:
+        self.arm = SimArm(ArmParams(), seed=0)
+        self.poses = bus.publisher(TIP)
+        self.commands = bus.fifo(COMMAND)
+        self.episode = 0
+        self.published_at: dict[int, float] = {}
+        self.latency_s: list[float] = []
+
+    def reset(self, request: Request[ResetRequest, ArmState]) -> None:
+        start = self.arm.reset(request.message.seed)
+        self.episode = request.message.episode
+        request.reply(ArmState(episode=self.episode, step=-1, motor_steps=(0.0, 0.0, 0.0),
+                               sim_tip_mm=vec3(start.tip_mm)))
+        self._publish(-1, start.tip_mm)
+
+    def _publish(self, step: int, tip: np.ndarray) -> None:
+        pose = TipPose(episode=self.episode, step=step, x_mm=float(tip[0]), y_mm=float(tip[1]), z_mm=float(tip[2]))
+        self.published_at[step] = time.perf_counter()
+        self.poses.put(pose)
+
+    def serve(self, steps: int, stop: threading.Event) -> None:
+        """Answer ``steps`` commands (the round trip is timed from pose t-1 to command t)."""
+        for _ in range(steps):
+            command = None
+            while command is None and not stop.is_set():
+                command = self.commands.recv(0.2)
+            if command is None:
+                return
+            arrived = time.perf_counter()
+            self.latency_s.append(arrived - self.published_at[command.step - 1])
+            measured = self.arm.step(np.asarray(command.motor_steps))
+            self._publish(command.step, measured.tip_mm)
+
+
+def bench_loop(steps: int = 1000, policy: str = "periodic", backend: str = "fast", warmup: int = 20) -> dict:
+    """Run one episode of ``steps`` through the real agent and solver; latency percentiles in ms."""
+    endpoint = free_endpoint()
+    with tempfile.TemporaryDirectory(prefix="etdeepc-bench-") as tmp, open_router([endpoint]) as router, \
+            ProcessGroup(Path(tmp)) as group:
+        bus_args = ["--connect", endpoint, "--log-level", "WARNING"]
+        group.start("solver", "services.solver", [*bus_args, "--backend", backend, "--replica", "bench"])
+        group.start("agent", "services.agent", [*bus_args, "--policy", policy, "--solve-deadline-s", "2"])
+        with Bus(BusConfig(connect=[endpoint]), "plant") as bus:
+            twin = TwinStandIn(bus)
+            stop = threading.Event()
+            resets = bus.serve(RESET)
+            threading.Thread(target=lambda: [twin.reset(r) for r in iter(lambda: resets.next(None), None)],
+                             daemon=True).start()
+            bus.declare_alive()
+            router.wait_alive(["agent", "solver"], 120)
+            group.check()
+            result: dict[str, object] = {}
+
+            def run() -> None:
+                try:
+                    result["summary"] = router.client(RUN, 600).call(EpisodeRequest(steps=steps, seed=0))
+                except (EtdeepcError, TimeoutError) as exc:
+                    result["error"] = exc
+
+            episode = threading.Thread(target=run, daemon=True)
+            episode.start()
+            twin.serve(steps, stop)
+            episode.join(60)
+            stop.set()
+        group.stop_all(["agent", "solver"])
+    if "error" in result:
+        raise EtdeepcError(f"bench episode failed: {result['error']}")
+    summary = result["summary"]
+    ms = np.asarray(twin.latency_s[warmup:]) * 1e3
+    return {"p50_ms": float(np.percentile(ms, 50)), "p99_ms": float(np.percentile(ms, 99)), "steps": int(len(ms)),
+            "mean_ms": float(ms.mean()), "max_ms": float(ms.max()), "warmup_steps": warmup, "policy": policy,
+            "backend": backend, "trigger_rate": summary.trigger_rate,
+            "solve_round_trip_mean_ms": 1e3 * summary.decision_time_s / max(summary.solves, 1),
+            "endpoint": "tcp loopback, client sessions through one router"}

@@ -1,0 +1,96 @@
+"""Child processes of ``etdeepc up`` and the benchmarks: started, watched, and always stopped.
+
+Each child gets its own session (a Ctrl-C reaches only the parent, which then stops the children
+in order) and, on Linux, a parent-death signal, so even a parent killed outright leaves nothing
+running. Output goes to one log file per child.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import ctypes
+import logging
+import signal
+import subprocess
+import sys
+from pathlib import Path
+
+from shared.errors import EtdeepcError
+
+log = logging.getLogger(__name__)
+
+_PR_SET_PDEATHSIG = 1
+
+
+def _die_with_parent() -> None:  # runs in the child between fork and exec
+    with contextlib.suppress(OSError, AttributeError):  # elsewhere the parent's own clean-up still applies
+        ctypes.CDLL(None, use_errno=True).prctl(_PR_SET_PDEATHSIG, signal.SIGTERM)
+
+
+class ChildExitedError(EtdeepcError):
+    """A child process ended while it should be running."""
+
+
+class ProcessGroup:
+    """Named child processes; use as a context manager (leaving it stops every child).
+
+    Args:
+        log_dir: where ``<name>.log`` files go.
+        grace_s: how long a child may take after SIGTERM before it is killed.
+    """
+
+    def __init__(self, log_dir: Path, grace_s: float = 10.0) -> None:
+        self.log_dir = Path(log_dir)
+        self.log_dir.mkdir(parents=True, exist_ok=True)
+        self.grace_s = grace_s
+        self.children: dict[str, subprocess.Popen] = {}
+        self.exit_codes: dict[str, int] = {}
+
+    def __enter__(self) -> ProcessGroup:
+        return self
+
+    def __exit__(self, *_exc: object) -> None:
+        self.stop_all()
+
+    def start(self, name: str, module: str, args: list[str], cwd: Path | None = None) -> subprocess.Popen:
+        """``python -m <module> <args>`` as child ``name``."""
+        with (self.log_dir / f"{name}.log").open("w") as out:
+            child = subprocess.Popen([sys.executable, "-m", module, *args], stdout=out, stderr=subprocess.STDOUT,
+                                     stdin=subprocess.DEVNULL, cwd=cwd, start_new_session=True,
+                                     preexec_fn=_die_with_parent if sys.platform.startswith("linux") else None)
+        self.children[name] = child
+        log.debug("started %s (pid %d)", name, child.pid)
+        return child
+
+    def check(self) -> None:
+        """Raise :class:`ChildExitedError` if any child has ended, with the end of its log."""
+        for name, child in self.children.items():
+            code = child.poll()
+            if code is not None:
+                raise ChildExitedError(f"{name} exited with status {code}:\n{self.log_tail(name)}")
+
+    def log_tail(self, name: str, lines: int = 15) -> str:
+        """The last lines of a child's log."""
+        path = self.log_dir / f"{name}.log"
+        return "\n".join(path.read_text(errors="replace").splitlines()[-lines:]) if path.exists() else ""
+
+    def stop(self, name: str) -> int:
+        """SIGTERM, wait up to ``grace_s``, then SIGKILL; returns the exit status."""
+        child = self.children.pop(name)
+        if child.poll() is None:
+            child.send_signal(signal.SIGTERM)
+            try:
+                child.wait(self.grace_s)
+            except subprocess.TimeoutExpired:
+                log.warning("%s did not stop within %.0f s: killing it", name, self.grace_s)
+                child.kill()
+                child.wait()
+        self.exit_codes[name] = child.returncode
+        return child.returncode
+
+    def stop_all(self, order: list[str] | None = None) -> dict[str, int]:
+        """Stop the children named in ``order`` first, in that order, then the rest."""
+        for name in [*(order or []), *list(self.children)]:
+            if name in self.children:
+                self.stop(name)
+        return dict(self.exit_codes)

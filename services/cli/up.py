@@ -1,0 +1,192 @@
+"""`etdeepc up`: the whole distributed system on this machine, one episode, then everything stops.
+
+An embedded Zenoh router (a Python session in router mode) listens on a free loopback port; the
+plant, mocap, solver, agent, recorder and (when the RL stack is installed) trainer run as their
+own processes connected to it. Once every liveliness token is present, the circle runs (lockstep
+by default, so the result equals ``etdeepc evaluate`` for the same seed and policy), the recorder
+finishes its MCAP file, the tracking plot is drawn from the recording, and the metrics are printed
+with the keys of ``evaluate --json`` plus ``mcap``. Every child is stopped on success, error,
+Ctrl-C or SIGTERM.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import json
+import logging
+import signal
+import threading
+import time
+from datetime import UTC, datetime
+from pathlib import Path
+
+from services.cli.evaluate import REPORTED
+from services.cli.options import emit_json
+from services.cli.processes import ProcessGroup
+from services.cli.provenance import provenance
+from shared.bus import Bus, open_router
+from shared.errors import EtdeepcError
+from shared.messages import EpisodeRequest, EpisodeSummary
+from shared.topics import RUN
+
+log = logging.getLogger(__name__)
+
+STOP_ORDER = ["agent", "trainer", "solver", "mocap", "plant", "recorder"]  # the recorder last: it sees everything
+
+
+def free_endpoint() -> str:
+    """tcp/127.0.0.1:<a free port>."""
+    import socket
+
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return f"tcp/127.0.0.1:{sock.getsockname()[1]}"
+
+
+def service_args(args: argparse.Namespace, endpoint: str, run_dir: Path) -> dict[str, list[str]]:
+    """Command line of every service."""
+    bus = ["--connect", endpoint, "--mode", "client", "--log-level", "INFO"]
+    data = ["--dataset", str(args.dataset)] if args.dataset else ["--data-seed", str(args.data_seed)]
+    clock = ["--clock", args.clock, "--rate-hz", str(args.rate_hz)]
+    children = {
+        "recorder": [*bus, "--out", str(run_dir / "recording.mcap")],
+        "plant": [*bus, *clock],
+        "mocap": bus,
+        "solver": [*bus, *data, "--backend", args.backend, "--replica", "solver-0"],
+        "agent": [*bus, *clock, "--policy", args.policy, "--solve-deadline-s", str(args.solve_deadline_s)],
+    }
+    if args.trainer and importlib.util.find_spec("shared.rl.training") is not None:
+        children["trainer"] = [*bus, "--out-dir", str(run_dir / "training")]
+    return children
+
+
+def _wait_ready(router: Bus, group: ProcessGroup, names: list[str], timeout_s: float) -> None:
+    deadline = time.monotonic() + timeout_s
+    while True:
+        group.check()
+        try:
+            router.wait_alive(names, min(1.0, max(0.05, deadline - time.monotonic())))
+            return
+        except TimeoutError:
+            if time.monotonic() > deadline:
+                raise
+
+
+def _episode(router: Bus, group: ProcessGroup, request: EpisodeRequest, timeout_s: float) -> EpisodeSummary:
+    """Ask the agent for the episode; the query runs in a helper thread so Ctrl-C stays responsive."""
+    result: dict[str, object] = {}
+
+    def call() -> None:
+        try:
+            result["summary"] = router.client(RUN, timeout_s).call(request)
+        except (EtdeepcError, TimeoutError) as exc:
+            result["error"] = exc
+
+    worker = threading.Thread(target=call, daemon=True, name="episode")
+    worker.start()
+    while worker.is_alive():
+        worker.join(0.2)
+        group.check()
+    if "error" in result:
+        raise result["error"]  # type: ignore[misc]
+    return result["summary"]  # type: ignore[return-value]
+
+
+def run_up(args: argparse.Namespace) -> dict:
+    """Start, run one episode, stop; returns the result record."""
+    start = time.perf_counter()
+    run_dir = args.out_dir or Path("runs") / f"up-{datetime.now(UTC).strftime('%Y%m%dT%H%M%SZ')}"
+    run_dir.mkdir(parents=True, exist_ok=True)
+    endpoint = free_endpoint()
+    request = EpisodeRequest(policy=args.policy, reference=args.reference, steps=args.steps, seed=args.seed,
+                             rho=args.rho)
+    children = service_args(args, endpoint, run_dir)
+    with open_router([endpoint]) as router, ProcessGroup(run_dir / "logs") as group:
+        for name, argv in children.items():
+            group.start(name, f"services.{name}", argv)
+        (run_dir / "services.json").write_text(json.dumps(
+            {"endpoint": endpoint, "pids": {name: child.pid for name, child in group.children.items()}}, indent=2))
+        try:
+            _wait_ready(router, group, list(children), args.start_timeout_s)
+        except TimeoutError as exc:
+            raise EtdeepcError(f"services did not start: {exc} (logs in {run_dir / 'logs'})") from None
+        ready_s = time.perf_counter() - start
+        log.info("all %d services alive after %.1f s; running the episode", len(children), ready_s)
+        summary = _episode(router, group, request, args.episode_timeout_s)
+        exit_codes = group.stop_all(STOP_ORDER)
+    bad = {name: code for name, code in exit_codes.items() if code != 0}
+    if bad:
+        log.warning("services ended with non-zero status: %s (logs in %s)", bad, run_dir / "logs")
+    return _report(args, summary, run_dir, exit_codes, ready_s, time.perf_counter() - start)
+
+
+def _report(args: argparse.Namespace, summary: EpisodeSummary, run_dir: Path, exit_codes: dict[str, int],
+            ready_s: float, wall_s: float) -> dict:
+    from services.cli.plots import plot_episodes
+    from shared.recorded_episode import rebuild_episode
+    from shared.recording import read_recording, summarize
+
+    mcap = run_dir / "recording.mcap"
+    recording = read_recording(mcap)
+    log_from_recording, _ = rebuild_episode(recording, summary.episode)
+    recorded = log_from_recording.metrics()
+    values = summary.model_dump(by_alias=True)
+    mismatch = {k: (values[k], recorded[k]) for k in ("rmse_mm", "trigger_rate", "steps") if values[k] != recorded[k]}
+    if mismatch:
+        raise EtdeepcError(f"{mcap}: the recording disagrees with the agent's summary: {mismatch}")
+    plot = args.plot or run_dir / "up.png"
+    plot_episodes({summary.policy: log_from_recording}, plot,
+                  f"{summary.policy} on {summary.reference} over the bus ({summary.clock}, seed {summary.seed})")
+    return {key: values[key] for key in REPORTED} | {
+        "mcap": str(mcap), "plot": str(plot), "solves": summary.solves, "solve_failures": summary.solve_failures,
+        "policy": summary.policy, "reference": summary.reference, "seed": summary.seed, "rho": summary.rho,
+        "clock": summary.clock, "backend": args.backend, "recorded_messages": summarize(recording)["messages"],
+        "services": sorted(exit_codes), "exit_codes": exit_codes, "ready_s": ready_s, "wall_time_s": wall_s,
+        "run_dir": str(run_dir)}
+
+
+def cmd_up(args: argparse.Namespace) -> int:
+    """Run the distributed system once (see the module docstring)."""
+    def terminate(_signum: int, _frame: object) -> None:
+        raise KeyboardInterrupt  # unwinds through the process group, which stops every child
+
+    previous = signal.signal(signal.SIGTERM, terminate)
+    try:
+        record = run_up(args)
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+    for key in REPORTED:
+        log.info("%-16s %s", key, record[key])
+    if args.json:
+        emit_json(record | {"provenance": provenance(seed=args.seed)})
+    else:
+        print(" ".join(f"{k}={record[k]:.4g}" if isinstance(record[k], float) else f"{k}={record[k]}"
+                       for k in (*REPORTED, "mcap")))
+    return 0
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    """Add the subcommand."""
+    p = sub.add_parser("up", help="run every service on loopback, one episode, record it, stop",
+                       description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--policy", default="periodic", help="periodic | threshold:<mm> | <policy file .zip>")
+    p.add_argument("--reference", default="circle", help="circle | multistep | file:<path.csv> (default circle)")
+    p.add_argument("--steps", type=int, default=200, help="episode length (default 200)")
+    p.add_argument("--seed", type=int, default=0, help="measurement-noise seed (default 0)")
+    p.add_argument("--rho", type=float, default=0.5, help="trigger penalty of the reported return (default 0.5)")
+    p.add_argument("--clock", choices=("lockstep", "wallclock"), default="lockstep",
+                   help="lockstep (deterministic, as fast as possible) or wall clock at --rate-hz")
+    p.add_argument("--rate-hz", type=float, default=4.0, help="rate of the wall clock (default 4)")
+    p.add_argument("--backend", choices=("fast", "clarabel"), default="fast", help="solver backend (default fast)")
+    p.add_argument("--dataset", type=Path, default=None, help="data set file (default: the solver collects one)")
+    p.add_argument("--data-seed", type=int, default=0, help="noise seed of a collected data set (default 0)")
+    p.add_argument("--solve-deadline-s", type=float, default=2.0,
+                   help="the agent's deadline per solve, s (default 2; generous so lockstep stays exact)")
+    p.add_argument("--no-trainer", dest="trainer", action="store_false", help="do not start the trainer")
+    p.add_argument("--out-dir", type=Path, default=None, help="run directory (default runs/up-<UTC time>)")
+    p.add_argument("--plot", type=Path, default=None, help="tracking plot (default <run dir>/up.png)")
+    p.add_argument("--start-timeout-s", type=float, default=120.0, help="how long services may take to start")
+    p.add_argument("--episode-timeout-s", type=float, default=600.0, help="how long the episode may take")
+    p.add_argument("--json", action="store_true", help="print the result as one JSON object on the last line")
+    p.set_defaults(func=cmd_up)

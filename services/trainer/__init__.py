@@ -1,0 +1,1 @@
+"""The trainer service (`python -m services.trainer --help`)."""

@@ -1,0 +1,108 @@
+"""The trainer: RL training jobs on request, progress and finished policies on the bus.
+
+``trainer/train`` takes (algorithm, rho, seed, steps, remote_solver) and answers at once with the
+job id; the job runs in a worker thread (:func:`shared.rl.training.run_training`), optionally
+solving DeePC through the solver service, publishes ``trainer/progress`` as it goes and, when it
+ends, announces the policy file on ``trainer/policy`` with its SHA-256, so running agents can
+switch to it. More jobs than ``max_jobs`` at once are refused with a ``busy`` error reply.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from pathlib import Path
+
+from pydantic import Field, ValidationError
+from pydantic_settings import SettingsConfigDict
+
+from services.shell import ServiceSettings, answer_requests
+from shared.bus import Client, Publisher, Request, open_bus
+from shared.messages import PolicyAnnouncement, SolveReply, SolveRequest, TrainAccepted, TrainProgress, TrainRequest
+from shared.policy_swap import sha256_of
+from shared.topics import POLICY, PROGRESS, SOLVE, TRAIN
+
+log = logging.getLogger(__name__)
+
+
+class TrainerSettings(ServiceSettings):
+    """Settings of the trainer service (env prefix ETDEEPC_TRAINER_)."""
+
+    model_config = SettingsConfigDict(env_prefix="ETDEEPC_TRAINER_", cli_prog_name="python -m services.trainer")
+
+    out_dir: Path = Field(Path("runs/training"), description="each job writes into <out_dir>/<job id>/")
+    max_jobs: int = Field(1, ge=1, description="jobs running at once; more are refused as busy")
+    solve_deadline_s: float = Field(1.0, gt=0, description="deadline of a remote solve during training, s")
+    horizon: int = Field(25, ge=2, description="prediction horizon N of the solver's data model")
+
+
+class Trainer:
+    """Accepts jobs and runs them in worker threads."""
+
+    def __init__(self, settings: TrainerSettings, progress: Publisher[TrainProgress],
+                 policies: Publisher[PolicyAnnouncement], solver: Client[SolveRequest, SolveReply]) -> None:
+        self.settings, self.progress, self.policies, self.solver = settings, progress, policies, solver
+        self.running: set[str] = set()
+        self.lock = threading.Lock()
+
+    def handle(self, request: Request[TrainRequest, TrainAccepted]) -> None:
+        """Validate the job, answer with its id, start it."""
+        from shared.rl.training import TrainConfig
+
+        job = request.message
+        try:
+            config = TrainConfig(algo=job.algorithm, rho=job.rho, seed=job.seed, steps=job.steps)
+        except ValidationError as exc:
+            first = exc.errors()[0]
+            request.fail("input", first["msg"], ".".join(str(p) for p in first["loc"]))
+            return
+        with self.lock:
+            if len(self.running) >= self.settings.max_jobs:
+                request.fail("busy", f"{len(self.running)} job(s) running: {', '.join(sorted(self.running))}")
+                return
+            job_id = f"{config.algo}-rho{config.rho:g}-seed{config.seed}-{time.strftime('%Y%m%dT%H%M%S')}"
+            self.running.add(job_id)
+        out_dir = self.settings.out_dir / job_id
+        request.reply(TrainAccepted(job_id=job_id, out_dir=str(out_dir)))
+        threading.Thread(target=self.train, args=(job_id, job, config, out_dir), daemon=True, name=job_id).start()
+
+    def train(self, job_id: str, job: TrainRequest, config, out_dir: Path) -> None:
+        """Run one job to the end; its outcome goes on the bus either way."""
+        from shared.remote_solve import RemoteSolve
+        from shared.rl.training import run_training
+
+        def on_progress(done: int, total: int) -> None:
+            self.progress.put(TrainProgress(job_id=job_id, step=done, total_steps=total))
+
+        solve = RemoteSolve(self.solver.call, self.settings.horizon) if job.remote_solver else None
+        log.info("job %s: %s rho %g seed %d, %d steps%s", job_id, config.algo, config.rho, config.seed,
+                 config.steps, " (remote solver)" if solve else "")
+        try:
+            path = run_training(config, out_dir, on_progress=on_progress, solve=solve)
+            self.policies.put(PolicyAnnouncement(job_id=job_id, path=str(path.resolve()), sha256=sha256_of(path),
+                                                 algorithm=config.algo, rho=config.rho, seed=config.seed,
+                                                 steps=config.steps))
+            self.progress.put(TrainProgress(job_id=job_id, step=config.steps, total_steps=config.steps, done=True))
+            log.info("job %s: policy %s announced", job_id, path)
+        except Exception as exc:  # a failed job is reported, the trainer keeps serving
+            log.exception("job %s failed", job_id)
+            self.progress.put(TrainProgress(job_id=job_id, step=0, total_steps=config.steps, done=True,
+                                            error=f"{type(exc).__name__}: {exc}"))
+        finally:
+            with self.lock:
+                self.running.discard(job_id)
+
+
+def run(settings: TrainerSettings, stop: threading.Event) -> int:
+    """Serve training requests until ``stop`` (running jobs are abandoned)."""
+    with open_bus(settings, "trainer") as bus:
+        trainer = Trainer(settings, bus.publisher(PROGRESS, express=False), bus.publisher(POLICY, express=False),
+                          bus.client(SOLVE, settings.solve_deadline_s))
+        server = bus.serve(TRAIN)
+        bus.declare_alive()
+        log.info("trainer ready on %s (jobs write to %s)", server.key, settings.out_dir)
+        answer_requests(server, trainer.handle, stop)
+        if trainer.running:
+            log.warning("stopping with job(s) still running: %s", ", ".join(sorted(trainer.running)))
+    return 0

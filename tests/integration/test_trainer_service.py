@@ -1,0 +1,46 @@
+"""The trainer on the bus: a job against the remote solver, its progress, and a live policy switch."""
+
+from __future__ import annotations
+
+import pytest
+
+pytest.importorskip("shared.rl.training")
+
+from services.trainer.service import TrainerSettings  # noqa: E402
+from services.trainer.service import run as run_trainer  # noqa: E402
+from shared.codec import RemoteError  # noqa: E402
+from shared.messages import EpisodeRequest, TrainRequest  # noqa: E402
+from shared.policy_swap import sha256_of  # noqa: E402
+from shared.topics import POLICY, POLICY_STATUS, PROGRESS, RUN, TRAIN  # noqa: E402
+from tests.integration.conftest import settings_for, start_loop_services  # noqa: E402
+
+
+def test_training_job_announces_a_policy_the_running_agent_switches_to(services, bus, bus_config, dataset_file,
+                                                                       tmp_path):
+    start_loop_services(services, bus_config, dataset_file)
+    services(run_trainer, settings_for(TrainerSettings, bus_config, out_dir=tmp_path / "jobs"), "trainer")
+    progress, announced, statuses = bus.fifo(PROGRESS), bus.fifo(POLICY), bus.fifo(POLICY_STATUS)
+    bus.wait_alive(["plant", "mocap", "solver", "agent", "trainer"], 60)
+    run = bus.client(RUN, 60)
+    assert run.call(EpisodeRequest(steps=5)).policy == "periodic"
+
+    train = bus.client(TRAIN, 30)
+    with pytest.raises(RemoteError) as info:
+        train.call(TrainRequest(algorithm="sac", steps=100))
+    assert info.value.reply.kind == "input" and info.value.reply.field == "algo"
+    accepted = train.call(TrainRequest(algorithm="ppo", rho=0.5, seed=0, steps=200, remote_solver=True))
+    with pytest.raises(RemoteError) as info:
+        train.call(TrainRequest(algorithm="dqn", steps=200))
+    assert info.value.reply.kind == "busy"
+
+    announcement = announced.recv(180)
+    assert announcement is not None and announcement.job_id == accepted.job_id
+    assert announcement.sha256 == sha256_of(announcement.path)
+    reports = []
+    while (report := progress.recv(5)) is not None and not report.done:
+        reports.append(report)
+    assert report is not None and report.done and report.error is None
+    assert reports and reports[-1].step <= reports[-1].total_steps == 200
+    verdict = statuses.recv(60)
+    assert verdict.accepted, verdict.reason
+    assert run.call(EpisodeRequest(steps=5)).policy.startswith("ppo:")  # switched without a restart

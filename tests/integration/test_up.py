@@ -1,0 +1,97 @@
+"""`etdeepc up` end to end (real processes), and the `mcap` commands on its recording."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from services.cli.evaluate import REPORTED
+from shared.arm.params import ArmParams
+from shared.arm.twin import SimArm
+from shared.episode import run_episode
+from shared.policy_spec import parse_policy
+from shared.references import circle
+
+ROOT = Path(__file__).resolve().parents[2]
+ETDEEPC = [sys.executable, "-m", "services.cli.main"]
+
+
+def alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    return True
+
+
+def gone(pids: dict[str, int], timeout_s: float = 5.0) -> list[str]:
+    """Names of the processes still running after ``timeout_s``."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline and any(alive(p) for p in pids.values()):
+        time.sleep(0.05)
+    return [name for name, pid in pids.items() if alive(pid)]
+
+
+def test_up_runs_the_circle_like_evaluate_and_stops_everything(tmp_path, dataset_file, controller):
+    run_dir = tmp_path / "run"
+    done = subprocess.run([*ETDEEPC, "up", "--steps", "40", "--seed", "1", "--policy", "threshold:0.2",
+                           "--dataset", str(dataset_file), "--out-dir", str(run_dir), "--json"],
+                          cwd=ROOT, capture_output=True, text=True, timeout=240)
+    assert done.returncode == 0, done.stderr[-3000:]
+    record = json.loads(done.stdout.strip().splitlines()[-1])
+    assert set(REPORTED) | {"mcap"} <= set(record)
+    assert not gone(json.loads((run_dir / "services.json").read_text())["pids"])
+    assert {"plant", "mocap", "solver", "agent", "recorder"} <= set(record["services"])
+    assert all(code == 0 for code in record["exit_codes"].values()), record["exit_codes"]
+
+    local = run_episode(SimArm(ArmParams(), seed=1), controller.loop(), parse_policy("threshold:0.2"),
+                        circle(ArmParams(), 40), rho=0.5, seed=1).metrics()
+    for key in ("rmse_mm", "rmse_full_mm", "trigger_rate", "return", "steps"):
+        assert record[key] == pytest.approx(local[key], abs=1e-9), key
+
+    summary = subprocess.run([*ETDEEPC, "mcap", "summary", record["mcap"], "--json"], cwd=ROOT, capture_output=True,
+                             text=True, timeout=60)
+    counts = json.loads(summary.stdout.strip().splitlines()[-1])
+    assert counts["complete"] and counts["per_key"]["softarm/arm0/agent/decision"] == 40
+    assert counts["per_key"]["softarm/arm0/mocap/tip"] == 41 and counts["duration_s"] > 0
+    plot = tmp_path / "replot.png"
+    replot = subprocess.run([*ETDEEPC, "mcap", "plot", record["mcap"], "--out", str(plot), "--json"], cwd=ROOT,
+                            capture_output=True, text=True, timeout=60)
+    assert json.loads(replot.stdout.strip().splitlines()[-1])["rmse_mm"] == pytest.approx(record["rmse_mm"], abs=1e-12)
+    assert plot.stat().st_size > 10_000 and Path(record["plot"]).stat().st_size > 10_000
+
+
+def test_up_stops_every_child_on_ctrl_c(tmp_path, dataset_file):
+    run_dir = tmp_path / "run"
+    up = subprocess.Popen([*ETDEEPC, "up", "--steps", "100000", "--no-trainer", "--dataset", str(dataset_file),
+                           "--out-dir", str(run_dir)], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                          text=True)
+    try:
+        deadline = time.monotonic() + 120
+        while not (run_dir / "recording.mcap").exists() and time.monotonic() < deadline:
+            time.sleep(0.1)  # the recorder is up; the others are starting or running
+        pids = json.loads((run_dir / "services.json").read_text())["pids"]
+        time.sleep(1.0)
+        up.send_signal(signal.SIGINT)
+        _, err = up.communicate(timeout=60)
+    finally:
+        if up.poll() is None:
+            up.kill()
+    assert up.returncode == 130, err[-2000:]
+    assert not gone(pids), f"left running after Ctrl-C: {gone(pids)}"
+
+
+def test_up_reports_a_service_that_fails_to_start(tmp_path, dataset_file):
+    run_dir = tmp_path / "run"
+    done = subprocess.run([*ETDEEPC, "up", "--policy", "sometimes", "--no-trainer", "--dataset", str(dataset_file),
+                           "--out-dir", str(run_dir)], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert done.returncode == 2
+    assert "agent exited with status 2" in done.stderr and "policy" in done.stderr
+    assert not gone(json.loads((run_dir / "services.json").read_text())["pids"])
