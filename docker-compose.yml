@@ -1,9 +1,141 @@
-# Deployment of the distributed system (router + one container per service).
-# The services are being built; until then this file only declares the router.
+# Deployment of the distributed system: a Zenoh router and one container per service, all from
+# one image (deploy/Dockerfile). Pick the set-up with a profile:
+#
+#   docker compose --profile sim up -d      # digital twin: plant and mocap simulated, one episode on start
+#   docker compose --profile hw up -d       # real arm: serial bridge and OptiTrack reader on this host
+#   docker compose logs -f agent
+#   docker compose down                     # the recorder gets SIGTERM and finishes its MCAP file
+#
+# Recordings and training runs land in ./runs. Every service connects to the router as a client
+# (deploy/zenoh/client.json5); multicast scouting is off everywhere. See docs/distributed.md.
 name: etdeepc
+
+x-service: &service
+  image: etdeepc:0.1.0
+  build:
+    context: .
+    dockerfile: deploy/Dockerfile
+  restart: unless-stopped
+  init: true
+  depends_on:
+    router:
+      condition: service_healthy
+  volumes:
+    - ./runs:/data/runs
+
+x-health: &health
+  interval: 10s
+  timeout: 5s
+  retries: 3
+  start_period: 60s
+
 services:
   router:
     image: eclipse/zenoh:1.10.2
     restart: unless-stopped
+    init: true
+    command: ["-c", "/etc/zenoh/router.json5"]
+    volumes:
+      - ./deploy/zenoh/router.json5:/etc/zenoh/router.json5:ro
     ports:
       - "7447:7447"
+    healthcheck:
+      # The REST plugin answers a query on the project's keys (an empty list) once the router runs.
+      test: ["CMD", "wget", "-q", "-O", "/dev/null", "http://127.0.0.1:8000/softarm/**"]
+      <<: *health
+      start_period: 10s
+
+  recorder:
+    <<: *service
+    profiles: [sim, hw]
+    command: [services.recorder, --zenoh-config, /etc/etdeepc/zenoh/client.json5, --out, /data/runs/recording.mcap]
+    stop_grace_period: 30s  # SIGTERM: drain the queue, write the summary and footer
+    healthcheck:
+      test: [CMD, etdeepc, alive, recorder, --zenoh-config, /etc/etdeepc/zenoh/client.json5]
+      <<: *health
+
+  solver:
+    <<: *service
+    profiles: [sim, hw]
+    # Collects the ramp-and-hold data set on start (seed 0, ~2 s); to serve a file from `etdeepc collect`
+    # instead, put it in ./runs and set ETDEEPC_SOLVER_DATASET=/data/runs/<file>.npz.
+    command: [services.solver, --zenoh-config, /etc/etdeepc/zenoh/client.json5]
+    environment:
+      ETDEEPC_SOLVER_DATA_SEED: "0"
+    healthcheck:
+      test: [CMD, etdeepc, alive, solver, --zenoh-config, /etc/etdeepc/zenoh/client.json5]
+      <<: *health
+
+  agent:
+    <<: *service
+    profiles: [sim]
+    depends_on: &after-recorder
+      router:
+        condition: service_healthy
+      recorder:
+        condition: service_healthy
+    # One lockstep episode once plant, mocap, solver and recorder are alive; then it serves agent/run.
+    command: [services.agent, --zenoh-config, /etc/etdeepc/zenoh/client.json5, --clock, lockstep, --autostart, "1",
+              --require, plant, --require, mocap, --require, solver, --require, recorder]
+    environment:
+      ETDEEPC_AGENT_POLICY: periodic  # or threshold:<mm>, or /data/runs/<policy>.zip
+    healthcheck: &agent-health
+      test: [CMD, etdeepc, alive, agent, --zenoh-config, /etc/etdeepc/zenoh/client.json5]
+      <<: *health
+
+  trainer:
+    <<: *service
+    profiles: [sim]
+    command: [services.trainer, --zenoh-config, /etc/etdeepc/zenoh/client.json5, --out-dir, /data/runs/training]
+    healthcheck:
+      test: [CMD, etdeepc, alive, trainer, --zenoh-config, /etc/etdeepc/zenoh/client.json5]
+      <<: *health
+
+  # --- simulation: the digital twin and its mocap stand-in -------------------------------------
+  plant:
+    <<: *service
+    profiles: [sim]
+    command: [services.plant, --zenoh-config, /etc/etdeepc/zenoh/client.json5, --arm, twin, --clock, lockstep]
+    healthcheck:
+      test: [CMD, etdeepc, alive, plant, --zenoh-config, /etc/etdeepc/zenoh/client.json5]
+      <<: *health
+
+  mocap:
+    <<: *service
+    profiles: [sim]
+    command: [services.mocap, --zenoh-config, /etc/etdeepc/zenoh/client.json5, --source, twin]
+    healthcheck:
+      test: [CMD, etdeepc, alive, mocap, --zenoh-config, /etc/etdeepc/zenoh/client.json5]
+      <<: *health
+
+  # --- hardware: Arduino over USB serial, OptiTrack NatNet over UDP multicast ----------------------
+  plant-hw:
+    <<: *service
+    profiles: [hw]
+    devices:
+      - /dev/ttyACM0:/dev/ttyACM0
+    command: [services.plant, --zenoh-config, /etc/etdeepc/zenoh/client.json5, --arm, serial,
+              --serial-port, /dev/ttyACM0, --clock, wallclock, --rate-hz, "4"]
+    healthcheck:
+      test: [CMD, etdeepc, alive, plant, --zenoh-config, /etc/etdeepc/zenoh/client.json5]
+      <<: *health
+
+  agent-hw:
+    <<: *service
+    profiles: [hw]
+    depends_on: *after-recorder
+    # The paper's 4 Hz wall clock; episodes start on request (agent/run), never on their own.
+    command: [services.agent, --zenoh-config, /etc/etdeepc/zenoh/client.json5, --clock, wallclock, --rate-hz, "4",
+              --solve-deadline-s, "0.1"]
+    environment:
+      ETDEEPC_AGENT_POLICY: periodic
+    healthcheck: *agent-health
+
+  mocap-hw:
+    <<: *service
+    profiles: [hw]
+    network_mode: host  # NatNet multicast does not cross Docker's bridge network
+    command: [services.mocap, --mode, client, --connect, tcp/127.0.0.1:7447, --source, natnet]
+    healthcheck:
+      test: [CMD, etdeepc, alive, mocap, --connect, tcp/127.0.0.1:7447]
+      <<: *health

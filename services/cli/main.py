@@ -8,7 +8,7 @@ import sys
 
 from pydantic import ValidationError
 
-from services.cli import bench, collect, evaluate, figures, mcap_cmd, sweep, train, up
+from services.cli import alive, bench, collect, evaluate, figures, mcap_cmd, sweep, train, up
 from shared.errors import EtdeepcError
 
 
@@ -19,7 +19,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("-v", "--verbose", action="store_true", help="log debug messages")
     parser.add_argument("-q", "--quiet", action="store_true", help="log warnings and errors only")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
-    for module in (collect, evaluate, bench, train, sweep, figures, up, mcap_cmd):
+    for module in (collect, evaluate, bench, train, sweep, figures, up, mcap_cmd, alive):
         module.register(sub)
     return parser
 

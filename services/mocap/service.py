@@ -32,6 +32,10 @@ class MocapSettings(ServiceSettings):
     source: Literal["twin", "natnet"] = Field("twin", description="where frames come from")
     offset_mm: Vec3 = Field((0.0, 0.0, 0.0), description="calibration offset added to every frame, mm")
     stale_after_s: float = Field(2.0, gt=0, description="warn when no frame arrived for this long, s")
+    natnet_group: str = Field("239.255.42.99", description="NatNet multicast group of the OptiTrack server")
+    natnet_data_port: int = Field(1511, gt=0, lt=65536, description="NatNet data port (UDP)")
+    natnet_command_port: int = Field(1510, gt=0, lt=65536, description="NatNet command port (UDP)")
+    rigid_body_id: int = Field(1, ge=0, description="OptiTrack rigid body of the tip")
 
 
 def pose_from_state(state: ArmState, frame: int, offset_mm: Vec3) -> TipPose:

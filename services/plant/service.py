@@ -24,7 +24,7 @@ from shared.arm.params import ArmParams
 from shared.arm.plant import TipMeasurement
 from shared.arm.twin import SimArm
 from shared.bus import Bus, Publisher, Request, Subscription, open_bus
-from shared.errors import InputError
+from shared.errors import EtdeepcError, InputError
 from shared.messages import ArmCommand, ArmState, ResetRequest
 from shared.topics import COMMAND, RESET, STATE
 from shared.wire import branch_name, vec3
@@ -37,7 +37,9 @@ class PlantSettings(ServiceSettings):
 
     model_config = SettingsConfigDict(env_prefix="ETDEEPC_PLANT_", cli_prog_name="python -m services.plant")
 
-    arm: Literal["twin"] = Field("twin", description="the simulated arm (the serial bridge comes with the hardware)")
+    arm: Literal["twin", "serial"] = Field("twin", description="the digital twin, or the Arduino serial bridge")
+    serial_port: str = Field("/dev/ttyACM0", description="serial device of the Arduino (arm = serial)")
+    baud_rate: int = Field(1_000_000, gt=0, description="serial speed of the Arduino firmware (arm = serial)")
     clock: Literal["lockstep", "wallclock"] = Field("lockstep", description="answer each command, or sample on a clock")
     rate_hz: float = Field(4.0, gt=0, description="sample rate of the wall clock, Hz")
     seed: int = Field(0, description="measurement-noise seed until the first reset")
@@ -95,6 +97,8 @@ class TwinPlant:
 
 def run(settings: PlantSettings, stop: threading.Event) -> int:
     """Serve the twin until ``stop``."""
+    if settings.arm == "serial":
+        raise EtdeepcError("the serial bridge to the Arduino is not part of this build yet; use --arm twin")
     with open_bus(settings, "plant") as bus:
         plant = TwinPlant(settings, bus.publisher(STATE))
         commands = bus.fifo(COMMAND) if settings.clock == "lockstep" else bus.latest(COMMAND)

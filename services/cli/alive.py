@@ -1,0 +1,36 @@
+"""`etdeepc alive SERVICE...`: exit 0 when every named service has its liveliness token (healthchecks)."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from shared.bus import Bus
+from shared.bus_config import DEFAULT_ENDPOINT, BusConfig
+from shared.topics import SERVICES
+
+
+def cmd_alive(args: argparse.Namespace) -> int:
+    """Look for the tokens; print the missing ones and exit 1 when any is missing."""
+    fields: dict[str, object] = {"arm_id": args.arm_id, "connect_timeout_s": args.timeout_s}
+    if args.zenoh_config is not None:
+        fields["zenoh_config"] = args.zenoh_config
+    if args.connect or args.zenoh_config is None:
+        fields["connect"] = args.connect or [DEFAULT_ENDPOINT]
+    with Bus(BusConfig(**fields), "router") as bus:
+        present = bus.alive(args.timeout_s)
+    missing = [name for name in args.services if name not in present]
+    print(f"alive: {', '.join(sorted(present)) or '-'}" + (f"; missing: {', '.join(missing)}" if missing else ""))
+    return 1 if missing else 0
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    """Add the subcommand."""
+    p = sub.add_parser("alive", help="check that services are up (their liveliness tokens)",
+                       description=cmd_alive.__doc__)
+    p.add_argument("services", nargs="+", choices=SERVICES, metavar="SERVICE", help=f"one of {', '.join(SERVICES)}")
+    p.add_argument("--connect", action="append", default=[], help=f"router endpoint (default {DEFAULT_ENDPOINT})")
+    p.add_argument("--zenoh-config", type=Path, default=None, help="Zenoh JSON5 file (e.g. deploy/zenoh/client.json5)")
+    p.add_argument("--arm-id", default="arm0", help="arm of the keys (default arm0)")
+    p.add_argument("--timeout-s", type=float, default=2.0, help="how long to wait for answers, s (default 2)")
+    p.set_defaults(func=cmd_alive)

@@ -1,0 +1,92 @@
+"""Deployment files: the compose file validates with the real Compose binary, the Zenoh configs load,
+and every service process answers --help."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from shared.bus import Bus, zenoh_config
+from shared.bus_config import BusConfig
+from shared.topics import SERVICES
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def compose_binary() -> Path:
+    """The Go binary of the compose-go package (its Python wrapper drops the exit status)."""
+    spec = importlib.util.find_spec("compose")
+    binary = Path(spec.origin).parent / "docker-compose" if spec and spec.origin else None
+    if binary is None or not binary.exists():
+        pytest.skip("the Compose binary (compose-go package) is not installed")
+    return binary
+
+
+def compose(*args: str, file: Path = ROOT / "docker-compose.yml") -> subprocess.CompletedProcess:
+    return subprocess.run([str(compose_binary()), "-f", str(file), *args], cwd=ROOT, capture_output=True,
+                          text=True, timeout=60)
+
+
+@pytest.mark.parametrize("profile", [None, "sim", "hw"])
+def test_compose_file_validates(profile):
+    done = compose(*(["--profile", profile] if profile else []), "config", "--format", "json")
+    assert done.returncode == 0, done.stderr
+    services = json.loads(done.stdout)["services"]
+    assert services["router"]["image"].startswith("eclipse/zenoh:")
+    assert "healthcheck" in services["router"]
+    ours = {name: spec for name, spec in services.items() if name != "router"}
+    assert all(spec["image"] == "etdeepc:0.1.0" and spec["build"]["dockerfile"] == "deploy/Dockerfile"
+               for spec in ours.values())
+    assert all("healthcheck" in spec for spec in ours.values())
+    expected = {None: set(), "sim": {"plant", "mocap", "solver", "agent", "recorder", "trainer"},
+                "hw": {"plant-hw", "mocap-hw", "solver", "agent-hw", "recorder"}}[profile]
+    assert set(ours) == expected
+    if profile:
+        assert services["recorder"]["stop_grace_period"] == "30s"
+
+
+def test_compose_rejects_a_broken_file(tmp_path):
+    broken = tmp_path / "docker-compose.yml"
+    broken.write_text((ROOT / "docker-compose.yml").read_text().replace("condition: service_healthy",
+                                                                        "condition: when_it_feels_like_it", 1))
+    done = compose("--profile", "sim", "config", "--quiet", file=broken)
+    assert done.returncode != 0 and "condition" in done.stderr
+
+
+@pytest.mark.parametrize("name", ["router", "client", "peer"])
+def test_zenoh_configs_load_with_multicast_off(name):
+    config = BusConfig(zenoh_config=ROOT / "deploy" / "zenoh" / f"{name}.json5")
+    zconf = zenoh_config(config)
+    assert json.loads(zconf.get_json("mode")) == name
+    assert json.loads(zconf.get_json("scouting/multicast/enabled")) is False
+
+
+def test_a_zenoh_config_file_with_explicit_overrides_reaches_the_router(endpoint):
+    config = BusConfig(zenoh_config=ROOT / "deploy" / "zenoh" / "client.json5", connect=[endpoint])
+    with Bus(config, "plant") as plant, Bus(BusConfig(connect=[endpoint]), "agent") as agent:
+        plant.declare_alive()
+        agent.wait_alive(["plant"], 10)
+
+
+def test_dockerfile_installs_the_project_and_runs_services():
+    text = (ROOT / "deploy" / "Dockerfile").read_text()
+    assert "FROM python:3.11" in text and "pip install" in text and 'ENTRYPOINT ["python", "-m"]' in text
+
+
+@pytest.mark.parametrize("service", [s for s in SERVICES])
+def test_every_service_answers_help(service):
+    done = subprocess.run([sys.executable, "-m", f"services.{service}", "--help"], cwd=ROOT, capture_output=True,
+                          text=True, timeout=60)
+    assert done.returncode == 0, done.stderr
+    assert f"python -m services.{service}" in done.stdout and "--connect" in done.stdout
+
+
+def test_invalid_settings_exit_with_status_2():
+    done = subprocess.run([sys.executable, "-m", "services.plant", "--rate-hz", "-4"], cwd=ROOT,
+                          capture_output=True, text=True, timeout=60)
+    assert done.returncode == 2 and "rate_hz" in done.stderr
