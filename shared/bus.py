@@ -10,6 +10,7 @@ service's ``<service>/error`` key, never an exception that stops the service.
 
 from __future__ import annotations
 
+import functools
 import logging
 import threading
 import time
@@ -45,6 +46,12 @@ def zenoh_config(config: BusConfig) -> zenoh.Config:
     return zconf
 
 
+@functools.cache
+def _encoding(model: type[Message]) -> zenoh.Encoding:
+    """The Zenoh encoding object of a model, built once (parsing the string costs on every call)."""
+    return zenoh.Encoding(encoding_of(model))
+
+
 def _raw(sample: zenoh.Sample) -> Raw:
     return str(sample.key_expr), sample.payload.to_bytes(), str(sample.encoding), time.time_ns()
 
@@ -55,7 +62,7 @@ class Publisher(Generic[M]):
     def __init__(self, session: zenoh.Session, topic: Topic[M], key: str, express: bool, block: bool) -> None:
         self.topic, self.key = topic, key
         congestion = zenoh.CongestionControl.BLOCK if block else zenoh.CongestionControl.DROP
-        self._pub = session.declare_publisher(key, encoding=encoding_of(topic.model), express=express,
+        self._pub = session.declare_publisher(key, encoding=_encoding(topic.model), express=express,
                                               congestion_control=congestion)
 
     def put(self, message: M) -> None:
@@ -120,7 +127,7 @@ class Subscription(Generic[M]):
 class Request(Generic[Q, R]):
     """One decoded query, to be answered once with :meth:`reply` or :meth:`fail`."""
 
-    def __init__(self, query: zenoh.Query, key: str, message: Q, reply_model: type[R]) -> None:
+    def __init__(self, query: zenoh.Query, key: zenoh.KeyExpr, message: Q, reply_model: type[R]) -> None:
         self._query, self.key, self.message, self._reply_model = query, key, message, reply_model
 
     def reply(self, reply: R) -> None:
@@ -128,7 +135,7 @@ class Request(Generic[Q, R]):
         if type(reply) is not self._reply_model:
             raise TypeError(f"{self.key} replies {self._reply_model.__name__}, not {type(reply).__name__}")
         with self._query as query:
-            query.reply(self.key, encode(reply), encoding=encoding_of(self._reply_model))
+            query.reply(self.key, encode(reply), encoding=_encoding(self._reply_model))
 
     def fail(self, kind: ErrorKind, message: str, field: str | None = None) -> None:
         """Answer with a typed :class:`ErrorReply`."""
@@ -138,7 +145,7 @@ class Request(Generic[Q, R]):
 def reply_error(query: zenoh.Query, error: ErrorReply) -> None:
     """Send ``error`` as the error reply of ``query`` and finalise the query."""
     with query:
-        query.reply_err(encode(error), encoding=encoding_of(ErrorReply))
+        query.reply_err(encode(error), encoding=_encoding(ErrorReply))
 
 
 class Server(Generic[Q, R]):
@@ -146,6 +153,7 @@ class Server(Generic[Q, R]):
 
     def __init__(self, bus: Bus, topic: QueryTopic[Q, R]) -> None:
         self.bus, self.topic, self.key = bus, topic, topic.key(bus.arm_id)
+        self._key_expr = zenoh.KeyExpr(self.key)
         self.channel: FifoChannel[zenoh.Query] = FifoChannel()
         self._queryable = bus.session.declare_queryable(self.key, self.channel.put)
 
@@ -165,7 +173,7 @@ class Server(Generic[Q, R]):
                 self.bus.report(exc, self.key, "invalid_request")
                 reply_error(query, ErrorReply(kind="invalid_request", message=str(exc)))
                 continue
-            return Request(query, self.key, message, self.topic.reply)
+            return Request(query, self._key_expr, message, self.topic.reply)
 
 
 class Client(Generic[Q, R]):
@@ -182,11 +190,11 @@ class Client(Generic[Q, R]):
             self._querier = bus.session.declare_querier(self.key, timeout=timeout_s, target=zenoh.QueryTarget.ALL,
                                                         consolidation=zenoh.ConsolidationMode.NONE)
         else:
-            self._querier = bus.session.declare_querier(self.key, timeout=timeout_s)
+            self._querier = bus.session.declare_querier(self.key, timeout=timeout_s, express=True)
 
     def call(self, request: Q) -> R:
         """Send ``request`` and return the first reply."""
-        replies = self._querier.get(payload=encode(request), encoding=encoding_of(type(request)))
+        replies = self._querier.get(payload=encode(request), encoding=_encoding(type(request)))
         try:
             reply = replies.recv()
         except zenoh.ZError:
@@ -196,7 +204,7 @@ class Client(Generic[Q, R]):
     def call_all(self, request: Q) -> list[R | EtdeepcError | TimeoutError]:
         """Every reply (use with ``every_replica=True``), each a reply model or the error it stands for."""
         results: list[R | EtdeepcError | TimeoutError] = []
-        for reply in self._querier.get(payload=encode(request), encoding=encoding_of(type(request))):
+        for reply in self._querier.get(payload=encode(request), encoding=_encoding(type(request))):
             try:
                 results.append(self._result(reply))
             except (EtdeepcError, TimeoutError) as exc:
