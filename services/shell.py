@@ -7,6 +7,7 @@ its liveliness token, then loop until ``stop`` is set (SIGTERM or SIGINT). Tests
 
 from __future__ import annotations
 
+import faulthandler
 import logging
 import signal
 import sys
@@ -62,8 +63,11 @@ def main(cls: type[S], run: Callable[[S, threading.Event], int], argv: list[str]
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     stop = threading.Event()
     install_stop_signals(stop)
+    faulthandler.register(signal.SIGUSR1, all_threads=True)  # `kill -USR1 <pid>`: every thread's stack to stderr
     try:
-        return run(settings, stop)
+        status = run(settings, stop)
+        log.info("stopped (status %d)", status)
+        return status
     except EtdeepcError as exc:
         log.error("%s", exc)
         return 2

@@ -31,6 +31,7 @@ log = logging.getLogger(__name__)
 M = TypeVar("M", bound=Message)
 Q = TypeVar("Q", bound=Message)
 R = TypeVar("R", bound=Message)
+_ZENOH_TIMEOUT = b"Timeout"  # payload of the error reply Zenoh makes up when a query's deadline passes
 Raw = tuple[str, bytes, str, int]  # key, payload, encoding, receive time (ns since the epoch)
 
 
@@ -188,9 +189,11 @@ class Client(Generic[Q, R]):
         self.topic, self.key, self.timeout_s = topic, topic.key(bus.arm_id), timeout_s
         if every_replica:  # all queryables, and no consolidation: replicas answer on the same key
             self._querier = bus.session.declare_querier(self.key, timeout=timeout_s, target=zenoh.QueryTarget.ALL,
-                                                        consolidation=zenoh.ConsolidationMode.NONE)
+                                                        consolidation=zenoh.ConsolidationMode.NONE,
+                                                        congestion_control=zenoh.CongestionControl.BLOCK)
         else:
-            self._querier = bus.session.declare_querier(self.key, timeout=timeout_s, express=True)
+            self._querier = bus.session.declare_querier(self.key, timeout=timeout_s, express=True,
+                                                        congestion_control=zenoh.CongestionControl.BLOCK)
 
     def call(self, request: Q) -> R:
         """Send ``request`` and return the first reply."""
@@ -215,10 +218,11 @@ class Client(Generic[Q, R]):
         sample = reply.ok
         if sample is not None:
             return decode(self.topic.reply, sample.payload.to_bytes(), self.key, str(sample.encoding))
-        if reply.replier_id is None:  # Zenoh's own answer when the deadline passed
-            raise TimeoutError(f"{self.key}: no reply within {self.timeout_s:g} s")
         error = reply.err
-        raise RemoteError(self.key, decode(ErrorReply, error.payload.to_bytes(), self.key, str(error.encoding)))
+        payload, encoding = error.payload.to_bytes(), str(error.encoding)
+        if payload == _ZENOH_TIMEOUT and ";" not in encoding:  # Zenoh's own answer when the deadline passed
+            raise TimeoutError(f"{self.key}: no reply within {self.timeout_s:g} s")
+        raise RemoteError(self.key, decode(ErrorReply, payload, self.key, encoding))
 
 
 class Bus:
@@ -245,8 +249,13 @@ class Bus:
         """The concrete key of ``topic`` for this bus's arm."""
         return topic.key(self.arm_id)
 
-    def publisher(self, topic: Topic[M], *, express: bool = True, block: bool = False) -> Publisher[M]:
-        """Declare a typed publisher (``express``: send at once, no batching; ``block``: never drop)."""
+    def publisher(self, topic: Topic[M], *, express: bool = True, block: bool = True) -> Publisher[M]:
+        """Declare a typed publisher.
+
+        ``express`` sends each message at once (no batching). ``block`` (default) makes a congested
+        link slow the publisher down instead of dropping the message: a lockstep loop cannot lose a
+        command or a pose (Zenoh's default drops a message its queue cannot take within ~1 ms).
+        """
         return Publisher(self.session, topic, self.key(topic), express, block)
 
     def raw_publisher(self, key: str, block: bool = True) -> RawPublisher:

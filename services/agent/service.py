@@ -119,16 +119,20 @@ def run(settings: AgentSettings, stop: threading.Event) -> int:
     with open_bus(settings, "agent") as bus:
         agent = Agent(settings, bus)
         runs = bus.serve(RUN)
-        threading.Thread(target=agent.watch_policies, args=(stop,), daemon=True, name="policies").start()
+        watcher = threading.Thread(target=agent.watch_policies, args=(stop,), name="policies")
+        watcher.start()
         bus.declare_alive()
         log.info("agent ready (%s, %s)", agent.policy.name, settings.clock)
-        if settings.autostart:
-            bus.wait_alive(settings.require, settings.peer_timeout_s)
-            for _ in range(settings.autostart):
-                if stop.is_set():
-                    break
-                agent.run_episode(EpisodeRequest())
-            if settings.exit_when_done:
-                return 0
-        answer_requests(runs, agent.handle, stop)
+        try:
+            if settings.autostart:
+                bus.wait_alive(settings.require, settings.peer_timeout_s)
+                for _ in range(settings.autostart):
+                    if stop.is_set():
+                        break
+                    agent.run_episode(EpisodeRequest())
+            if not (settings.autostart and settings.exit_when_done):
+                answer_requests(runs, agent.handle, stop)
+        finally:
+            stop.set()
+            watcher.join()  # no thread of ours outlives the session
     return 0

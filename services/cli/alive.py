@@ -11,17 +11,20 @@ from shared.topics import SERVICES
 
 
 def cmd_alive(args: argparse.Namespace) -> int:
-    """Look for the tokens; print the missing ones and exit 1 when any is missing."""
+    """Wait up to --timeout-s for the tokens; exit 1 naming the missing ones."""
     fields: dict[str, object] = {"arm_id": args.arm_id, "connect_timeout_s": args.timeout_s}
     if args.zenoh_config is not None:
         fields["zenoh_config"] = args.zenoh_config
     if args.connect or args.zenoh_config is None:
         fields["connect"] = args.connect or [DEFAULT_ENDPOINT]
     with Bus(BusConfig(**fields), "router") as bus:
-        present = bus.alive(args.timeout_s)
-    missing = [name for name in args.services if name not in present]
-    print(f"alive: {', '.join(sorted(present)) or '-'}" + (f"; missing: {', '.join(missing)}" if missing else ""))
-    return 1 if missing else 0
+        try:
+            bus.wait_alive(args.services, args.timeout_s)
+        except TimeoutError as exc:
+            print(exc)
+            return 1
+    print(f"alive: {', '.join(args.services)}")
+    return 0
 
 
 def register(sub: argparse._SubParsersAction) -> None:

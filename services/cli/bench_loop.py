@@ -18,6 +18,7 @@ import numpy as np
 
 from services.cli.processes import ProcessGroup
 from services.cli.up import free_endpoint
+from services.shell import serve_in_thread
 from shared.arm.params import ArmParams
 from shared.arm.twin import SimArm
 from shared.bus import Bus, Request, open_router
@@ -76,9 +77,7 @@ def bench_loop(steps: int = 1000, policy: str = "periodic", backend: str = "fast
         with Bus(BusConfig(connect=[endpoint]), "plant") as bus:
             twin = TwinStandIn(bus)
             stop = threading.Event()
-            resets = bus.serve(RESET)
-            threading.Thread(target=lambda: [twin.reset(r) for r in iter(lambda: resets.next(None), None)],
-                             daemon=True).start()
+            resets = serve_in_thread(bus.serve(RESET), twin.reset, stop)
             bus.declare_alive()
             router.wait_alive(["agent", "solver"], 120)
             group.check()
@@ -95,6 +94,7 @@ def bench_loop(steps: int = 1000, policy: str = "periodic", backend: str = "fast
             twin.serve(steps, stop)
             episode.join(60)
             stop.set()
+            resets.join()
         group.stop_all(["agent", "solver"])
     if "error" in result:
         raise EtdeepcError(f"bench episode failed: {result['error']}")

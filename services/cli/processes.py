@@ -82,7 +82,11 @@ class ProcessGroup:
             try:
                 child.wait(self.grace_s)
             except subprocess.TimeoutExpired:
-                log.warning("%s did not stop within %.0f s: killing it", name, self.grace_s)
+                log.warning("%s did not stop within %.0f s: killing it (its stacks are in %s)", name, self.grace_s,
+                            self.log_dir / f"{name}.log")
+                child.send_signal(signal.SIGUSR1)  # services dump every thread's stack on SIGUSR1
+                with contextlib.suppress(subprocess.TimeoutExpired):
+                    child.wait(0.5)
                 child.kill()
                 child.wait()
         self.exit_codes[name] = child.returncode

@@ -103,16 +103,20 @@ def run(settings: PlantSettings, stop: threading.Event) -> int:
         plant = TwinPlant(settings, bus.publisher(STATE))
         commands = bus.fifo(COMMAND) if settings.clock == "lockstep" else bus.latest(COMMAND)
         resets = bus.serve(RESET)
-        serve_in_thread(resets, plant.reset, stop)
+        reset_thread = serve_in_thread(resets, plant.reset, stop)
         bus.declare_alive()
         log.info("plant (%s, %s) ready on %s", settings.arm, settings.clock, bus.key(COMMAND))
-        if settings.clock == "lockstep":
-            while not stop.is_set():
-                command = commands.recv(POLL_S)
-                if command is not None:
-                    plant.apply(command, bus)
-        else:
-            _wall_clock(plant, commands, bus, settings.rate_hz, stop)
+        try:
+            if settings.clock == "lockstep":
+                while not stop.is_set():
+                    command = commands.recv(POLL_S)
+                    if command is not None:
+                        plant.apply(command, bus)
+            else:
+                _wall_clock(plant, commands, bus, settings.rate_hz, stop)
+        finally:
+            stop.set()
+            reset_thread.join()  # no thread of ours outlives the session
     return 0
 
 

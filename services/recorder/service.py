@@ -80,7 +80,7 @@ def run(settings: RecorderSettings, stop: threading.Event) -> int:
         recorder = Recorder(settings, bus)
         inbox: FifoChannel[Raw] = FifoChannel()
         subscriber = bus.subscribe_raw(settings.key_expr, inbox)
-        serve_in_thread(bus.serve(RECORDER_STATUS), recorder.status, stop)
+        status_thread = serve_in_thread(bus.serve(RECORDER_STATUS), recorder.status, stop)
         bus.declare_alive()
         log.info("recording %s to %s", settings.key_expr, settings.out)
         last_flush = time.monotonic()
@@ -94,6 +94,8 @@ def run(settings: RecorderSettings, stop: threading.Event) -> int:
                         recorder.writer.flush()
                     last_flush = time.monotonic()
         finally:
+            stop.set()
+            status_thread.join()
             subscriber.undeclare()
             while (item := inbox.get(0)) is not None:
                 recorder.write(item)

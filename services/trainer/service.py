@@ -19,6 +19,7 @@ from pydantic_settings import SettingsConfigDict
 
 from services.shell import ServiceSettings, answer_requests
 from shared.bus import Client, Publisher, Request, open_bus
+from shared.errors import EtdeepcError
 from shared.messages import PolicyAnnouncement, SolveReply, SolveRequest, TrainAccepted, TrainProgress, TrainRequest
 from shared.policy_swap import sha256_of
 from shared.topics import POLICY, PROGRESS, SOLVE, TRAIN
@@ -37,6 +38,10 @@ class TrainerSettings(ServiceSettings):
     horizon: int = Field(25, ge=2, description="prediction horizon N of the solver's data model")
 
 
+class JobCancelledError(EtdeepcError):
+    """The trainer is stopping: the job ends at its next progress report."""
+
+
 class Trainer:
     """Accepts jobs and runs them in worker threads."""
 
@@ -44,6 +49,8 @@ class Trainer:
                  policies: Publisher[PolicyAnnouncement], solver: Client[SolveRequest, SolveReply]) -> None:
         self.settings, self.progress, self.policies, self.solver = settings, progress, policies, solver
         self.running: set[str] = set()
+        self.threads: list[threading.Thread] = []
+        self.cancel = threading.Event()
         self.lock = threading.Lock()
 
     def handle(self, request: Request[TrainRequest, TrainAccepted]) -> None:
@@ -65,7 +72,9 @@ class Trainer:
             self.running.add(job_id)
         out_dir = self.settings.out_dir / job_id
         request.reply(TrainAccepted(job_id=job_id, out_dir=str(out_dir)))
-        threading.Thread(target=self.train, args=(job_id, job, config, out_dir), daemon=True, name=job_id).start()
+        thread = threading.Thread(target=self.train, args=(job_id, job, config, out_dir), name=job_id)
+        self.threads.append(thread)
+        thread.start()
 
     def train(self, job_id: str, job: TrainRequest, config, out_dir: Path) -> None:
         """Run one job to the end; its outcome goes on the bus either way."""
@@ -73,6 +82,8 @@ class Trainer:
         from shared.rl.training import run_training
 
         def on_progress(done: int, total: int) -> None:
+            if self.cancel.is_set():
+                raise JobCancelledError(f"job {job_id} cancelled at step {done}: the trainer is stopping")
             self.progress.put(TrainProgress(job_id=job_id, step=done, total_steps=total))
 
         solve = RemoteSolve(self.solver.call, self.settings.horizon) if job.remote_solver else None
@@ -95,7 +106,7 @@ class Trainer:
 
 
 def run(settings: TrainerSettings, stop: threading.Event) -> int:
-    """Serve training requests until ``stop`` (running jobs are abandoned)."""
+    """Serve training requests until ``stop``; running jobs are cancelled and reported as such."""
     with open_bus(settings, "trainer") as bus:
         trainer = Trainer(settings, bus.publisher(PROGRESS, express=False), bus.publisher(POLICY, express=False),
                           bus.client(SOLVE, settings.solve_deadline_s))
@@ -104,5 +115,8 @@ def run(settings: TrainerSettings, stop: threading.Event) -> int:
         log.info("trainer ready on %s (jobs write to %s)", server.key, settings.out_dir)
         answer_requests(server, trainer.handle, stop)
         if trainer.running:
-            log.warning("stopping with job(s) still running: %s", ", ".join(sorted(trainer.running)))
+            log.warning("stopping: cancelling %s", ", ".join(sorted(trainer.running)))
+        trainer.cancel.set()
+        for thread in trainer.threads:
+            thread.join()  # a job stops at its next progress report (every 100 steps)
     return 0

@@ -45,6 +45,7 @@ def test_a_late_solve_keeps_the_buffer(services, bus: Bus, bus_config, controlle
     services(run_agent, settings_for(AgentSettings, bus_config, solve_deadline_s=0.25), "agent")
     server = bus.serve(SOLVE)  # a real queryable on the router, answering the third request too late
     stop = threading.Event()
+    late: list[threading.Timer] = []
 
     def solver() -> None:
         count = 0
@@ -55,7 +56,8 @@ def test_a_late_solve_keeps_the_buffer(services, bus: Bus, bus_config, controlle
             count += 1
             reply = answer(controller.solver, request.message, "test-solver")
             if count == 3:
-                threading.Timer(0.6, request.reply, (reply,)).start()
+                late.append(threading.Timer(0.6, request.reply, (reply,)))
+                late[-1].start()
             else:
                 request.reply(reply)
 
@@ -68,6 +70,8 @@ def test_a_late_solve_keeps_the_buffer(services, bus: Bus, bus_config, controlle
     finally:
         stop.set()
         worker.join(5)
+        for timer in late:
+            timer.join(5)  # the late answer goes out while the session is still open
     got = [decisions.recv(5) for _ in range(5)]
     assert [d.solve_error is None for d in got] == [True, True, False, True, True]
     assert "no reply within 0.25 s" in got[2].solve_error

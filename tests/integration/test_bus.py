@@ -147,4 +147,4 @@ def test_liveliness_readiness(bus: Bus, bus_config) -> None:
     with Bus(bus_config, "plant") as plant:
         plant.declare_alive()
         bus.wait_alive(["plant"], 5)
-        assert "plant" in bus.alive()
+        assert "plant" in bus.alive(timeout_s=3)

@@ -90,3 +90,14 @@ def test_invalid_settings_exit_with_status_2():
     done = subprocess.run([sys.executable, "-m", "services.plant", "--rate-hz", "-4"], cwd=ROOT,
                           capture_output=True, text=True, timeout=60)
     assert done.returncode == 2 and "rate_hz" in done.stderr
+
+
+def test_alive_command_for_healthchecks(endpoint):
+    with Bus(BusConfig(connect=[endpoint]), "solver") as solver:
+        solver.declare_alive()
+        ok = subprocess.run([sys.executable, "-m", "services.cli.main", "alive", "solver", "--connect", endpoint],
+                            cwd=ROOT, capture_output=True, text=True, timeout=60)
+        missing = subprocess.run([sys.executable, "-m", "services.cli.main", "alive", "solver", "plant", "--connect",
+                                  endpoint, "--timeout-s", "0.5"], cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert ok.returncode == 0, ok.stderr
+    assert missing.returncode == 1 and "plant" in missing.stdout

@@ -1,0 +1,123 @@
+"""Message contracts, the key map, the codec and the bus settings (no transport involved)."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from shared import messages as m
+from shared.bus_config import BusConfig, router_config
+from shared.codec import MessageError, decode, encode, encoding_of, json_schema
+from shared.topics import (
+    ALL_KEYS,
+    ERRORS,
+    QUERIES,
+    SERVICES,
+    TOPICS,
+    UnknownKeyError,
+    alive_key,
+    key_matches,
+    model_for_key,
+    split_key,
+    topic_for_key,
+)
+
+
+def test_every_key_is_bound_to_exactly_one_message_model():
+    keys = [t.key() for t in TOPICS] + [q.key() for q in QUERIES]
+    assert len(keys) == len(set(keys))
+    for topic in TOPICS:
+        assert issubclass(topic.model, m.Message)
+        assert model_for_key(topic.key("arm7")) is topic.model
+        assert topic_for_key(topic.key()) is topic
+    assert all(issubclass(q.request, m.Message) and issubclass(q.reply, m.Message) for q in QUERIES)
+    assert set(ERRORS) == set(SERVICES)
+
+
+@pytest.mark.parametrize("key", ["softarm/arm0/plant/temperature", "other/arm0/mocap/tip", "softarm/arm 0/mocap/tip",
+                                 "softarm/arm0", "softarm/arm0/solver/solve"])
+def test_keys_without_a_pubsub_model_are_unknown(key):
+    with pytest.raises(UnknownKeyError, match="no message model"):
+        model_for_key(key)
+
+
+def test_key_helpers():
+    assert split_key("softarm/arm3/mocap/tip") == ("arm3", "mocap/tip")
+    assert alive_key("solver") == "softarm/arm0/alive/solver"
+    with pytest.raises(ValueError):
+        alive_key("toaster")
+    assert key_matches(ALL_KEYS, "softarm/arm0/mocap/tip")
+    assert key_matches("softarm/*/mocap/**", "softarm/arm1/mocap/tip")
+    assert not key_matches("softarm/*/mocap/**", "softarm/arm1/plant/state")
+    assert key_matches("softarm/arm0/**", "softarm/arm0")
+    assert not key_matches("softarm/*", "softarm/arm0/mocap/tip")
+
+
+@pytest.mark.parametrize("model", sorted({t.model for t in TOPICS} | {q.request for q in QUERIES}
+                                          | {q.reply for q in QUERIES} | {m.ErrorReply}, key=lambda c: c.__name__))
+def test_every_model_has_a_json_schema_and_a_version(model):
+    schema = json.loads(json_schema(model))
+    assert schema["type"] == "object" and "version" in schema["properties"]
+    assert encoding_of(model) == f"application/json;{model.__name__}"
+    assert model.model_config["frozen"] and model.model_config["extra"] == "forbid"
+
+
+def test_units_are_in_the_field_names():
+    assert {"x_mm", "y_mm", "z_mm"} <= set(m.TipPose.model_fields)
+    assert "motor_steps" in m.ArmCommand.model_fields and "stamp_ns" in m.Message.model_fields
+    assert {"u_ini_steps", "y_ini_mm", "ref_mm"} <= set(m.SolveRequest.model_fields)
+
+
+def test_floats_survive_the_wire_bit_for_bit():
+    rng = np.random.default_rng(0)
+    values = np.concatenate([rng.normal(size=(300, 3)) * scale for scale in (1e-9, 1.0, 93.0, 1e7)])
+    request = m.SolveRequest(u_ini_steps=values.tolist(), y_ini_mm=values[:5].tolist(), ref_mm=values[:2].tolist())
+    back = decode(m.SolveRequest, encode(request), "k")
+    assert np.array_equal(np.asarray(back.u_ini_steps), values)
+
+
+def test_summary_uses_the_evaluate_key_return():
+    summary = m.EpisodeSummary(policy="periodic", reference="circle", seed=0, rho=0.5, clock="lockstep", steps=1,
+                               rmse_mm=0.1, rmse_full_mm=0.2, trigger_rate=1.0, decision_time_s=0.0, return_=-1.5,
+                               solves=1, solve_failures=0, wall_time_s=0.1)
+    assert json.loads(encode(summary))["return"] == -1.5
+    assert decode(m.EpisodeSummary, encode(summary), "k") == summary
+
+
+@pytest.mark.parametrize(("payload", "encoding", "match"), [
+    (b"\xff\xfe", None, "invalid TipPose"),
+    (b"[]", None, "invalid TipPose"),
+    (b'{"x_mm": 1, "y_mm": 2, "z_mm": 3, "colour": "red"}', None, "colour"),
+    (b'{"x_mm": 1, "y_mm": 2, "z_mm": 3}', "application/json;ArmCommand", "payload is a ArmCommand"),
+    (b'{"x_mm": 1, "y_mm": 2, "z_mm": 3, "version": 2}', None, "version"),
+])
+def test_bad_payloads_raise_message_error(payload, encoding, match):
+    with pytest.raises(MessageError, match=match):
+        decode(m.TipPose, payload, "softarm/arm0/mocap/tip", encoding)
+
+
+def test_bus_config_defaults_to_a_client_without_multicast():
+    entries = BusConfig().zenoh_entries()
+    assert json.loads(entries["mode"]) == "client"
+    assert json.loads(entries["scouting/multicast/enabled"]) is False
+    assert json.loads(entries["connect/endpoints"]) == ["tcp/127.0.0.1:7447"]
+    assert json.loads(entries["connect/timeout_ms"]) == 10000
+
+
+def test_a_router_does_not_dial_the_client_default():
+    entries = router_config(["tcp/127.0.0.1:9000"]).zenoh_entries()
+    assert json.loads(entries["mode"]) == "router" and "connect/endpoints" not in entries
+    assert json.loads(entries["listen/endpoints"]) == ["tcp/127.0.0.1:9000"]
+
+
+def test_with_a_config_file_only_explicit_options_override_it(tmp_path):
+    config = BusConfig(zenoh_config=tmp_path / "c.json5", connect=["tcp/router:7447"])
+    assert set(config.zenoh_entries()) == {"connect/endpoints", "connect/timeout_ms"}
+    assert config.bus_config().model_fields_set == {"zenoh_config", "connect"}
+
+
+def test_arm_id_must_be_one_key_chunk():
+    with pytest.raises(ValueError):
+        BusConfig(arm_id="arm/0")

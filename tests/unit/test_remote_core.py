@@ -1,0 +1,153 @@
+"""The transport-free halves of the distributed loop: remote solve, plant links, policy swap, channels."""
+
+from __future__ import annotations
+
+import threading
+
+import numpy as np
+import pytest
+
+from shared.channels import FifoChannel, LatestChannel
+from shared.codec import RemoteError
+from shared.errors import SolverError
+from shared.messages import ArmCommand, ArmState, ErrorReply, ResetRequest, SolveRequest, TipPose
+from shared.policy_swap import SwitchablePolicy, sha256_of
+from shared.references import circle, preview
+from shared.remote_plant import LockstepLink, PlantPorts, PlantTimeoutError, WallClockLink
+from shared.remote_solve import RemoteSolve, answer
+from shared.trigger.policies import PeriodicPolicy, ThresholdPolicy
+
+
+def test_remote_solve_returns_the_in_process_plan(controller, params):
+    u_ini, y_ini, ref = np.zeros((20, 3)), np.tile([0.0, 0.0, -93.0], (20, 1)), preview(circle(params), 3, 25)
+    remote = RemoteSolve(lambda request: answer(controller.solver, request, "here"), 25)
+    plan = remote(u_ini, y_ini, ref)
+    local = controller.solver.solve(u_ini, y_ini, ref)
+    assert np.array_equal(plan.u_steps, local.u_steps) and np.array_equal(plan.y_mm, local.y_mm)
+    assert remote.last_reply.solver_id == "here" and remote.requests == 1
+
+
+def test_remote_failures_reach_the_loop_as_the_two_errors_it_handles(controller, params):
+    args = np.zeros((20, 3)), np.tile([0.0, 0.0, -93.0], (20, 1)), preview(circle(params), 3, 25)
+
+    def error_reply(_request: SolveRequest):
+        raise RemoteError("k", ErrorReply(kind="solver", message="infeasible"))
+
+    with pytest.raises(SolverError, match="infeasible"):
+        RemoteSolve(error_reply, 25)(*args)
+    with pytest.raises(SolverError, match="expected 30"):
+        RemoteSolve(lambda r: answer(controller.solver, r, "x"), 30)(*args)
+
+    def wrong_id(request: SolveRequest):
+        return answer(controller.solver, request.model_copy(update={"request_id": 99}), "x")
+
+    with pytest.raises(SolverError, match="request 99"):
+        RemoteSolve(wrong_id, 25)(*args)
+
+    def silent(_request: SolveRequest):
+        raise TimeoutError("no reply")
+
+    with pytest.raises(TimeoutError):
+        RemoteSolve(silent, 25)(*args)
+
+
+class Wire:
+    """An in-memory plant+mocap: the plant answers each command with a pose (a transport, not a mock of one)."""
+
+    def __init__(self, answer_steps: set[int] | None = None) -> None:
+        self.sent: list[ArmCommand] = []
+        self.poses = FifoChannel()
+        self.answer_steps = answer_steps
+        self.episode = None
+
+    def reset(self, request: ResetRequest) -> ArmState:
+        self.episode = request.episode
+        self.poses.put(TipPose(episode=request.episode, step=-1, x_mm=0.0, y_mm=0.0, z_mm=-93.0))
+        return ArmState(episode=request.episode, step=-1, motor_steps=(0.0, 0.0, 0.0))
+
+    def send(self, command: ArmCommand) -> None:
+        self.sent.append(command)
+        if self.answer_steps is None or command.step in self.answer_steps:
+            self.poses.put(TipPose(episode=command.episode, step=command.step, x_mm=float(command.step), y_mm=0.0,
+                                   z_mm=-90.0))
+
+    def wait_pose(self, accept, timeout_s):
+        while (pose := self.poses.get(timeout_s)) is not None:
+            if accept is None or accept(pose):
+                return pose
+        return None
+
+    def ports(self) -> PlantPorts:
+        return PlantPorts(self.reset, self.send, self.wait_pose)
+
+
+def test_lockstep_link_pairs_each_command_with_its_pose():
+    wire = Wire()
+    link = LockstepLink(wire.ports(), episode=5, pose_timeout_s=0.1)
+    assert np.array_equal(link.reset(3).tip_mm, [0.0, 0.0, -93.0])
+    wire.poses.put(TipPose(episode=4, step=0, x_mm=99.0, y_mm=0.0, z_mm=0.0))  # another episode's: skipped
+    assert link.step(np.array([1.0, 2.0, 3.0])).tip_mm[0] == 0.0
+    assert link.step(np.array([1.0, 2.0, 3.0])).tip_mm[0] == 1.0
+    assert [(c.episode, c.step, c.motor_steps) for c in wire.sent] == [(5, 0, (1.0, 2.0, 3.0)), (5, 1, (1.0, 2.0, 3.0))]
+
+
+def test_lockstep_link_gives_up_on_a_silent_plant():
+    link = LockstepLink(Wire(answer_steps={0}).ports(), episode=1, pose_timeout_s=0.05)
+    link.reset(0)
+    link.step(np.zeros(3))
+    with pytest.raises(PlantTimeoutError, match="step 1"):
+        link.step(np.zeros(3))
+
+
+def test_wall_clock_link_keeps_time_and_holds_the_last_pose():
+    now = [0.0]
+    sleeps: list[float] = []
+
+    def sleep(seconds: float) -> None:
+        sleeps.append(seconds)
+        now[0] += seconds
+
+    wire = Wire(answer_steps={0})
+    link = WallClockLink(wire.ports(), episode=2, rate_hz=4.0, pose_timeout_s=0.1, clock=lambda: now[0], sleep=sleep)
+    link.reset(0)
+    first = link.step(np.zeros(3))
+    held = link.step(np.zeros(3))
+    assert sleeps == [0.25, 0.25]
+    assert first.fresh and not held.fresh and np.array_equal(first.tip_mm, held.tip_mm)
+
+
+def test_switchable_policy_validates_before_it_swaps(tmp_path):
+    good, bad = tmp_path / "good.zip", tmp_path / "bad.zip"
+    good.write_bytes(b"weights")
+    bad.write_bytes(b"garbage")
+
+    def load(path: str):
+        if path.endswith("bad.zip"):
+            raise ValueError("not a policy")
+        return ThresholdPolicy(1e9)
+
+    policy = SwitchablePolicy(PeriodicPolicy(), load)
+    assert not policy.offer(str(tmp_path / "none.zip")).accepted
+    assert "SHA-256" in policy.offer(str(good), "0" * 64).reason
+    assert "not a policy" in policy.offer(str(bad)).reason
+    assert policy.name == "periodic" and policy.propose(np.zeros(6)) is True
+    assert policy.offer(str(good), sha256_of(good)).accepted
+    assert policy.name == "periodic"  # the swap waits for the next step
+    assert policy.propose(np.ones(6)) is False and policy.name == "threshold:1e+09"
+
+
+def test_latest_channel_keeps_only_the_newest():
+    channel: LatestChannel[int] = LatestChannel()
+    for value in range(5):
+        channel.put(value)
+    assert channel.get(0.1) == 4 and channel.get(0.01) is None
+    assert (channel.received, channel.overwritten) == (5, 4)
+    threading.Timer(0.05, channel.put, (7,)).start()
+    assert channel.get(2.0) == 7
+
+
+def test_fifo_channel_keeps_order():
+    channel: FifoChannel[int] = FifoChannel()
+    for value in range(3):
+        channel.put(value)
+    assert [channel.get(0), channel.get(0), channel.get(0), channel.get(0)] == [0, 1, 2, None]
