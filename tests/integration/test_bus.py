@@ -79,6 +79,16 @@ def test_every_query_round_trips(bus: Bus, topic: QueryTopic) -> None:
     assert replies == [REQUESTS[topic.request]]
 
 
+@pytest.mark.parametrize("topic", TOPICS, ids=lambda t: t.path)
+def test_garbage_on_any_key_is_skipped_and_the_next_message_arrives(bus: Bus, bus_config, topic: Topic) -> None:
+    sub = bus.fifo(topic)
+    with Bus(bus_config, "replay") as sender:
+        sender.raw_publisher(bus.key(topic)).put(b'{"garbage": true}', encoding_of(topic.model))
+        sender.publisher(topic).put(example(topic))
+        assert sub.recv(5) == example(topic)
+    assert sub.invalid == 1
+
+
 def test_malformed_and_wrong_typed_payloads_are_reported_not_raised(bus: Bus, bus_config, caplog) -> None:
     from shared.topics import TIP
 
