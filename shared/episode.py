@@ -67,6 +67,7 @@ def run_episode(plant: Plant, loop: EventTriggeredLoop, policy: TriggerPolicy, r
     the command (the distributed agent publishes its decision message there).
     """
     start = plant.reset(seed)
+    policy.reset(seed)
     observation = loop.reset(start.tip_mm, reference[0])
     log = EpisodeLog(reference=reference)
     steps = range(len(reference))

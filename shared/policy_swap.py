@@ -68,6 +68,10 @@ class SwitchablePolicy:
         with self._lock:
             self._active, self._pending = policy, None
 
+    def reset(self, seed: int | None) -> None:
+        """Start an episode with the active policy."""
+        self._active.reset(seed)
+
     def propose(self, observation: np.ndarray) -> bool:
         """Swap in a pending policy, then ask the active one."""
         if self._pending is not None:

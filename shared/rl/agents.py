@@ -59,7 +59,14 @@ class A2CHyper(_Hyper):
     ent_coef: float = Field(0.01, ge=0, description="entropy coefficient")
     normalize_advantage: bool = Field(True, description="advantage normalisation")
     max_grad_norm: float | None = Field(0.5, gt=0, description="gradient-norm clip")
+    clip_per_network: bool = Field(
+        True, description="clip actor and critic gradients separately, as the reference's two optimizers (Adam)"
+    )
     optimizer: Literal["adam", "rmsprop"] = Field("adam", description="adam as the reference (SB3's default: rmsprop)")
+    eval_temperature: float | None = Field(
+        0.5, gt=0, description="test-time actions sampled from softmax(logits / T), as the reference's A2C test; "
+        "None = greedy"
+    )
     fast_rollout: bool = Field(True, description="lean rollout forward, same law as SB3's (speed only)")
     ortho_init: bool = Field(True, description="SB3's orthogonal init (False: PyTorch's default, as the reference)")
 
@@ -113,9 +120,13 @@ def make_model(algo: str, env, hyper: _Hyper, seed: int, verbose: int = 0) -> Ba
                             clip_range=hyper.clip_range, ent_coef=hyper.ent_coef, vf_coef=1.0,
                             normalize_advantage=hyper.normalize_advantage, max_grad_norm=_clip(hyper.max_grad_norm),
                             policy_kwargs=policy_kwargs, **common)
+    joint_clip = hyper.max_grad_norm
     if hyper.optimizer == "rmsprop":
         policy_kwargs |= {"optimizer_class": th.optim.RMSprop, "optimizer_kwargs": {"alpha": 0.99, "eps": 1e-5}}
+    elif hyper.clip_per_network and hyper.max_grad_norm is not None:
+        policy_kwargs |= {"group_max_grad_norm": hyper.max_grad_norm}
+        joint_clip = None  # SB3's joint clip off: each network is clipped on its own
     return SplitRateA2C(SplitRatePolicy, env, learning_rate=hyper.actor_lr, n_steps=hyper.n_steps,
                         gae_lambda=hyper.gae_lambda, ent_coef=hyper.ent_coef, vf_coef=1.0,
-                        normalize_advantage=hyper.normalize_advantage, max_grad_norm=_clip(hyper.max_grad_norm),
+                        normalize_advantage=hyper.normalize_advantage, max_grad_norm=_clip(joint_clip),
                         use_rms_prop=False, policy_kwargs=policy_kwargs, **common)

@@ -86,30 +86,66 @@ def greedy_act(model, scales: Scales | None = None, clip: float = 10.0) -> Calla
     Calls the network directly (no SB3 ``predict`` wrapper, no torch distribution): the same
     action as ``model.predict(obs, deterministic=True)`` at a third of the cost.
     """
-    import torch as th
+    return NetworkActor(model, scales, clip).act
 
-    from shared.rl.split_rate import SplitRatePolicy
 
-    policy = model.policy
-    policy.set_training_mode(False)
-    lean = isinstance(policy, SplitRatePolicy) and policy.fast_rollout
+class NetworkActor:
+    """Runs a trained network on raw observations, greedily or by sampling a tempered softmax.
 
-    def act(observation: np.ndarray) -> int:
+    Args:
+        model: SB3 model (PPO, A2C or DQN).
+        scales: observation scales of a normalised policy.
+        clip: clip of normalised observations.
+        temperature: None for greedy actions; T > 0 samples from softmax(logits / T) (actor-critic
+            policies only), seeded per episode by :meth:`reseed`.
+    """
+
+    def __init__(self, model, scales: Scales | None = None, clip: float = 10.0,
+                 temperature: float | None = None) -> None:
+        from shared.rl.split_rate import SplitRatePolicy
+
+        self.policy = model.policy
+        self.policy.set_training_mode(False)
+        self.scales, self.clip = scales, clip
+        self.lean = isinstance(self.policy, SplitRatePolicy) and self.policy.fast_rollout
+        if temperature is not None and not (temperature > 0 and hasattr(self.policy, "action_net")):
+            raise InputError("eval_temperature", f"{temperature!r}: sampling needs T > 0 and an actor-critic policy")
+        self.temperature = temperature
+        self.rng = np.random.default_rng(0)
+
+    def reseed(self, seed: int | None) -> None:
+        """Seed the action sampler (episode start)."""
+        self.rng = np.random.default_rng(seed)
+
+    def act(self, observation: np.ndarray) -> int:
+        """Action in {0, 1} for a raw observation (6,) in mm."""
+        import torch as th
+
         obs = np.asarray(observation, dtype=np.float64)
-        if scales is not None:
-            obs = scales.observation(obs, clip)
+        if self.scales is not None:
+            obs = self.scales.observation(obs, self.clip)
         tensor = th.as_tensor(obs, dtype=th.float32).reshape(1, -1)
         with th.no_grad():
-            action = policy(tensor, deterministic=True)[0] if lean else policy._predict(tensor, deterministic=True)
+            if self.temperature is not None:
+                logits = self.policy.action_net(self.policy.mlp_extractor.forward_actor(
+                    self.policy.extract_features(tensor, self.policy.pi_features_extractor)))
+                z = logits[0].double().numpy() / self.temperature
+                p_one = 1.0 / (1.0 + np.exp(z[0] - z[1]))
+                return int(self.rng.random() < p_one)
+            action = self.policy(tensor, deterministic=True)[0] if self.lean else \
+                self.policy._predict(tensor, deterministic=True)
         return int(action[0])
-
-    return act
 
 
 def learned(model, meta: dict[str, Any], name: str) -> LearnedPolicy:
-    """The trigger policy that runs ``model`` greedily, scaled as in training."""
+    """The trigger policy that runs ``model`` as in training (scales) and as its algorithm is tested.
+
+    PPO and DQN act greedily; A2C samples softmax(logits / T) with the ``eval_temperature`` stored
+    in the policy file (0.5, as the reference's A2C test), reseeded with every episode's seed.
+    """
     clip = float(meta.get("env", {}).get("normalisation", {}).get("clip", 10.0))
-    return LearnedPolicy(greedy_act(model, scales_of(meta), clip), name=name)
+    actor = NetworkActor(model, scales_of(meta), clip, meta.get("eval_temperature"))
+    return LearnedPolicy(actor.act, name=name, reseed=actor.reseed)
 
 
 def load_policy(path: Path) -> LearnedPolicy:

@@ -7,7 +7,9 @@ algorithms re-apply each group's own rate instead. The rates are constructor arg
 policy, so they are saved in the policy file and survive ``save``/``load``.
 
 With disjoint parameter sets one optimizer over two groups equals the reference's two
-optimizers, up to the gradient-norm clip (applied to the joint norm when enabled).
+optimizers. A gradient-norm clip, when asked for per group (``group_max_grad_norm``, A2C), is
+applied to each network's own gradient as the reference's two optimizers do: SB3 clips the joint
+norm, where the critic's much larger gradient would shrink the actor's step to nothing.
 
 The policy also replaces SB3's rollout ``forward`` for its binary action: SB3 builds a torch
 ``Categorical`` (with argument validation) at every environment step, which cost as much as the
@@ -27,6 +29,17 @@ from stable_baselines3.common.policies import ActorCriticPolicy
 from stable_baselines3.common.type_aliases import Schedule
 
 
+class GroupClippedAdam(th.optim.Adam):
+    """Adam that first clips each parameter group's gradient to the group's ``max_grad_norm`` (if set)."""
+
+    def step(self, closure=None):  # noqa: ANN001, ANN201 - torch's signature
+        for group in self.param_groups:
+            limit = group.get("max_grad_norm")
+            if limit is not None:
+                th.nn.utils.clip_grad_norm_(group["params"], limit)
+        return super().step(closure)
+
+
 class SplitRatePolicy(ActorCriticPolicy):
     """Actor-critic policy whose optimizer has an ``actor`` and a ``critic`` parameter group.
 
@@ -34,13 +47,15 @@ class SplitRatePolicy(ActorCriticPolicy):
         actor_lr: learning rate of the policy network and its softmax head.
         critic_lr: learning rate of the value network and its head.
         fast_rollout: use the lean rollout ``forward`` (same law as SB3's; False: SB3's own).
+        group_max_grad_norm: clip each network's gradient norm to this (Adam only); None = no clip.
         *args, **kwargs: as :class:`ActorCriticPolicy`.
     """
 
     def __init__(self, *args: Any, actor_lr: float = 1e-3, critic_lr: float = 1e-2, fast_rollout: bool = True,
-                 **kwargs: Any) -> None:
+                 group_max_grad_norm: float | None = None, **kwargs: Any) -> None:
         self._rates = {"actor": float(actor_lr), "critic": float(critic_lr)}
         self.fast_rollout = fast_rollout
+        self.group_max_grad_norm = group_max_grad_norm
         super().__init__(*args, **kwargs)
 
     def _build(self, lr_schedule: Schedule) -> None:
@@ -54,7 +69,14 @@ class SplitRatePolicy(ActorCriticPolicy):
         actor = [p for p in self.parameters() if id(p) not in critic_ids]
         groups = [{"params": actor, "lr": self._rates["actor"], "name": "actor"},
                   {"params": critic, "lr": self._rates["critic"], "name": "critic"}]
-        self.optimizer = self.optimizer_class(groups, lr=self._rates["actor"], **self.optimizer_kwargs)
+        optimizer_class = self.optimizer_class
+        if self.group_max_grad_norm is not None:
+            if optimizer_class is not th.optim.Adam:
+                raise ValueError("group_max_grad_norm needs the Adam optimizer")
+            optimizer_class = GroupClippedAdam
+            for group in groups:
+                group["max_grad_norm"] = self.group_max_grad_norm
+        self.optimizer = optimizer_class(groups, lr=self._rates["actor"], **self.optimizer_kwargs)
 
     def forward(self, obs: th.Tensor, deterministic: bool = False) -> tuple[th.Tensor, th.Tensor, th.Tensor]:
         """(actions (n,), values (n, 1), log pi(action) (n,)) for a batch of observations (n, 6)."""
@@ -77,7 +99,8 @@ class SplitRatePolicy(ActorCriticPolicy):
 
     def _get_constructor_parameters(self) -> dict[str, Any]:
         data = super()._get_constructor_parameters()
-        data.update(actor_lr=self._rates["actor"], critic_lr=self._rates["critic"], fast_rollout=self.fast_rollout)
+        data.update(actor_lr=self._rates["actor"], critic_lr=self._rates["critic"], fast_rollout=self.fast_rollout,
+                    group_max_grad_norm=self.group_max_grad_norm)
         return data
 
 

@@ -15,12 +15,23 @@ class TriggerPolicy(Protocol):
 
     name: str
 
+    def reset(self, seed: int | None) -> None:
+        """Start an episode; a stochastic policy reseeds its sampler here."""
+        ...
+
     def propose(self, observation: np.ndarray) -> bool:
         """a_t for the observation (6,) = [e (mm), de (mm)], e = r - y of the last sample."""
         ...
 
 
-class PeriodicPolicy:
+class _Deterministic:
+    """Policies without internal randomness have nothing to reset."""
+
+    def reset(self, seed: int | None) -> None:  # noqa: ARG002 - the interface passes it
+        """Nothing to do."""
+
+
+class PeriodicPolicy(_Deterministic):
     """Classic receding-horizon DeePC: solve at every step."""
 
     name = "periodic"
@@ -30,7 +41,7 @@ class PeriodicPolicy:
         return True
 
 
-class ThresholdPolicy:
+class ThresholdPolicy(_Deterministic):
     """Static rule of the reference: solve when ||r_{t-1} - y_{t-1}|| exceeds a threshold (mm)."""
 
     def __init__(self, threshold_mm: float) -> None:
@@ -45,12 +56,25 @@ class ThresholdPolicy:
 
 
 class LearnedPolicy:
-    """A trained trigger: any callable observation (6,) -> action in {0, 1}, evaluated greedily."""
+    """A trained trigger: any callable observation (6,) -> action in {0, 1}.
 
-    def __init__(self, act: Callable[[np.ndarray], int], name: str = "learned") -> None:
+    Args:
+        act: the network's action for an observation.
+        name: label in results.
+        reseed: called with the episode seed at every reset, for policies that sample actions.
+    """
+
+    def __init__(self, act: Callable[[np.ndarray], int], name: str = "learned",
+                 reseed: Callable[[int | None], None] | None = None) -> None:
         self._act = act
+        self._reseed = reseed
         self.name = name
 
+    def reset(self, seed: int | None) -> None:
+        """Reseed the action sampler (if any) for a reproducible episode."""
+        if self._reseed is not None:
+            self._reseed(seed)
+
     def propose(self, observation: np.ndarray) -> bool:
-        """The network's greedy action."""
+        """The network's action."""
         return bool(self._act(observation))

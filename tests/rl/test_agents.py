@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+import torch as th
 from stable_baselines3 import A2C, DQN, PPO
 from stable_baselines3.common.base_class import BaseAlgorithm
 
@@ -44,6 +45,23 @@ def test_plain_sb3_would_overwrite_the_critic_rate(env) -> None:
     assert rates(model) == {"actor": 1e-3, "critic": 1e-3}
 
 
+def test_a2c_clips_actor_and_critic_gradients_separately(env) -> None:
+    """A huge critic gradient must not shrink the actor's step (it would under SB3's joint clip)."""
+    model = make_model("a2c", env, hyperparameters("a2c"), seed=0)
+    optimizer = model.policy.optimizer
+    actor, critic = (g["params"] for g in optimizer.param_groups)
+    for p in actor:
+        p.grad = th.full_like(p, 1e-4)
+    for p in critic:
+        p.grad = th.full_like(p, 1e3)
+    actor_norm = th.linalg.vector_norm(th.cat([p.grad.ravel() for p in actor])).item()
+    optimizer.step()
+    assert th.linalg.vector_norm(th.cat([p.grad.ravel() for p in actor])).item() == pytest.approx(actor_norm)
+    assert th.linalg.vector_norm(th.cat([p.grad.ravel() for p in critic])).item() == pytest.approx(0.5, rel=1e-4)
+    loaded_kwargs = model.policy._get_constructor_parameters()
+    assert loaded_kwargs["group_max_grad_norm"] == 0.5
+
+
 def test_settings_follow_the_reference(env) -> None:
     ppo = make_model("ppo", env, hyperparameters("ppo"), seed=0)
     assert isinstance(ppo, PPO) and ppo.n_steps == 200 and ppo.batch_size == 200 and ppo.n_epochs == 10
@@ -52,8 +70,10 @@ def test_settings_follow_the_reference(env) -> None:
     assert ppo.policy.mlp_extractor.policy_net[0].out_features == 128
     assert ppo.policy.mlp_extractor.value_net[0].out_features == 128
     a2c = make_model("a2c", env, hyperparameters("a2c"), seed=0)
-    assert isinstance(a2c, A2C) and a2c.ent_coef == 0.01 and a2c.normalize_advantage and a2c.max_grad_norm == 0.5
-    assert type(a2c.policy.optimizer).__name__ == "Adam"
+    assert isinstance(a2c, A2C) and a2c.ent_coef == 0.01 and a2c.normalize_advantage
+    assert a2c.max_grad_norm == float("inf")  # SB3's joint clip is off: each network is clipped at 0.5
+    assert isinstance(a2c.policy.optimizer, th.optim.Adam)
+    assert [g["max_grad_norm"] for g in a2c.policy.optimizer.param_groups] == [0.5, 0.5]
     dqn = make_model("dqn", env, hyperparameters("dqn"), seed=0)
     assert isinstance(dqn, DQN) and dqn.learning_rate == 2e-3 and dqn.buffer_size == 5000
     assert dqn.learning_starts == 500 and dqn.batch_size == 64 and dqn.target_update_interval == 10
