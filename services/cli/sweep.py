@@ -144,7 +144,8 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     rows = table.learned_rows(results) + table.baseline_rows(periodic_fast, clarabel, _thresholds(results, sweep, out))
     found = table.checks(rows)
     header = (f"# Table I: {', '.join(sweep.algos)} x rho {sweep.rhos} x seeds {sweep.seeds}, {sweep.steps} steps\n\n"
-              f"Test: the paper's circle, greedy policies, noise seeds {sweep.eval_seeds}; RMSE over the last 144 "
+              "Test: the paper's circle; PPO and DQN act greedily, A2C samples softmax(logits / 0.5) as the "
+              f"reference's A2C test; noise seeds {sweep.eval_seeds}; RMSE over the last 144 "
               "steps; mean ± std over training seeds (periodic and threshold: over noise seeds). Return = sum of "
               "-(3.33 ||e||² + ρ δ) over 200 steps. Time = summed solve time per episode, fast backend, and "
               f"Clarabel (noise seed {sweep.eval_seeds[0]} for RL rows). Checkpoints selected on validation "

@@ -1,9 +1,10 @@
 """Table I sweep: one cell = train one (algorithm, rho, seed) and evaluate it on the test circle.
 
 A cell's directory holds the training run's files and ``result.json``, written last and
-atomically, so an interrupted sweep resumes by skipping the cells that have one. Evaluation is
-greedy on the paper's circle over ``eval_seeds`` (noise seeds) with the fast backend; for PPO
-the decision time is also measured with the Clarabel backend (the paper's cost profile).
+atomically, so an interrupted sweep resumes by skipping the cells that have one. Each policy is
+evaluated as its algorithm is tested (PPO and DQN greedy, A2C sampled at its evaluation
+temperature) on the paper's circle over ``eval_seeds`` (noise seeds) with the fast backend; for
+PPO the decision time is also measured with the Clarabel backend (the paper's cost profile).
 """
 
 from __future__ import annotations
