@@ -27,7 +27,8 @@ from shared.wire import decision
 
 @dataclass(frozen=True)
 class EpisodePlan:
-    """What to run: reference spec, length, noise seed, reward weight rho and the plant's clock."""
+    """What to run: reference spec, length, noise seed, reward weight rho and the plant's clock
+    (on a wall clock: rate, Hz, and the wait between a command and reading its pose, s)."""
 
     reference: str = "circle"
     steps: int = 200
@@ -35,6 +36,7 @@ class EpisodePlan:
     rho: float = 0.5
     clock: Literal["lockstep", "wallclock"] = "lockstep"
     rate_hz: float = 4.0
+    settle_s: float | None = None
     pose_timeout_s: float = 5.0
 
 
@@ -56,7 +58,7 @@ def run_remote_episode(ports: AgentPorts, policy: TriggerPolicy, plan: EpisodePl
     if plan.clock == "lockstep":
         link = LockstepLink(ports.plant, episode, plan.pose_timeout_s)
     else:
-        link = WallClockLink(ports.plant, episode, plan.rate_hz, plan.pose_timeout_s)
+        link = WallClockLink(ports.plant, episode, plan.rate_hz, plan.pose_timeout_s, plan.settle_s)
 
     def publish(t: int, outcome: StepOutcome) -> None:
         ports.publish_decision(decision(outcome, t, episode, policy.name, reference[t]))

@@ -57,6 +57,15 @@ def _raw(sample: zenoh.Sample) -> Raw:
     return str(sample.key_expr), sample.payload.to_bytes(), str(sample.encoding), time.time_ns()
 
 
+def _wait_matched(publisher: zenoh.Publisher, timeout_s: float) -> bool:
+    matched = threading.Event()
+    listener = publisher.declare_matching_listener(lambda status: status.matching and matched.set())
+    try:
+        return publisher.matching_status or matched.wait(timeout_s)
+    finally:
+        listener.undeclare()
+
+
 class Publisher(Generic[M]):
     """Typed publisher of one key."""
 
@@ -72,6 +81,10 @@ class Publisher(Generic[M]):
             raise TypeError(f"{self.key} carries {self.topic.model.__name__}, not {type(message).__name__}")
         self._pub.put(encode(message))
 
+    def wait_for_subscribers(self, timeout_s: float) -> bool:
+        """Until a matching subscriber is known (a fresh session drops puts nobody is known to want)."""
+        return _wait_matched(self._pub, timeout_s)
+
 
 class RawPublisher:
     """Publishes recorded payloads verbatim (replay)."""
@@ -84,6 +97,10 @@ class RawPublisher:
     def put(self, payload: bytes, encoding: str) -> None:
         """Publish ``payload`` with its original encoding."""
         self._pub.put(payload, encoding=encoding)
+
+    def wait_for_subscribers(self, timeout_s: float) -> bool:
+        """Until a matching subscriber is known."""
+        return _wait_matched(self._pub, timeout_s)
 
 
 class Subscription(Generic[M]):

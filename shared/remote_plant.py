@@ -5,8 +5,8 @@ distributed loop is the in-process loop with the plant call replaced:
 
 * :class:`LockstepLink`: each command is answered by the tip pose of that very step (the plant
   applies it, the mocap measures it). Deterministic: a run reproduces the in-process run exactly.
-* :class:`WallClockLink`: commands go out on the control clock (``rate_hz``); each step reads the
-  newest pose, as on the hardware (4 Hz in the paper).
+* :class:`WallClockLink`: commands go out on the control clock (``rate_hz``, 4 Hz in the paper);
+  each step reads the newest pose a fixed ``settle_s`` after its command, as the hardware host does.
 """
 
 from __future__ import annotations
@@ -18,7 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from shared.arm.plant import TipMeasurement
-from shared.errors import EtdeepcError
+from shared.errors import EtdeepcError, InputError
 from shared.messages import ArmCommand, ArmState, ResetRequest, TipPose
 from shared.wire import measurement, vec3
 
@@ -76,12 +76,22 @@ class LockstepLink:
 
 
 class WallClockLink:
-    """Plant protocol on a wall clock: send, wait for the next tick, read the newest pose."""
+    """Plant protocol on a wall clock, as the hardware host loop: send u_t, wait ``settle_s``, read the
+    newest pose, then wait for the next tick of the control clock (``rate_hz``).
+
+    A fixed delay between command and measurement (the reference host waits about 0.1 s; default
+    min(0.1 s, half the period)) keeps the pose fresh even when a step's computation runs late; a
+    pose that has not arrived is held (``fresh=False``).
+    """
 
     def __init__(self, ports: PlantPorts, episode: int, rate_hz: float, pose_timeout_s: float,
-                 clock: Callable[[], float] = time.monotonic, sleep: Callable[[float], None] = time.sleep) -> None:
+                 settle_s: float | None = None, clock: Callable[[], float] = time.monotonic,
+                 sleep: Callable[[float], None] = time.sleep) -> None:
+        settle_s = min(0.1, 0.5 / rate_hz) if settle_s is None else settle_s
+        if not 0.0 <= settle_s < 1.0 / rate_hz:
+            raise InputError("settle_s", f"must lie in [0, {1.0 / rate_hz:g}) s, the control period")
         self.ports, self.episode, self.pose_timeout_s = ports, episode, pose_timeout_s
-        self.period_s = 1.0 / rate_hz
+        self.period_s, self.settle_s = 1.0 / rate_hz, settle_s
         self.clock, self.sleep = clock, sleep
         self.t = 0
         self.next_tick = 0.0
@@ -97,19 +107,23 @@ class WallClockLink:
         return self.last
 
     def step(self, steps: np.ndarray) -> TipMeasurement:
-        """Send u_t, sleep to the next tick of the control clock, return the newest pose (held if none)."""
+        """Send u_t, read the newest pose ``settle_s`` later (held if none), return at the next tick."""
         self.ports.send(ArmCommand(episode=self.episode, step=self.t, motor_steps=vec3(steps)))
         self.t += 1
-        self.next_tick += self.period_s
-        wait = self.next_tick - self.clock()
-        if wait > 0:
-            self.sleep(wait)
-        pose = self.ports.wait_pose(None, 0.0)
+        self._sleep_until(self.clock() + self.settle_s)
+        pose = self.ports.wait_pose(lambda p: p.episode == self.episode, 0.0)
         if pose is not None:
             self.last = measurement(pose)
         elif self.last is not None:
             self.last = TipMeasurement(self.last.tip_mm, fresh=False, fk_branch=None)
+        self.next_tick = max(self.next_tick + self.period_s, self.clock())  # a late step does not shorten the next
+        self._sleep_until(self.next_tick)
         return self.last
+
+    def _sleep_until(self, when: float) -> None:
+        wait = when - self.clock()
+        if wait > 0:
+            self.sleep(wait)
 
     def close(self) -> None:
         """Nothing to release."""

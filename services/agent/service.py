@@ -43,6 +43,8 @@ class AgentSettings(ServiceSettings):
     rho: float = Field(0.5, ge=0, description="trigger penalty of the reported return")
     clock: Literal["lockstep", "wallclock"] = Field("lockstep", description="must match the plant's clock")
     rate_hz: float = Field(4.0, gt=0, description="control rate of the wall clock, Hz")
+    settle_s: float | None = Field(None, ge=0, description="wall clock: wait after a command before reading the "
+                                   "pose, s (default: 0.1 s or half the period, whichever is shorter)")
     solve_deadline_s: float = Field(1.0, gt=0, description="a solve not answered by then counts as failed, s")
     pose_timeout_s: float = Field(5.0, gt=0, description="give up an episode when the plant is silent this long, s")
     t_ini: int = Field(20, ge=1, description="past window T_ini of the solver's data model")
@@ -79,7 +81,7 @@ class Agent:
         plan = EpisodePlan(reference=request.reference or s.reference, steps=request.steps or s.steps,
                            seed=s.seed if request.seed is None else request.seed,
                            rho=s.rho if request.rho is None else request.rho, clock=s.clock, rate_hz=s.rate_hz,
-                           pose_timeout_s=s.pose_timeout_s)
+                           settle_s=s.settle_s, pose_timeout_s=s.pose_timeout_s)
         episode, self.next_episode = self.next_episode, self.next_episode + 1
         log.info("episode %d: %s on %s, %d steps, seed %s", episode, self.policy.name, plan.reference,
                  plan.steps, plan.seed)

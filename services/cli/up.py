@@ -133,8 +133,10 @@ def _report(args: argparse.Namespace, summary: EpisodeSummary, run_dir: Path, ex
     recorded = log_from_recording.metrics()
     values = summary.model_dump(by_alias=True)
     mismatch = {k: (values[k], recorded[k]) for k in ("rmse_mm", "trigger_rate", "steps") if values[k] != recorded[k]}
-    if mismatch:
+    if mismatch and summary.clock == "lockstep":  # each command has exactly one pose: the two must agree
         raise EtdeepcError(f"{mcap}: the recording disagrees with the agent's summary: {mismatch}")
+    if mismatch:  # on a wall clock the agent reads the newest pose at its tick, not a pose per command
+        log.info("recorded poses vs the poses the agent sampled on its clock: %s", mismatch)
     plot = args.plot or run_dir / "up.png"
     plot_episodes({summary.policy: log_from_recording}, plot,
                   f"{summary.policy} on {summary.reference} over the bus ({summary.clock}, seed {summary.seed})")

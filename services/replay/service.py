@@ -70,6 +70,9 @@ def run(settings: ReplaySettings, stop: threading.Event) -> int:
         bus.declare_alive()
         if settings.wait_for:
             bus.wait_alive(settings.wait_for, settings.peer_timeout_s)
+            for key, publisher in publishers.items():  # the awaited services subscribe; let the routes settle
+                if not publisher.wait_for_subscribers(2.0):
+                    log.warning("%s: no subscriber yet; its messages may go nowhere", key)
         log.info("replaying %d messages on %d keys from %s at speed %g", len(messages), len(publishers),
                  settings.file, settings.speed)
         start, first = time.monotonic(), messages[0].log_time_ns if messages else 0

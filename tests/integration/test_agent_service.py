@@ -93,8 +93,10 @@ def test_bad_episode_request_and_bad_commands_leave_services_running(services, b
 
     plant_errors, states = bus.fifo(ERRORS["plant"]), bus.fifo(STATE)
     with Bus(bus_config, "replay") as other:
-        other.publisher(COMMAND).put(ArmCommand(step=0, motor_steps=(9000.0, 0.0, 0.0)))  # beyond the actuator
-        other.raw_publisher(bus.key(COMMAND)).put(b'{"step": "zero"}', "application/json;ArmCommand")
+        typed, raw = other.publisher(COMMAND), other.raw_publisher(bus.key(COMMAND))
+        assert typed.wait_for_subscribers(5) and raw.wait_for_subscribers(5)
+        typed.put(ArmCommand(step=0, motor_steps=(9000.0, 0.0, 0.0)))  # beyond the actuator
+        raw.put(b'{"step": "zero"}', "application/json;ArmCommand")
         report = plant_errors.recv(5)
         assert report.kind == "invalid_command" and "motor_steps" in report.message
         assert plant_errors.recv(5).kind == "invalid_message"
@@ -105,6 +107,7 @@ def test_bad_episode_request_and_bad_commands_leave_services_running(services, b
 def test_bad_policy_files_are_rejected_and_the_old_policy_stays(loop_without_solver, bus: Bus, tmp_path):
     statuses = bus.fifo(POLICY_STATUS)
     announce = bus.publisher(POLICY)
+    assert announce.wait_for_subscribers(5)
     broken = tmp_path / "broken.zip"
     broken.write_bytes(b"not a zip archive")
     from shared.policy_swap import sha256_of
@@ -125,6 +128,7 @@ def test_stale_or_foreign_poses_do_not_confuse_lockstep(services, bus: Bus, bus_
     bus.wait_alive(["plant", "mocap", "solver", "agent"], 30)
     with Bus(bus_config, "replay") as other:
         tips = other.publisher(TIP)
+        assert tips.wait_for_subscribers(5)
         for step in range(5):  # poses of some other episode
             tips.put(TipPose(episode=1, step=step, x_mm=50.0, y_mm=50.0, z_mm=-50.0))
         summary = bus.client(RUN, 60).call(EpisodeRequest(steps=20, seed=1))

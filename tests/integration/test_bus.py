@@ -80,13 +80,17 @@ def test_every_query_round_trips(bus: Bus, topic: QueryTopic) -> None:
 
 
 @pytest.mark.parametrize("topic", TOPICS, ids=lambda t: t.path)
-def test_garbage_on_any_key_is_skipped_and_the_next_message_arrives(bus: Bus, bus_config, topic: Topic) -> None:
-    sub = bus.fifo(topic)
-    with Bus(bus_config, "replay") as sender:
-        sender.raw_publisher(bus.key(topic)).put(b'{"garbage": true}', encoding_of(topic.model))
-        sender.publisher(topic).put(example(topic))
+def test_garbage_on_any_key_is_skipped_and_the_next_message_arrives(bus_config, topic: Topic) -> None:
+    # The receiver reports the garbage on its own <service>/error key: let that be another key.
+    name = "router" if topic.path != "router/error" else "plant"
+    with Bus(bus_config, name) as receiver, Bus(bus_config, "replay") as sender:
+        sub = receiver.fifo(topic)
+        garbage, good = sender.raw_publisher(receiver.key(topic)), sender.publisher(topic)
+        assert garbage.wait_for_subscribers(5) and good.wait_for_subscribers(5)
+        garbage.put(b'{"garbage": true}', encoding_of(topic.model))
+        good.put(example(topic))
         assert sub.recv(5) == example(topic)
-    assert sub.invalid == 1
+        assert sub.invalid == 1
 
 
 def test_malformed_and_wrong_typed_payloads_are_reported_not_raised(bus: Bus, bus_config, caplog) -> None:
@@ -95,11 +99,12 @@ def test_malformed_and_wrong_typed_payloads_are_reported_not_raised(bus: Bus, bu
     errors = bus.fifo(ERRORS["agent"])
     tips = bus.fifo(TIP)
     with Bus(bus_config, "mocap") as sender:
-        raw = sender.raw_publisher(bus.key(TIP))
+        raw, typed = sender.raw_publisher(bus.key(TIP)), sender.publisher(TIP)
+        assert raw.wait_for_subscribers(5) and typed.wait_for_subscribers(5)
         raw.put(b"{not json", encoding_of(m.TipPose))
         raw.put(b'{"x_mm": "far", "y_mm": 0, "z_mm": 0}', encoding_of(m.TipPose))
         raw.put(m.ArmCommand(step=0, motor_steps=(0, 0, 0)).model_dump_json().encode(), encoding_of(m.ArmCommand))
-        sender.publisher(TIP).put(EXAMPLES[m.TipPose])
+        typed.put(EXAMPLES[m.TipPose])
         with caplog.at_level(logging.WARNING, logger="shared.bus"):
             assert tips.recv(5) == EXAMPLES[m.TipPose]  # the three bad ones were skipped
     assert tips.invalid == 3

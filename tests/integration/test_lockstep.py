@@ -12,7 +12,7 @@ from shared.messages import EpisodeRequest
 from shared.policy_spec import parse_policy
 from shared.references import circle
 from shared.topics import DECISION, RUN, TIP
-from tests.integration.conftest import start_loop_services
+from tests.integration.conftest import settings_for, start_loop_services
 
 STEPS = 200
 
@@ -36,3 +36,31 @@ def test_distributed_episode_equals_in_process(services, bus, bus_config, datase
     assert np.array_equal([d.motor_steps for d in sent], np.array(local.commands))
     assert [d.solve for d in sent] == local.solved
     assert np.array_equal([(p.x_mm, p.y_mm, p.z_mm) for p in measured], np.array(local.y_mm))
+
+
+def test_wall_clock_episode_runs_on_the_clock(services, bus, bus_config, dataset_file):
+    from services.agent.service import AgentSettings
+    from services.agent.service import run as run_agent
+    from services.mocap.service import MocapSettings
+    from services.mocap.service import run as run_mocap
+    from services.plant.service import PlantSettings
+    from services.plant.service import run as run_plant
+    from services.solver.service import SolverSettings
+    from services.solver.service import run as run_solver
+
+    services(run_plant, settings_for(PlantSettings, bus_config, clock="wallclock", rate_hz=100.0), "plant")
+    services(run_mocap, settings_for(MocapSettings, bus_config), "mocap")
+    services(run_solver, settings_for(SolverSettings, bus_config, dataset=dataset_file), "solver")
+    services(run_agent, settings_for(AgentSettings, bus_config, clock="wallclock", rate_hz=10.0), "agent")
+    bus.wait_alive(["plant", "mocap", "solver", "agent"], 60)
+    tips = bus.fifo(TIP)
+    summary = bus.client(RUN, 60).call(EpisodeRequest(steps=20, seed=1))
+    assert (summary.steps, summary.solve_failures, summary.clock) == (20, 0, "wallclock")
+    assert summary.wall_time_s == pytest.approx(20 / 10.0, rel=0.3)
+    # It tracks (1.3 mm in lockstep); how well depends on whether each pose read 50 ms after its
+    # command already reflects it, which a loaded test machine does not promise: only divergence fails.
+    assert summary.rmse_full_mm < 30.0
+    frames = []
+    while (pose := tips.recv(0)) is not None:  # what has queued up (the plant keeps sampling)
+        frames.append(pose)
+    assert len(frames) >= 20 * 100 / 10 * 0.7  # the plant samples at its own 100 Hz, commands or not

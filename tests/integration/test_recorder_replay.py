@@ -120,6 +120,7 @@ def test_recorder_process_finishes_on_sigterm_and_loses_little_when_killed(endpo
     try:
         bus.wait_alive(["recorder"], 30)
         tips = bus.publisher(TIP, express=False, block=True)
+        assert tips.wait_for_subscribers(10)
         for frame in range(500):
             tips.put(TipPose(frame=frame, x_mm=frame * 1e-3, y_mm=0.0, z_mm=-93.0))
         bus.publisher(DECISION)  # declared, never used: no channel appears for it
@@ -146,9 +147,11 @@ def test_unknown_keys_are_reported_and_not_recorded(services, bus: Bus, bus_conf
     bus.wait_alive(["recorder"], 30)
     errors = bus.fifo(ERRORS["recorder"])
     with Bus(bus_config, "replay") as other:
-        other.raw_publisher("softarm/arm0/plant/temperature").put(b'{"celsius": 21}', "application/json")
-        other.raw_publisher("softarm/arm0/plant/temperature").put(b'{"celsius": 22}', "application/json")
-        other.publisher(TIP).put(TipPose(x_mm=0.0, y_mm=0.0, z_mm=-93.0))
+        odd, tips = other.raw_publisher("softarm/arm0/plant/temperature"), other.publisher(TIP)
+        assert odd.wait_for_subscribers(5) and tips.wait_for_subscribers(5)
+        odd.put(b'{"celsius": 21}', "application/json")
+        odd.put(b'{"celsius": 22}', "application/json")
+        tips.put(TipPose(x_mm=0.0, y_mm=0.0, z_mm=-93.0))
         assert errors.recv(5).kind == "unknown_key"
         counts = wait_recorded(bus, 2)
     assert counts == {"softarm/arm0/mocap/tip": 1, "softarm/arm0/recorder/error": 1}

@@ -9,7 +9,7 @@ import pytest
 
 from shared.channels import FifoChannel, LatestChannel
 from shared.codec import RemoteError
-from shared.errors import SolverError
+from shared.errors import InputError, SolverError
 from shared.messages import ArmCommand, ArmState, ErrorReply, ResetRequest, SolveRequest, TipPose
 from shared.policy_swap import SwitchablePolicy, sha256_of
 from shared.references import circle, preview
@@ -107,12 +107,14 @@ def test_wall_clock_link_keeps_time_and_holds_the_last_pose():
         sleeps.append(seconds)
         now[0] += seconds
 
+    with pytest.raises(InputError, match="settle_s"):
+        WallClockLink(Wire().ports(), episode=2, rate_hz=4.0, pose_timeout_s=0.1, settle_s=0.3)
     wire = Wire(answer_steps={0})
     link = WallClockLink(wire.ports(), episode=2, rate_hz=4.0, pose_timeout_s=0.1, clock=lambda: now[0], sleep=sleep)
     link.reset(0)
     first = link.step(np.zeros(3))
     held = link.step(np.zeros(3))
-    assert sleeps == [0.25, 0.25]
+    assert sleeps == pytest.approx([0.1, 0.15, 0.1, 0.15])  # settle, then the rest of the 4 Hz period
     assert first.fresh and not held.fresh and np.array_equal(first.tip_mm, held.tip_mm)
 
 
