@@ -27,6 +27,7 @@ import torch as th
 from pydantic import BaseModel, ConfigDict, Field
 from stable_baselines3.common.callbacks import CallbackList
 
+from shared.provenance import provenance
 from shared.rl.agents import Algo, hyperparameters, make_model
 from shared.rl.callbacks import CurveRecorder, PhaseTimer, ProgressReporter, TimedEnv, Timings
 from shared.rl.config import EnvConfig, NormalisationConfig, RandomisationConfig, ReferenceConfig
@@ -152,8 +153,4 @@ def run_training(config: TrainConfig, out_dir: Path, on_progress: Callable[[int,
 
 
 def _provenance(seed: int) -> dict[str, object]:
-    # Provenance (command, versions, git revision) is the CLI's; the import stays local so the
-    # core package loads without the shell.
-    from services.cli.provenance import provenance
-
     return provenance(seed=seed)
