@@ -8,7 +8,7 @@ all of them in order (recorder, lockstep commands).
 
 from __future__ import annotations
 
-import queue
+import collections
 import threading
 from typing import Generic, TypeVar
 
@@ -43,28 +43,35 @@ class LatestChannel(Generic[T]):
 
 
 class FifoChannel(Generic[T]):
-    """Every item in arrival order (unbounded; the consumer is expected to keep up)."""
+    """Every item in arrival order (unbounded; the consumer is expected to keep up).
+
+    Built on a condition variable rather than ``queue.SimpleQueue``: in CPython 3.11 a signal that
+    interrupts ``SimpleQueue.get(timeout=...)`` just before its deadline makes it wait forever
+    (a negative remaining timeout means "block"), which would hang a service's main thread on SIGTERM.
+    """
 
     def __init__(self) -> None:
-        self._queue: queue.SimpleQueue[T] = queue.SimpleQueue()
+        self._cond = threading.Condition()
+        self._items: collections.deque[T] = collections.deque()
         self.received = 0
 
     def put(self, item: T) -> None:
-        """Append ``item``."""
-        self.received += 1
-        self._queue.put(item)
+        """Append ``item`` and wake a waiting reader."""
+        with self._cond:
+            self._items.append(item)
+            self.received += 1
+            self._cond.notify()
 
     def get(self, timeout_s: float | None) -> T | None:
-        """The oldest item, waiting up to ``timeout_s`` (0: do not wait); None when there is none."""
-        try:
-            if timeout_s is not None and timeout_s <= 0:
-                return self._queue.get_nowait()
-            return self._queue.get(timeout=timeout_s)
-        except queue.Empty:
-            return None
+        """The oldest item, waiting up to ``timeout_s`` (0: do not wait; None: forever); None when there is none."""
+        with self._cond:
+            if not self._items and (timeout_s is not None and timeout_s <= 0
+                                    or not self._cond.wait_for(lambda: self._items, timeout_s)):
+                return None
+            return self._items.popleft()
 
     def __len__(self) -> int:
-        return self._queue.qsize()
+        return len(self._items)
 
 
 Channel = LatestChannel | FifoChannel

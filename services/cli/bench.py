@@ -69,7 +69,7 @@ def cmd_bench_loop(args: argparse.Namespace) -> int:
     """Pose -> decision -> (solve) -> command round trip through the real agent and solver processes."""
     from services.cli.bench_loop import bench_loop
 
-    _report(bench_loop(args.steps, args.policy, args.backend), args)
+    _report(bench_loop(args.steps, args.policy, args.backend, mode=args.mode), args)
     return 0
 
 
@@ -128,6 +128,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--steps", type=int, default=1000, help="control steps timed (default 1000)")
     p.add_argument("--policy", default="periodic", help="trigger policy of the agent (default periodic)")
     p.add_argument("--backend", choices=("fast", "clarabel"), default="fast", help="solver backend (default fast)")
+    p.add_argument("--mode", choices=("client", "peer"), default="client",
+                   help="client: everything through the router (default); peer: direct links after discovery")
     p.add_argument("--json", action="store_true", help="print one JSON object on the last line")
     p.set_defaults(func=cmd_bench_loop)
     p = targets.add_parser("recorder", help="recorder write rate and loss", description=cmd_bench_recorder.__doc__)

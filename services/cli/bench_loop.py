@@ -66,15 +66,22 @@ class TwinStandIn:
             self._publish(command.step, measured.tip_mm)
 
 
-def bench_loop(steps: int = 1000, policy: str = "periodic", backend: str = "fast", warmup: int = 20) -> dict:
-    """Run one episode of ``steps`` through the real agent and solver; latency percentiles in ms."""
+def bench_loop(steps: int = 1000, policy: str = "periodic", backend: str = "fast", warmup: int = 20,
+               mode: str = "client") -> dict:
+    """Run one episode of ``steps`` through the real agent and solver; latency percentiles in ms.
+
+    ``mode="client"`` routes every message through the router; ``"peer"`` lets the sessions open
+    direct links once the router has introduced them.
+    """
     endpoint = free_endpoint()
     with tempfile.TemporaryDirectory(prefix="etdeepc-bench-") as tmp, open_router([endpoint]) as router, \
             ProcessGroup(Path(tmp)) as group:
-        bus_args = ["--connect", endpoint, "--log-level", "WARNING"]
+        links = ["--mode", "peer", "--listen", "tcp/127.0.0.1:0"] if mode == "peer" else ["--mode", "client"]
+        bus_args = ["--connect", endpoint, "--log-level", "WARNING", *links]
         group.start("solver", "services.solver", [*bus_args, "--backend", backend, "--replica", "bench"])
         group.start("agent", "services.agent", [*bus_args, "--policy", policy, "--solve-deadline-s", "2"])
-        with Bus(BusConfig(connect=[endpoint]), "plant") as bus:
+        own = BusConfig(connect=[endpoint], mode=mode, listen=["tcp/127.0.0.1:0"] if mode == "peer" else [])
+        with Bus(own, "plant") as bus:
             twin = TwinStandIn(bus)
             stop = threading.Event()
             resets = serve_in_thread(bus.serve(RESET), twin.reset, stop)
@@ -104,4 +111,5 @@ def bench_loop(steps: int = 1000, policy: str = "periodic", backend: str = "fast
             "mean_ms": float(ms.mean()), "max_ms": float(ms.max()), "warmup_steps": warmup, "policy": policy,
             "backend": backend, "trigger_rate": summary.trigger_rate,
             "solve_round_trip_mean_ms": 1e3 * summary.decision_time_s / max(summary.solves, 1),
-            "endpoint": "tcp loopback, client sessions through one router"}
+            "links": "tcp loopback, " + ("client sessions through one router" if mode == "client"
+                                         else "peers introduced by one router")}

@@ -1,0 +1,30 @@
+"""The distributed benchmarks run end to end and report what they promise (speed is not asserted here)."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def bench(*args: str) -> dict:
+    done = subprocess.run([sys.executable, "-m", "services.cli.main", "-q", "bench", *args, "--json"], cwd=ROOT,
+                          capture_output=True, text=True, timeout=180)
+    assert done.returncode == 0, done.stderr[-2000:]
+    return json.loads(done.stdout.strip().splitlines()[-1])
+
+
+def test_bench_loop_reports_latency_percentiles():
+    record = bench("loop", "--steps", "60")
+    assert {"p50_ms", "p99_ms", "steps"} <= set(record)
+    assert record["steps"] == 40 and 0 < record["p50_ms"] <= record["p99_ms"]
+    assert record["trigger_rate"] == 1.0 and "git_revision" in record["provenance"]
+
+
+def test_bench_recorder_counts_every_message():
+    record = bench("recorder", "--messages", "3000")
+    assert (record["written"], record["lost"], record["duplicates"]) == (3000, 0, 0)
+    assert record["file_complete"] and record["rate_msgs_per_s"] > 0
