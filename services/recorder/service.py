@@ -8,7 +8,9 @@ not written: they are counted and reported once per key. ``recorder/status`` ans
 
 from __future__ import annotations
 
+import json
 import logging
+import sys
 import threading
 import time
 from datetime import UTC, datetime
@@ -21,6 +23,7 @@ from services.shell import ServiceSettings, serve_in_thread
 from shared.bus import Bus, Raw, Request, open_bus
 from shared.channels import FifoChannel
 from shared.messages import RecorderStatus, StatusRequest
+from shared.provenance import git_revision, versions
 from shared.recording import RecordingWriter
 from shared.topics import ALL_KEYS, RECORDER_STATUS, UnknownKeyError
 
@@ -47,8 +50,9 @@ class Recorder:
     """Writer plus counters, shared by the write loop and the status thread."""
 
     def __init__(self, settings: RecorderSettings, bus: Bus) -> None:
+        made_by = {"command": " ".join(sys.argv), "git_revision": git_revision(), "versions": json.dumps(versions())}
         self.writer = RecordingWriter(settings.out, settings.chunk_size_bytes,
-                                      {"arm_id": bus.arm_id, "key_expr": settings.key_expr})
+                                      {"arm_id": bus.arm_id, "key_expr": settings.key_expr, **made_by})
         self.bus = bus
         self.lock = threading.Lock()
         self.unknown = 0
