@@ -61,7 +61,8 @@ def _wait_matched(publisher: zenoh.Publisher, timeout_s: float) -> bool:
     matched = threading.Event()
     listener = publisher.declare_matching_listener(lambda status: status.matching and matched.set())
     try:
-        return publisher.matching_status or matched.wait(timeout_s)
+        status = publisher.matching_status  # a MatchingStatus object (the type stub says bool)
+        return bool(getattr(status, "matching", status)) or matched.wait(timeout_s)
     finally:
         listener.undeclare()
 

@@ -93,7 +93,7 @@ def test_bad_episode_request_and_bad_commands_leave_services_running(services, b
 
     plant_errors, states = bus.fifo(ERRORS["plant"]), bus.fifo(STATE)
     with Bus(bus_config, "replay") as other:
-        typed, raw = other.publisher(COMMAND), other.raw_publisher(bus.key(COMMAND))
+        typed, raw = other.publisher(COMMAND, express=False), other.raw_publisher(bus.key(COMMAND))  # in order
         assert typed.wait_for_subscribers(5) and raw.wait_for_subscribers(5)
         typed.put(ArmCommand(step=0, motor_steps=(9000.0, 0.0, 0.0)))  # beyond the actuator
         raw.put(b'{"step": "zero"}', "application/json;ArmCommand")

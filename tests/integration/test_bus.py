@@ -81,11 +81,13 @@ def test_every_query_round_trips(bus: Bus, topic: QueryTopic) -> None:
 
 @pytest.mark.parametrize("topic", TOPICS, ids=lambda t: t.path)
 def test_garbage_on_any_key_is_skipped_and_the_next_message_arrives(bus_config, topic: Topic) -> None:
-    # The receiver reports the garbage on its own <service>/error key: let that be another key.
-    name = "router" if topic.path != "router/error" else "plant"
-    with Bus(bus_config, name) as receiver, Bus(bus_config, "replay") as sender:
+    # The receiver reports the garbage on its own <service>/error key, and every session has a
+    # publisher on its own error key: let both be other keys than the one under test.
+    receiver_name, sender_name = [name for name in ("router", "plant", "replay") if f"{name}/error" != topic.path][:2]
+    with Bus(bus_config, receiver_name) as receiver, Bus(bus_config, sender_name) as sender:
         sub = receiver.fifo(topic)
-        garbage, good = sender.raw_publisher(receiver.key(topic)), sender.publisher(topic)
+        # Neither publisher is express, so the two messages keep their order on the link.
+        garbage, good = sender.raw_publisher(receiver.key(topic)), sender.publisher(topic, express=False)
         assert garbage.wait_for_subscribers(5) and good.wait_for_subscribers(5)
         garbage.put(b'{"garbage": true}', encoding_of(topic.model))
         good.put(example(topic))
@@ -99,7 +101,7 @@ def test_malformed_and_wrong_typed_payloads_are_reported_not_raised(bus: Bus, bu
     errors = bus.fifo(ERRORS["agent"])
     tips = bus.fifo(TIP)
     with Bus(bus_config, "mocap") as sender:
-        raw, typed = sender.raw_publisher(bus.key(TIP)), sender.publisher(TIP)
+        raw, typed = sender.raw_publisher(bus.key(TIP)), sender.publisher(TIP, express=False)  # same order
         assert raw.wait_for_subscribers(5) and typed.wait_for_subscribers(5)
         raw.put(b"{not json", encoding_of(m.TipPose))
         raw.put(b'{"x_mm": "far", "y_mm": 0, "z_mm": 0}', encoding_of(m.TipPose))
