@@ -1,7 +1,8 @@
 #!/usr/bin/env python3
 """Set up the project's virtual environment (.venv) from this repository's files, then run a job.
 
-    python3 dev.py demo   # the main job: periodic vs threshold vs event-triggered on the circle
+    python3 dev.py demo   # the main job: the distributed system on the circle, then periodic vs
+                          # threshold vs event-triggered DeePC over five seeds
     python3 dev.py test   # lint and the whole test suite
     python3 dev.py setup  # only create/refresh .venv
 
@@ -54,7 +55,11 @@ def main(argv: list[str]) -> int:
         tests = run("pytest", *argv[2:])
         return lint or tests
     if job == "demo":
-        return run("etdeepc", "compare", "--plot", "runs/compare_circle.png", *argv[2:])
+        learned = ["models/ppo_rho0.5_seed0/policy.zip", "models/ppo_rho1_seed0/policy.zip"]
+        up = run("etdeepc", "up", "--policy", learned[1], "--rho", "1.0", *argv[2:])
+        compare = run("etdeepc", "compare", "--policy", learned[0], "--policy", learned[1],
+                      "--plot", "runs/compare_circle.png")
+        return up or compare
     print(f"unknown job {job!r}: use demo, test or setup", file=sys.stderr)
     return 2
 
