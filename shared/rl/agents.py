@@ -32,30 +32,29 @@ class _Hyper(BaseModel):
     gamma: float = Field(0.98, gt=0, lt=1, description="discount factor")
 
 
-class PPOHyper(_Hyper):
-    """PPO: clip 0.2, GAE 0.95, 10 full-batch epochs per 200-step rollout, no entropy bonus."""
-
+class _ActorCriticHyper(_Hyper):
     actor_lr: float = Field(1e-3, gt=0, description="actor (softmax policy) learning rate")
     critic_lr: float = Field(1e-2, gt=0, description="critic learning rate")
     gae_lambda: float = Field(0.95, ge=0, le=1, description="GAE lambda")
-    clip_range: float = Field(0.2, gt=0, description="PPO ratio clip")
-    n_epochs: int = Field(10, ge=1, description="epochs per update")
     n_steps: int = Field(200, ge=2, description="rollout length per update (one episode)")
-    batch_size: int = Field(200, ge=2, description="minibatch size (= n_steps: full batch)")
-    ent_coef: float = Field(0.0, ge=0, description="entropy bonus (none in the reference)")
-    normalize_advantage: bool = Field(False, description="advantage normalisation (off in the reference)")
-    max_grad_norm: float | None = Field(None, gt=0, description="gradient-norm clip; None = none (reference)")
     fast_rollout: bool = Field(True, description="lean rollout forward, same law as SB3's (speed only)")
     ortho_init: bool = Field(True, description="SB3's orthogonal init (False: PyTorch's default, as the reference)")
 
 
-class A2CHyper(_Hyper):
+class PPOHyper(_ActorCriticHyper):
+    """PPO: clip 0.2, GAE 0.95, 10 full-batch epochs per 200-step rollout, no entropy bonus."""
+
+    clip_range: float = Field(0.2, gt=0, description="PPO ratio clip")
+    n_epochs: int = Field(10, ge=1, description="epochs per update")
+    batch_size: int = Field(200, ge=2, description="minibatch size (= n_steps: full batch)")
+    ent_coef: float = Field(0.0, ge=0, description="entropy bonus (none in the reference)")
+    normalize_advantage: bool = Field(False, description="advantage normalisation (off in the reference)")
+    max_grad_norm: float | None = Field(None, gt=0, description="gradient-norm clip; None = none (reference)")
+
+
+class A2CHyper(_ActorCriticHyper):
     """A2C: same nets and rates as PPO, entropy 0.01, normalised advantages, clip 0.5, one update per episode."""
 
-    actor_lr: float = Field(1e-3, gt=0, description="actor learning rate")
-    critic_lr: float = Field(1e-2, gt=0, description="critic learning rate")
-    gae_lambda: float = Field(0.95, ge=0, le=1, description="GAE lambda")
-    n_steps: int = Field(200, ge=2, description="rollout length per update (one episode)")
     ent_coef: float = Field(0.01, ge=0, description="entropy coefficient")
     normalize_advantage: bool = Field(True, description="advantage normalisation")
     max_grad_norm: float | None = Field(0.5, gt=0, description="gradient-norm clip")
@@ -67,8 +66,6 @@ class A2CHyper(_Hyper):
         0.5, gt=0, description="test-time actions sampled from softmax(logits / T), as the reference's A2C test; "
         "None = greedy"
     )
-    fast_rollout: bool = Field(True, description="lean rollout forward, same law as SB3's (speed only)")
-    ortho_init: bool = Field(True, description="SB3's orthogonal init (False: PyTorch's default, as the reference)")
 
 
 class DQNHyper(_Hyper):
