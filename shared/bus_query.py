@@ -1,0 +1,134 @@
+"""Queries over the bus: the queryable side (:class:`Server`, :class:`Request`) and the querier
+side (:class:`Client`). Part of the bus adapter; :class:`shared.bus.Bus` hands these out.
+
+A query waits in a FIFO until the service thread takes it; a malformed request gets a typed
+``invalid_request`` error reply and never reaches the service's handler.
+"""
+
+from __future__ import annotations
+
+import functools
+import time
+from typing import TYPE_CHECKING, Generic, TypeVar
+
+import zenoh
+
+from shared.channels import FifoChannel
+from shared.codec import MessageError, RemoteError, decode, encode, encoding_of
+from shared.errors import EtdeepcError
+from shared.messages import ErrorKind, ErrorReply, Message
+from shared.topics import QueryTopic
+
+if TYPE_CHECKING:
+    from shared.bus import Bus
+
+Q = TypeVar("Q", bound=Message)
+R = TypeVar("R", bound=Message)
+_ZENOH_TIMEOUT = b"Timeout"  # payload of the error reply Zenoh makes up when a query's deadline passes
+
+
+@functools.cache
+def _encoding(model: type[Message]) -> zenoh.Encoding:
+    """The Zenoh encoding object of a model, built once (parsing the string costs on every call)."""
+    return zenoh.Encoding(encoding_of(model))
+
+
+
+class Request(Generic[Q, R]):
+    """One decoded query, to be answered once with :meth:`reply` or :meth:`fail`."""
+
+    def __init__(self, query: zenoh.Query, key: zenoh.KeyExpr, message: Q, reply_model: type[R]) -> None:
+        self._query, self.key, self.message, self._reply_model = query, key, message, reply_model
+
+    def reply(self, reply: R) -> None:
+        """Answer with the reply model."""
+        if type(reply) is not self._reply_model:
+            raise TypeError(f"{self.key} replies {self._reply_model.__name__}, not {type(reply).__name__}")
+        with self._query as query:
+            query.reply(self.key, encode(reply), encoding=_encoding(self._reply_model))
+
+    def fail(self, kind: ErrorKind, message: str, field: str | None = None) -> None:
+        """Answer with a typed :class:`ErrorReply`."""
+        reply_error(self._query, ErrorReply(kind=kind, field=field, message=message))
+
+
+def reply_error(query: zenoh.Query, error: ErrorReply) -> None:
+    """Send ``error`` as the error reply of ``query`` and finalise the query."""
+    with query:
+        query.reply_err(encode(error), encoding=_encoding(ErrorReply))
+
+
+class Server(Generic[Q, R]):
+    """A queryable whose queries wait in a FIFO; :meth:`next` decodes them in the service thread."""
+
+    def __init__(self, bus: Bus, topic: QueryTopic[Q, R]) -> None:
+        self.bus, self.topic, self.key = bus, topic, topic.key(bus.arm_id)
+        self._key_expr = zenoh.KeyExpr(self.key)
+        self.channel: FifoChannel[zenoh.Query] = FifoChannel()
+        self._queryable = bus.session.declare_queryable(self.key, self.channel.put)
+
+    def next(self, timeout_s: float | None) -> Request[Q, R] | None:
+        """The next well-formed request within ``timeout_s``; malformed ones get an error reply."""
+        deadline = None if timeout_s is None else time.monotonic() + timeout_s
+        while True:
+            remaining = None if deadline is None else max(0.0, deadline - time.monotonic())
+            query = self.channel.get(remaining)
+            if query is None:
+                return None
+            payload = query.payload
+            encoding = str(query.encoding) if query.encoding is not None else None
+            try:
+                message = decode(self.topic.request, payload.to_bytes() if payload else b"", self.key, encoding)
+            except MessageError as exc:
+                self.bus.report(exc, self.key, "invalid_request")
+                reply_error(query, ErrorReply(kind="invalid_request", message=str(exc)))
+                continue
+            return Request(query, self._key_expr, message, self.topic.reply)
+
+
+class Client(Generic[Q, R]):
+    """Queries one queryable key with a fixed deadline.
+
+    :meth:`call` returns the reply model or raises :class:`TimeoutError` (no queryable, or none
+    answered within the deadline), :class:`RemoteError` (typed error reply) or
+    :class:`MessageError` (a reply that is not the reply model).
+    """
+
+    def __init__(self, bus: Bus, topic: QueryTopic[Q, R], timeout_s: float, every_replica: bool = False) -> None:
+        self.topic, self.key, self.timeout_s = topic, topic.key(bus.arm_id), timeout_s
+        if every_replica:  # all queryables, and no consolidation: replicas answer on the same key
+            self._querier = bus.session.declare_querier(self.key, timeout=timeout_s, target=zenoh.QueryTarget.ALL,
+                                                        consolidation=zenoh.ConsolidationMode.NONE,
+                                                        congestion_control=zenoh.CongestionControl.BLOCK)
+        else:
+            self._querier = bus.session.declare_querier(self.key, timeout=timeout_s, express=True,
+                                                        congestion_control=zenoh.CongestionControl.BLOCK)
+
+    def call(self, request: Q) -> R:
+        """Send ``request`` and return the first reply."""
+        replies = self._querier.get(payload=encode(request), encoding=_encoding(type(request)))
+        try:
+            reply = replies.recv()
+        except zenoh.ZError:
+            raise TimeoutError(f"{self.key}: no queryable answered") from None
+        return self._result(reply)
+
+    def call_all(self, request: Q) -> list[R | EtdeepcError | TimeoutError]:
+        """Every reply (use with ``every_replica=True``), each a reply model or the error it stands for."""
+        results: list[R | EtdeepcError | TimeoutError] = []
+        for reply in self._querier.get(payload=encode(request), encoding=_encoding(type(request))):
+            try:
+                results.append(self._result(reply))
+            except (EtdeepcError, TimeoutError) as exc:
+                results.append(exc)
+        return results
+
+    def _result(self, reply: zenoh.Reply) -> R:
+        sample = reply.ok
+        if sample is not None:
+            return decode(self.topic.reply, sample.payload.to_bytes(), self.key, str(sample.encoding))
+        error = reply.err
+        payload, encoding = error.payload.to_bytes(), str(error.encoding)
+        if payload == _ZENOH_TIMEOUT and ";" not in encoding:  # Zenoh's own answer when the deadline passed
+            raise TimeoutError(f"{self.key}: no reply within {self.timeout_s:g} s")
+        raise RemoteError(self.key, decode(ErrorReply, payload, self.key, encoding))
