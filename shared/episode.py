@@ -4,14 +4,20 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 
+from shared.arm.params import ArmParams
 from shared.arm.plant import Plant
+from shared.arm.twin import SimArm
 from shared.metrics import REWARD_WEIGHT, RMSE_WINDOW, rmse_mm, stage_reward
 from shared.progress import progress
-from shared.trigger.loop import EventTriggeredLoop, StepOutcome
+from shared.trigger.loop import EventTriggeredLoop, SolveFn, StepOutcome
 from shared.trigger.policies import TriggerPolicy
+
+if TYPE_CHECKING:
+    from shared.controller import Controller
 
 
 @dataclass
@@ -88,3 +94,12 @@ def run_episode(plant: Plant, loop: EventTriggeredLoop, policy: TriggerPolicy, r
         log.rewards.append(stage_reward(observation[:3], solved, rho, weight))
         log.failures += outcome.solve_error is not None
     return log
+
+
+def twin_episode(controller: Controller, policy: TriggerPolicy, reference: np.ndarray, seed: int, rho: float,
+                 solve: SolveFn | None = None, params: ArmParams | None = None,
+                 show_progress: bool = False) -> EpisodeLog:
+    """One closed-loop episode on the nominal twin with noise ``seed``; ``solve`` replaces the solver call."""
+    loop = controller.loop() if solve is None else EventTriggeredLoop(solve, controller.model.config)
+    return run_episode(SimArm(params or ArmParams(), seed=seed), loop, policy, reference, rho=rho, seed=seed,
+                       show_progress=show_progress)

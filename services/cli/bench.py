@@ -33,8 +33,8 @@ def cmd_bench_episode(args: argparse.Namespace) -> int:
 
     import numpy as np
 
-    from services.cli.evaluate import episode
     from shared.arm.params import ArmParams
+    from shared.episode import twin_episode
     from shared.references import circle
     from shared.trigger.policies import PeriodicPolicy
 
@@ -43,7 +43,7 @@ def cmd_bench_episode(args: argparse.Namespace) -> int:
     walls, solve_times = [], []
     for seed in range(args.repeats):
         start = time.perf_counter()
-        metrics = episode(controller, PeriodicPolicy(), reference, seed, 0.5).metrics()
+        metrics = twin_episode(controller, PeriodicPolicy(), reference, seed, 0.5).metrics()
         walls.append(time.perf_counter() - start)
         solve_times.append(metrics["decision_time_s"])
     record = {"wall_s_median": float(np.median(walls)), "wall_s_max": float(np.max(walls)),

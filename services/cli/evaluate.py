@@ -12,14 +12,12 @@ from services.cli.options import add_controller_options, controller_from_args, e
 from services.cli.plots import plot_episodes
 from services.cli.provenance import provenance
 from shared.arm.params import ArmParams
-from shared.arm.twin import SimArm
-from shared.controller import Controller
-from shared.episode import EpisodeLog, run_episode
+from shared.episode import EpisodeLog, twin_episode
 from shared.errors import InputError
 from shared.policy_spec import parse_policy
 from shared.progress import progress
 from shared.references import by_name
-from shared.trigger.policies import ThresholdPolicy, TriggerPolicy
+from shared.trigger.tuning import tune_threshold
 
 log = logging.getLogger(__name__)
 
@@ -31,13 +29,6 @@ def add_episode_options(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--reference", default="circle", help="circle | multistep | file:<path.csv> (default circle)")
     parser.add_argument("--steps", type=int, default=200, help="episode length for circle/multistep (default 200)")
     parser.add_argument("--rho", type=float, default=0.5, help="trigger penalty of the reported return (default 0.5)")
-
-
-def episode(controller: Controller, policy: TriggerPolicy, reference: np.ndarray, seed: int, rho: float,
-            show_progress: bool = False) -> EpisodeLog:
-    """One closed-loop episode of the twin with measurement-noise ``seed``."""
-    return run_episode(SimArm(ArmParams(), seed=seed), controller.loop(), policy, reference, rho=rho, seed=seed,
-                       show_progress=show_progress)
 
 
 def _reference(args: argparse.Namespace) -> np.ndarray:
@@ -53,7 +44,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     policy = parse_policy(args.policy)
     reference = _reference(args)
     controller = controller_from_args(args)
-    run = episode(controller, policy, reference, args.seed, args.rho, show_progress=True)
+    run = twin_episode(controller, policy, reference, args.seed, args.rho, show_progress=True)
     metrics = run.metrics()
     record = {key: metrics[key] for key in REPORTED} | {
         "solves": metrics["solves"], "solve_failures": metrics["solve_failures"], "policy": policy.name,
@@ -100,7 +91,7 @@ def cmd_compare(args: argparse.Namespace) -> int:
     shown: dict[str, EpisodeLog] = {}
     for policy in progress(policies, desc="policies", unit="policy"):
         for seed in seeds:
-            run = episode(controller, policy, reference, seed, args.rho)
+            run = twin_episode(controller, policy, reference, seed, args.rho)
             rows.setdefault(policy.name, []).append(run.metrics())
             if seed == seeds[0]:
                 shown[policy.name] = run
@@ -115,35 +106,6 @@ def cmd_compare(args: argparse.Namespace) -> int:
     if args.json:
         emit_json(record | {"provenance": provenance(seeds=seeds)})
     return 0
-
-
-def mean_rate(controller: Controller, threshold: float, reference: np.ndarray, seeds: list[int]) -> tuple[float, float]:
-    """Mean trigger rate and RMSE of the threshold rule over ``seeds``."""
-    runs = [episode(controller, ThresholdPolicy(threshold), reference, s, 0.0).metrics() for s in seeds]
-    return float(np.mean([r["trigger_rate"] for r in runs])), float(np.mean([r["rmse_mm"] for r in runs]))
-
-
-def tune_threshold(controller: Controller, target: float, reference: np.ndarray, seeds: list[int],
-                   high_mm: float = 10.0, iterations: int = 40) -> dict[str, float]:
-    """Bisection on the threshold (mm) for a mean trigger rate closest to ``target`` (rate falls with it)."""
-    if not 0.0 < target <= 1.0:
-        raise InputError("target_rate", f"must lie in (0, 1], got {target}")
-    lo, hi = 0.0, high_mm
-    rate_lo, rmse_lo = mean_rate(controller, lo, reference, seeds)
-    rate_hi, rmse_hi = mean_rate(controller, hi, reference, seeds)
-    best = min(((abs(rate_lo - target), lo, rate_lo, rmse_lo), (abs(rate_hi - target), hi, rate_hi, rmse_hi)))
-    for _ in progress(range(iterations), desc="bisection", unit="step"):
-        mid = 0.5 * (lo + hi)
-        rate, rmse = mean_rate(controller, mid, reference, seeds)
-        best = min(best, (abs(rate - target), mid, rate, rmse))
-        if rate > target:
-            lo = mid
-        else:
-            hi = mid
-        if hi - lo < 1e-5:
-            break
-    _, threshold, rate, rmse = best
-    return {"threshold_mm": threshold, "trigger_rate": rate, "rmse_mm": rmse, "target_rate": target}
 
 
 def cmd_tune_threshold(args: argparse.Namespace) -> int:

@@ -17,13 +17,14 @@ from pathlib import Path
 import numpy as np
 
 from services.cli import rl_plots
-from services.cli.evaluate import episode, tune_threshold
 from services.cli.options import parse_seeds
 from services.cli.provenance import provenance
 from shared.arm.params import ArmParams
+from shared.episode import twin_episode
 from shared.errors import InputError
 from shared.references import circle, multistep
 from shared.trigger.policies import PeriodicPolicy, ThresholdPolicy
+from shared.trigger.tuning import tune_threshold
 
 RUN_NAME = re.compile(r"^(dqn|a2c|ppo)_rho([0-9.]+)_seed(\d+)$")
 
@@ -62,7 +63,7 @@ def cmd_figures(args: argparse.Namespace) -> int:
     written = []
     for name, reference, plot in (("fig3_rho_effect.png", circle(params), rl_plots.rho_effect),
                                   ("fig4_multistep.png", multistep(params), rl_plots.multistep_poses)):
-        logs = {f"PPO rho={rho:g}": episode(controller, policy, reference, args.seed, rho)
+        logs = {f"PPO rho={rho:g}": twin_episode(controller, policy, reference, args.seed, rho)
                 for rho, policy in ppo.items()}
         written.append(plot(logs, out / name, f"PPO-based RL-ET-DeePC, {name[5:-4].replace('_', ' ')} "
                                               f"(noise seed {args.seed})"))
@@ -75,19 +76,19 @@ def cmd_figures(args: argparse.Namespace) -> int:
     if rho not in ppo:
         raise InputError("compare_rho", f"no PPO run with rho={rho:g} (have {sorted(ppo)})")
     reference = circle(params)
-    learned = [episode(controller, ppo[rho], reference, s, rho).metrics() for s in seeds]
+    learned = [twin_episode(controller, ppo[rho], reference, s, rho).metrics() for s in seeds]
     rate = float(np.mean([m["trigger_rate"] for m in learned]))
     tuned = tune_threshold(controller, rate, reference, seeds)
     threshold = ThresholdPolicy(tuned["threshold_mm"])
-    matched = [episode(controller, threshold, reference, s, rho).metrics() for s in seeds]
+    matched = [twin_episode(controller, threshold, reference, s, rho).metrics() for s in seeds]
     summary = {f"PPO rho={rho:g}": _mean_std(learned), f"threshold {tuned['threshold_mm']:.3f} mm": _mean_std(matched)}
-    logs = {name: episode(controller, policy, reference, args.seed, rho)
+    logs = {name: twin_episode(controller, policy, reference, args.seed, rho)
             for name, policy in ((f"PPO rho={rho:g}", ppo[rho]), (f"threshold {tuned['threshold_mm']:.3f} mm",
                                                                     threshold))}
     title = f"equal trigger rate ({100 * rate:.1f} % vs {100 * tuned['trigger_rate']:.1f} %)"
     written.append(rl_plots.equal_rate(logs, {k: v["rmse_mm"] for k, v in summary.items()},
                                        out / "learned_vs_threshold.png", title))
-    logs = {"periodic": episode(controller, PeriodicPolicy(), reference, args.seed, rho)} | logs
+    logs = {"periodic": twin_episode(controller, PeriodicPolicy(), reference, args.seed, rho)} | logs
     written.append(rl_plots.path_3d(logs, out / "path3d.png", f"circle, noise seed {args.seed}"))
     record = {"figures": [str(p) for p in written], "equal_rate": summary, "eval_seeds": seeds,
               "threshold_mm": tuned["threshold_mm"], "runs": sorted(str(d) for d in runs.values()),

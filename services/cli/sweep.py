@@ -101,11 +101,11 @@ def _run_pool(sweep, out: Path, clarabel_seeds: list[int], jobs: int) -> tuple[l
 
 
 def _thresholds(results: list[dict], sweep, out: Path) -> dict[float, dict]:
-    from services.cli.evaluate import tune_threshold
     from shared.arm.params import ArmParams
     from shared.references import circle
     from shared.rl.sweep import _controller, evaluate_policy
     from shared.trigger.policies import ThresholdPolicy
+    from shared.trigger.tuning import tune_threshold
 
     data_seed = sweep.train.get("data_seed", 0)
     found = {}

@@ -1,4 +1,4 @@
-"""Greedy evaluation of trigger policies on the twin (metrics of reference-facts §5)."""
+"""Evaluation of trigger policies on the twin (metrics of reference-facts §5)."""
 
 from __future__ import annotations
 
@@ -6,26 +6,17 @@ from collections.abc import Mapping, Sequence
 
 import numpy as np
 
-from shared.arm.params import ArmParams
-from shared.arm.twin import SimArm
 from shared.controller import Controller
-from shared.episode import EpisodeLog, run_episode
+from shared.episode import twin_episode
 from shared.rl.normalisation import Scales
-from shared.trigger.loop import EventTriggeredLoop, SolveFn
+from shared.trigger.loop import SolveFn
 from shared.trigger.policies import TriggerPolicy
-
-
-def episode(controller: Controller, policy: TriggerPolicy, reference: np.ndarray, seed: int, rho: float,
-            solve: SolveFn | None = None, params: ArmParams | None = None) -> EpisodeLog:
-    """One closed-loop episode on the nominal twin with noise ``seed``; ``solve`` replaces the solver call."""
-    loop = controller.loop() if solve is None else EventTriggeredLoop(solve, controller.model.config)
-    return run_episode(SimArm(params or ArmParams(), seed=seed), loop, policy, reference, rho=rho, seed=seed)
 
 
 def evaluate(controller: Controller, policy: TriggerPolicy, references: Mapping[str, np.ndarray],
              seeds: Sequence[int], rho: float, solve: SolveFn | None = None) -> dict[str, list[dict]]:
     """Metrics of every (reference, seed) episode, by reference name."""
-    return {name: [episode(controller, policy, ref, seed, rho, solve).metrics() for seed in seeds]
+    return {name: [twin_episode(controller, policy, ref, seed, rho, solve).metrics() for seed in seeds]
             for name, ref in references.items()}
 
 

@@ -21,11 +21,12 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from shared.arm.params import ArmParams
 from shared.controller import Controller
+from shared.episode import twin_episode
 from shared.errors import InputError
 from shared.references import circle
 from shared.rl.agents import Algo
 from shared.rl.env import default_controller
-from shared.rl.evaluation import episode, mean_metrics
+from shared.rl.evaluation import mean_metrics
 from shared.rl.policy_io import load_policy
 from shared.rl.training import TrainConfig, run_training
 
@@ -91,7 +92,7 @@ def evaluate_policy(policy, rho: float, seeds: list[int], backend: str = "fast",
     """Mean metrics (and the per-seed ones) of a policy on the paper's circle."""
     controller = _controller(backend, data_seed)
     reference = circle(ArmParams())
-    runs = [episode(controller, policy, reference, seed, rho).metrics() for seed in seeds]
+    runs = [twin_episode(controller, policy, reference, seed, rho).metrics() for seed in seeds]
     return {"mean": {k: v for k, v in mean_metrics(runs).items() if k in METRICS}, "runs": runs,
             "seeds": seeds, "backend": backend}
 

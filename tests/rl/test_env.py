@@ -10,13 +10,13 @@ from stable_baselines3.common.env_checker import check_env as sb3_check_env
 
 from shared.arm.effects import NonIdealEffects
 from shared.arm.params import ArmParams
+from shared.episode import twin_episode as episode
 from shared.errors import InputError, SolverError
 from shared.metrics import REWARD_WEIGHT
 from shared.references import circle
 from shared.rl import ENV_ID
 from shared.rl.config import RandomisationConfig
 from shared.rl.env import SoftArmTriggerEnv
-from shared.rl.evaluation import episode
 from shared.rl.randomisation import sample_effects
 from shared.trigger.policies import ThresholdPolicy
 

@@ -15,11 +15,11 @@ from stable_baselines3 import PPO
 
 from services.cli.main import main
 from shared.arm.params import ArmParams
+from shared.episode import twin_episode as episode
 from shared.errors import InputError
 from shared.references import circle
 from shared.rl.agents import hyperparameters, make_model
 from shared.rl.env import SoftArmTriggerEnv
-from shared.rl.evaluation import episode
 from shared.rl.policy_io import greedy_act, load_model, load_policy, save_policy
 from shared.rl.training import TrainConfig, run_training
 from shared.trigger.policies import LearnedPolicy
