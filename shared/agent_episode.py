@@ -10,13 +10,13 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Literal
 
 from shared.arm.params import ArmParams
 from shared.deepc.config import DeePCConfig
 from shared.episode import EpisodeLog, run_episode
-from shared.messages import EpisodeSummary, SolveReply, SolveRequest, TriggerDecision
+from shared.messages import ArmCommand, EpisodeSummary, SolveReply, SolveRequest, TriggerDecision
 from shared.references import by_name
 from shared.remote_plant import LockstepLink, PlantPorts, WallClockLink
 from shared.remote_solve import RemoteSolve
@@ -55,16 +55,26 @@ def run_remote_episode(ports: AgentPorts, policy: TriggerPolicy, plan: EpisodePl
     config = config or DeePCConfig()
     reference = by_name(plan.reference, ArmParams(), plan.steps)
     loop = EventTriggeredLoop(RemoteSolve(ports.solve, config.horizon), config)
-    if plan.clock == "lockstep":
-        link = LockstepLink(ports.plant, episode, plan.pose_timeout_s)
-    else:
-        link = WallClockLink(ports.plant, episode, plan.rate_hz, plan.pose_timeout_s, plan.settle_s)
+    decided: list[tuple[int, StepOutcome]] = []  # the step whose command goes out next
 
-    def publish(t: int, outcome: StepOutcome) -> None:
-        ports.publish_decision(decision(outcome, t, episode, policy.name, reference[t]))
+    def hold(t: int, outcome: StepOutcome) -> None:
+        decided.append((t, outcome))
+
+    def send_then_publish(command: ArmCommand) -> None:
+        """The command first, then its decision message: that one is off the control path."""
+        ports.plant.send(command)
+        for t, outcome in decided:
+            ports.publish_decision(decision(outcome, t, episode, policy.name, reference[t]))
+        decided.clear()
+
+    plant_ports = replace(ports.plant, send=send_then_publish)
+    if plan.clock == "lockstep":
+        link = LockstepLink(plant_ports, episode, plan.pose_timeout_s)
+    else:
+        link = WallClockLink(plant_ports, episode, plan.rate_hz, plan.pose_timeout_s, plan.settle_s)
 
     start = time.perf_counter()
-    log = run_episode(link, loop, policy, reference, rho=plan.rho, seed=plan.seed, on_step=publish)
+    log = run_episode(link, loop, policy, reference, rho=plan.rho, seed=plan.seed, on_step=hold)
     metrics = log.metrics()
     summary = EpisodeSummary(
         episode=episode, policy=policy.name, reference=plan.reference, seed=plan.seed, rho=plan.rho,

@@ -12,6 +12,7 @@ queriers (:class:`Server`, :class:`Client`) live in :mod:`shared.bus_query`.
 from __future__ import annotations
 
 import logging
+import os
 import threading
 import time
 from collections.abc import Callable, Iterable
@@ -19,8 +20,8 @@ from typing import Generic, TypeVar
 
 import zenoh
 
-from shared.bus_config import BusConfig, router_config
-from shared.bus_query import Client, Request, Server, _encoding, reply_error
+from shared.bus_config import RUNTIME_ENV, BusConfig, router_config
+from shared.bus_query import Client, Request, Server, _encoding, reply_error, wait_matched
 from shared.channels import Channel, FifoChannel, LatestChannel
 from shared.codec import MessageError, decode, encode
 from shared.errors import EtdeepcError
@@ -51,16 +52,6 @@ def _raw(sample: zenoh.Sample) -> Raw:
     return str(sample.key_expr), sample.payload.to_bytes(), str(sample.encoding), time.time_ns()
 
 
-def _wait_matched(publisher: zenoh.Publisher, timeout_s: float) -> bool:
-    matched = threading.Event()
-    listener = publisher.declare_matching_listener(lambda status: status.matching and matched.set())
-    try:
-        status = publisher.matching_status  # a MatchingStatus object (the type stub says bool)
-        return bool(getattr(status, "matching", status)) or matched.wait(timeout_s)
-    finally:
-        listener.undeclare()
-
-
 class Publisher(Generic[M]):
     """Typed publisher of one key."""
 
@@ -78,7 +69,7 @@ class Publisher(Generic[M]):
 
     def wait_for_subscribers(self, timeout_s: float) -> bool:
         """Until a matching subscriber is known (a fresh session drops puts nobody is known to want)."""
-        return _wait_matched(self._pub, timeout_s)
+        return wait_matched(self._pub, timeout_s)
 
 
 class RawPublisher:
@@ -95,7 +86,7 @@ class RawPublisher:
 
     def wait_for_subscribers(self, timeout_s: float) -> bool:
         """Until a matching subscriber is known."""
-        return _wait_matched(self._pub, timeout_s)
+        return wait_matched(self._pub, timeout_s)
 
 
 class Subscription(Generic[M]):
@@ -142,6 +133,9 @@ class Bus:
 
     def __init__(self, config: BusConfig, service: str) -> None:
         self.config, self.service, self.arm_id = config, service, config.arm_id
+        runtime = config.runtime_spec()
+        if runtime is not None:  # read once, when the process's first session starts Zenoh's runtime
+            os.environ.setdefault(RUNTIME_ENV, runtime)
         try:
             self.session = zenoh.open(zenoh_config(config))
         except zenoh.ZError as exc:

@@ -11,6 +11,8 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator
 from shared.topics import DEFAULT_ARM, check_arm_id
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+RUNTIME_ENV = "ZENOH_RUNTIME"
+_RUNTIMES = ("rx", "tx", "acc", "net")  # Zenoh's runtimes besides "app"
 
 
 class BusConfig(BaseModel):
@@ -29,6 +31,9 @@ class BusConfig(BaseModel):
     connect_timeout_s: float = Field(10.0, gt=0, description="give up connecting to the router after this long, s")
     zenoh_config: Path | None = Field(None, description="Zenoh JSON5 file applied before the options above")
     arm_id: str = Field(DEFAULT_ARM, description="arm the keys belong to: softarm/<arm_id>/...")
+    io_threads: int | None = Field(1, ge=1, description="worker threads of one pool that runs all of Zenoh's "
+                                   "runtimes in this process (fewest thread hand-offs per message); none: Zenoh's "
+                                   "default pools. Set by the first session of a process; ZENOH_RUNTIME wins")
 
     @field_validator("arm_id")
     @classmethod
@@ -41,6 +46,13 @@ class BusConfig(BaseModel):
         config = BusConfig.model_validate(self.model_dump(include=fields))
         object.__setattr__(config, "__pydantic_fields_set__", self.model_fields_set & fields)
         return config
+
+    def runtime_spec(self) -> str | None:
+        """The ``ZENOH_RUNTIME`` value for ``io_threads`` (RON: every runtime handed over to ``app``)."""
+        if self.io_threads is None:
+            return None
+        handovers = ", ".join(f"{name}: (handover: app)" for name in _RUNTIMES)
+        return f"({handovers}, app: (worker_threads: {self.io_threads}))"
 
     def zenoh_entries(self) -> dict[str, str]:
         """Configuration entries (path -> JSON5 value) to insert into the Zenoh config, in order."""

@@ -8,6 +8,7 @@ A query waits in a FIFO until the service thread takes it; a malformed request g
 from __future__ import annotations
 
 import functools
+import threading
 import time
 from typing import TYPE_CHECKING, Generic, TypeVar
 
@@ -32,6 +33,16 @@ def _encoding(model: type[Message]) -> zenoh.Encoding:
     """The Zenoh encoding object of a model, built once (parsing the string costs on every call)."""
     return zenoh.Encoding(encoding_of(model))
 
+
+def wait_matched(entity: zenoh.Publisher | zenoh.Querier, timeout_s: float) -> bool:
+    """Until the session knows a matching subscriber (publisher) or queryable (querier), or ``timeout_s``."""
+    matched = threading.Event()
+    listener = entity.declare_matching_listener(lambda status: status.matching and matched.set())
+    try:
+        status = entity.matching_status  # a MatchingStatus object on publishers (the type stub says bool)
+        return bool(getattr(status, "matching", status)) or matched.wait(timeout_s)
+    finally:
+        listener.undeclare()
 
 
 class Request(Generic[Q, R]):
@@ -103,6 +114,11 @@ class Client(Generic[Q, R]):
         else:
             self._querier = bus.session.declare_querier(self.key, timeout=timeout_s, express=True,
                                                         congestion_control=zenoh.CongestionControl.BLOCK)
+
+    def wait_for_server(self, timeout_s: float) -> bool:
+        """Until a queryable on the key is known to this session (a service's liveliness token can
+        arrive before its queryable is known to a client session); False after ``timeout_s``."""
+        return wait_matched(self._querier, timeout_s)
 
     def call(self, request: Q) -> R:
         """Send ``request`` and return the first reply."""

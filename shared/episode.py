@@ -70,7 +70,8 @@ def run_episode(plant: Plant, loop: EventTriggeredLoop, policy: TriggerPolicy, r
     """Run one episode over ``reference`` (T, 3) mm; the reward uses ``rho`` and W = weight I.
 
     ``on_step(t, outcome)`` is called after the loop decided step t and before the plant applies
-    the command (the distributed agent publishes its decision message there).
+    the command (the distributed agent hands the decision to its publisher there, which sends it
+    right after the command).
     """
     start = plant.reset(seed)
     policy.reset(seed)

@@ -64,9 +64,9 @@ class Agent:
         tips: Subscription = bus.latest(TIP)
         commands, decisions = bus.publisher(COMMAND), bus.publisher(DECISION)
         reset = bus.client(RESET, settings.pose_timeout_s)
-        solver = bus.client(SOLVE, settings.solve_deadline_s)
+        self.solver = bus.client(SOLVE, settings.solve_deadline_s)
         self.ports = AgentPorts(plant=PlantPorts(reset=reset.call, send=commands.put, wait_pose=tips.recv_where),
-                                solve=solver.call, publish_decision=decisions.put)
+                                solve=self.solver.call, publish_decision=decisions.put)
         self.summaries = bus.publisher(EPISODE, express=False)
         self.statuses = bus.publisher(POLICY_STATUS, express=False)
         self.announcements: Subscription[PolicyAnnouncement] = bus.fifo(POLICY)
@@ -83,6 +83,9 @@ class Agent:
                            rho=s.rho if request.rho is None else request.rho, clock=s.clock, rate_hz=s.rate_hz,
                            settle_s=s.settle_s, pose_timeout_s=s.pose_timeout_s)
         episode, self.next_episode = self.next_episode, self.next_episode + 1
+        if not self.solver.wait_for_server(s.solve_deadline_s):
+            log.warning("episode %d: no solver on %s; every step without a plan holds the last command",
+                        episode, self.solver.key)
         log.info("episode %d: %s on %s, %d steps, seed %s", episode, self.policy.name, plan.reference,
                  plan.steps, plan.seed)
         summary, _ = run_remote_episode(self.ports, self.policy, plan, episode, self.config)

@@ -92,9 +92,12 @@ def bench_loop(steps: int = 1000, policy: str = "periodic", backend: str = "fast
 
             def run() -> None:
                 try:
-                    result["summary"] = router.client(RUN, 600).call(EpisodeRequest(steps=steps, seed=0))
+                    client = router.client(RUN, 600)
+                    client.wait_for_server(60)
+                    result["summary"] = client.call(EpisodeRequest(steps=steps, seed=0))
                 except (EtdeepcError, TimeoutError) as exc:
                     result["error"] = exc
+                    stop.set()  # the stand-in stops waiting for commands
 
             episode = threading.Thread(target=run, daemon=True)
             episode.start()

@@ -79,7 +79,9 @@ def _episode(router: Bus, group: ProcessGroup, request: EpisodeRequest, timeout_
 
     def call() -> None:
         try:
-            result["summary"] = router.client(RUN, timeout_s).call(request)
+            client = router.client(RUN, timeout_s)
+            client.wait_for_server(timeout_s)
+            result["summary"] = client.call(request)
         except (EtdeepcError, TimeoutError) as exc:
             result["error"] = exc
 

@@ -3,11 +3,16 @@
 from __future__ import annotations
 
 import logging
+import os
+import subprocess
+import sys
+import threading
 
 import pytest
 
 from shared import messages as m
 from shared.bus import Bus
+from shared.bus_config import BusConfig
 from shared.codec import MessageError, RemoteError, encoding_of
 from shared.topics import ERRORS, QUERIES, TOPICS, QueryTopic, Topic
 
@@ -136,8 +141,6 @@ def test_query_without_server_times_out_and_error_reply_raises(bus: Bus) -> None
     with pytest.raises(TimeoutError, match="no queryable"):
         client.call(REQUESTS[m.ResetRequest])
     server = bus.serve(RESET)
-    import threading
-
     threading.Thread(target=lambda: server.next(5).fail("plant", "arm is not homed", "seed")).start()
     with pytest.raises(RemoteError) as info:
         client.call(REQUESTS[m.ResetRequest])
@@ -165,3 +168,31 @@ def test_liveliness_readiness(bus: Bus, bus_config) -> None:
         plant.declare_alive()
         bus.wait_alive(["plant"], 5)
         assert "plant" in bus.alive(timeout_s=3)
+
+
+def test_a_client_waits_until_a_queryable_is_known(bus: Bus, bus_config) -> None:
+    from shared.topics import RESET
+
+    client = bus.client(RESET, 2.0)
+    assert not client.wait_for_server(0.2)
+    with Bus(bus_config, "plant") as plant:
+        late = threading.Timer(0.3, lambda: plant.serve(RESET))
+        late.start()
+        assert client.wait_for_server(10)
+        late.join()
+
+
+def test_the_first_session_of_a_process_sets_its_zenoh_runtime(endpoint: str) -> None:
+    script = (
+        "import os, time\n"
+        "from shared.bus import Bus\n"
+        "from shared.bus_config import BusConfig\n"
+        f"with Bus(BusConfig(connect=[{endpoint!r}], io_threads=1), 'plant'):\n"
+        "    time.sleep(0.3)\n"
+        "    print(os.environ['ZENOH_RUNTIME'])\n"
+        "    print(len(os.listdir('/proc/self/task')))\n")
+    env = {k: v for k, v in os.environ.items() if k != "ZENOH_RUNTIME"}
+    out = subprocess.run([sys.executable, "-c", script], env=env, capture_output=True, text=True, timeout=60,
+                         check=True).stdout.split("\n")
+    assert out[0] == BusConfig(io_threads=1).runtime_spec()
+    assert int(out[1]) <= 3  # the main thread and Zenoh's one worker (Zenoh's default pools add more)

@@ -118,6 +118,16 @@ def test_with_a_config_file_only_explicit_options_override_it(tmp_path):
     assert config.bus_config().model_fields_set == {"zenoh_config", "connect"}
 
 
+def test_io_threads_hand_every_zenoh_runtime_to_one_pool():
+    spec = BusConfig().runtime_spec()
+    assert spec is not None and "app: (worker_threads: 1)" in spec
+    assert all(f"{name}: (handover: app)" in spec for name in ("rx", "tx", "acc", "net"))
+    assert "worker_threads: 3" in BusConfig(io_threads=3).runtime_spec()
+    assert BusConfig(io_threads=None).runtime_spec() is None
+    with pytest.raises(ValueError, match="io_threads"):
+        BusConfig(io_threads=0)
+
+
 def test_arm_id_must_be_one_key_chunk():
     with pytest.raises(ValueError):
         BusConfig(arm_id="arm/0")

@@ -91,6 +91,25 @@ def test_lockstep_link_pairs_each_command_with_its_pose():
     assert [(c.episode, c.step, c.motor_steps) for c in wire.sent] == [(5, 0, (1.0, 2.0, 3.0)), (5, 1, (1.0, 2.0, 3.0))]
 
 
+def test_each_decision_goes_out_right_after_its_command(controller):
+    from shared.agent_episode import AgentPorts, EpisodePlan, run_remote_episode
+
+    wire, events = Wire(), []
+
+    def send(command: ArmCommand) -> None:
+        events.append(("command", command.step, command.motor_steps))
+        wire.send(command)
+
+    ports = AgentPorts(plant=PlantPorts(wire.reset, send, wire.wait_pose),
+                       solve=lambda request: answer(controller.solver, request, "here"),
+                       publish_decision=lambda d: events.append(("decision", d.step, d.motor_steps)))
+    summary, log = run_remote_episode(ports, PeriodicPolicy(), EpisodePlan(steps=6), episode=2)
+    assert summary.steps == 6 and summary.solves == 6
+    assert [kind for kind, *_ in events] == ["command", "decision"] * 6
+    assert all(c[1:] == d[1:] for c, d in zip(events[::2], events[1::2], strict=True))  # same step, same u_t
+    assert [step for _, step, _ in events[::2]] == list(range(6))
+
+
 def test_lockstep_link_gives_up_on_a_silent_plant():
     link = LockstepLink(Wire(answer_steps={0}).ports(), episode=1, pose_timeout_s=0.05)
     link.reset(0)
