@@ -31,9 +31,9 @@ class BusConfig(BaseModel):
     connect_timeout_s: float = Field(10.0, gt=0, description="give up connecting to the router after this long, s")
     zenoh_config: Path | None = Field(None, description="Zenoh JSON5 file applied before the options above")
     arm_id: str = Field(DEFAULT_ARM, description="arm the keys belong to: softarm/<arm_id>/...")
-    io_threads: int | None = Field(1, ge=1, description="worker threads of one pool that runs all of Zenoh's "
-                                   "runtimes in this process (fewest thread hand-offs per message); none: Zenoh's "
-                                   "default pools. Set by the first session of a process; ZENOH_RUNTIME wins")
+    io_threads: int = Field(1, ge=0, description="worker threads of one pool that runs all of Zenoh's runtimes "
+                            "in this process (fewest thread hand-offs per message); 0: Zenoh's default pools. Set "
+                            "by the first session of a process; ZENOH_RUNTIME in the environment wins")
 
     @field_validator("arm_id")
     @classmethod
@@ -49,7 +49,7 @@ class BusConfig(BaseModel):
 
     def runtime_spec(self) -> str | None:
         """The ``ZENOH_RUNTIME`` value for ``io_threads`` (RON: every runtime handed over to ``app``)."""
-        if self.io_threads is None:
+        if self.io_threads == 0:
             return None
         handovers = ", ".join(f"{name}: (handover: app)" for name in _RUNTIMES)
         return f"({handovers}, app: (worker_threads: {self.io_threads}))"

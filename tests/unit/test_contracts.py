@@ -123,9 +123,9 @@ def test_io_threads_hand_every_zenoh_runtime_to_one_pool():
     assert spec is not None and "app: (worker_threads: 1)" in spec
     assert all(f"{name}: (handover: app)" in spec for name in ("rx", "tx", "acc", "net"))
     assert "worker_threads: 3" in BusConfig(io_threads=3).runtime_spec()
-    assert BusConfig(io_threads=None).runtime_spec() is None
+    assert BusConfig(io_threads=0).runtime_spec() is None
     with pytest.raises(ValueError, match="io_threads"):
-        BusConfig(io_threads=0)
+        BusConfig(io_threads=-1)
 
 
 def test_arm_id_must_be_one_key_chunk():
