@@ -52,6 +52,25 @@ def _raw(sample: zenoh.Sample) -> Raw:
     return str(sample.key_expr), sample.payload.to_bytes(), str(sample.encoding), time.time_ns()
 
 
+_runtime_started = False  # Zenoh reads ZENOH_RUNTIME once, when the first session of the process starts
+
+
+def _open_session(zconf: zenoh.Config, runtime: str | None) -> zenoh.Session:
+    """Open a session; the first one of the process sizes Zenoh's thread pools with ``runtime``
+    (unless ZENOH_RUNTIME is set). The variable is removed again, so child processes size their own."""
+    global _runtime_started
+    if runtime is None or _runtime_started or RUNTIME_ENV in os.environ:
+        session = zenoh.open(zconf)
+    else:
+        os.environ[RUNTIME_ENV] = runtime
+        try:
+            session = zenoh.open(zconf)
+        finally:
+            del os.environ[RUNTIME_ENV]
+    _runtime_started = True
+    return session
+
+
 class Publisher(Generic[M]):
     """Typed publisher of one key."""
 
@@ -133,11 +152,8 @@ class Bus:
 
     def __init__(self, config: BusConfig, service: str) -> None:
         self.config, self.service, self.arm_id = config, service, config.arm_id
-        runtime = config.runtime_spec()
-        if runtime is not None:  # read once, when the process's first session starts Zenoh's runtime
-            os.environ.setdefault(RUNTIME_ENV, runtime)
         try:
-            self.session = zenoh.open(zenoh_config(config))
+            self.session = _open_session(zenoh_config(config), config.runtime_spec())
         except zenoh.ZError as exc:
             where = f"listening on {config.listen}" if config.mode == "router" else f"connecting to {config.connect}"
             raise BusError(f"{service}: cannot open a {config.mode} session {where}: {exc}") from None
@@ -243,9 +259,13 @@ def open_bus(config: BusConfig, service: str) -> Bus:
     return Bus(config.bus_config(), service)
 
 
-def open_router(listen: list[str], arm_id: str = "arm0") -> Bus:
-    """An embedded Zenoh router listening on ``listen``; its token is ``alive/router``."""
-    bus = Bus(router_config(listen, arm_id), "router")
+def open_router(listen: list[str], arm_id: str = "arm0", io_threads: int = 0) -> Bus:
+    """An embedded Zenoh router listening on ``listen``; its token is ``alive/router``.
+
+    ``io_threads`` as in :class:`BusConfig`: keep 0 (Zenoh's pools) where the process also runs
+    Python work that can hold the GIL, since a single worker would stall routing meanwhile.
+    """
+    bus = Bus(router_config(listen, arm_id, io_threads), "router")
     bus.declare_alive()
     return bus
 

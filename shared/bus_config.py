@@ -13,6 +13,10 @@ from shared.topics import DEFAULT_ARM, check_arm_id
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 RUNTIME_ENV = "ZENOH_RUNTIME"
 _RUNTIMES = ("rx", "tx", "acc", "net")  # Zenoh's runtimes besides "app"
+IO_THREADS_HELP = ("worker threads of one pool that runs all of Zenoh's runtimes in this process (fewest thread "
+                   "hand-offs per message; only for processes whose other threads never hold the GIL for long); "
+                   "0: Zenoh's default pools. Applies from the first session of a process; ZENOH_RUNTIME in the "
+                   "environment wins")
 
 
 class BusConfig(BaseModel):
@@ -31,9 +35,7 @@ class BusConfig(BaseModel):
     connect_timeout_s: float = Field(10.0, gt=0, description="give up connecting to the router after this long, s")
     zenoh_config: Path | None = Field(None, description="Zenoh JSON5 file applied before the options above")
     arm_id: str = Field(DEFAULT_ARM, description="arm the keys belong to: softarm/<arm_id>/...")
-    io_threads: int = Field(1, ge=0, description="worker threads of one pool that runs all of Zenoh's runtimes "
-                            "in this process (fewest thread hand-offs per message); 0: Zenoh's default pools. Set "
-                            "by the first session of a process; ZENOH_RUNTIME in the environment wins")
+    io_threads: int = Field(0, ge=0, description=IO_THREADS_HELP)
 
     @field_validator("arm_id")
     @classmethod
@@ -75,6 +77,6 @@ class BusConfig(BaseModel):
         return entries
 
 
-def router_config(listen: list[str], arm_id: str = DEFAULT_ARM) -> BusConfig:
+def router_config(listen: list[str], arm_id: str = DEFAULT_ARM, io_threads: int = 0) -> BusConfig:
     """Settings of an embedded router listening on ``listen`` (no multicast, dials nowhere)."""
-    return BusConfig(mode="router", listen=listen, arm_id=arm_id, multicast_scouting=False)
+    return BusConfig(mode="router", listen=listen, arm_id=arm_id, multicast_scouting=False, io_threads=io_threads)

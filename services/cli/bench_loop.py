@@ -2,7 +2,8 @@
 
 An embedded router on loopback; the solver and the agent run as their own processes; this process
 stands in for plant and mocap (it declares their liveliness tokens, answers ``plant/reset`` and
-steps the twin on each command). The timed span starts when a tip pose is published and ends when
+steps the twin on each command; its embedded router has one Zenoh worker, as the router service
+has by default). The timed span starts when a tip pose is published and ends when
 the command it causes arrives, so it holds the agent's policy, supervisor, the solver query (two
 router round trips) and the command; the twin's step is outside it.
 """
@@ -74,7 +75,7 @@ def bench_loop(steps: int = 1000, policy: str = "periodic", backend: str = "fast
     direct links once the router has introduced them.
     """
     endpoint = free_endpoint()
-    with tempfile.TemporaryDirectory(prefix="etdeepc-bench-") as tmp, open_router([endpoint]) as router, \
+    with tempfile.TemporaryDirectory(prefix="etdeepc-bench-") as tmp, open_router([endpoint], io_threads=1) as router, \
             ProcessGroup(Path(tmp)) as group:
         links = ["--mode", "peer", "--listen", "tcp/127.0.0.1:0"] if mode == "peer" else ["--mode", "client"]
         bus_args = ["--connect", endpoint, "--log-level", "WARNING", *links]

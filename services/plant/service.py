@@ -24,6 +24,7 @@ from shared.arm.params import ArmParams
 from shared.arm.plant import TipMeasurement
 from shared.arm.twin import SimArm
 from shared.bus import Bus, Publisher, Request, Subscription, open_bus
+from shared.bus_config import IO_THREADS_HELP
 from shared.errors import EtdeepcError, InputError
 from shared.messages import ArmCommand, ArmState, ResetRequest
 from shared.topics import COMMAND, RESET, STATE
@@ -36,6 +37,8 @@ class PlantSettings(ServiceSettings):
     """Settings of the plant service (env prefix ETDEEPC_PLANT_)."""
 
     model_config = SettingsConfigDict(env_prefix="ETDEEPC_PLANT_", cli_prog_name="python -m services.plant")
+
+    io_threads: int = Field(1, ge=0, description=IO_THREADS_HELP)
 
     arm: Literal["twin", "serial"] = Field("twin", description="the digital twin, or the Arduino serial bridge")
     serial_port: str = Field("/dev/ttyACM0", description="serial device of the Arduino (arm = serial)")

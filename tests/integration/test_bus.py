@@ -12,7 +12,6 @@ import pytest
 
 from shared import messages as m
 from shared.bus import Bus
-from shared.bus_config import BusConfig
 from shared.codec import MessageError, RemoteError, encoding_of
 from shared.topics import ERRORS, QUERIES, TOPICS, QueryTopic, Topic
 
@@ -182,17 +181,22 @@ def test_a_client_waits_until_a_queryable_is_known(bus: Bus, bus_config) -> None
         late.join()
 
 
-def test_the_first_session_of_a_process_sets_its_zenoh_runtime(endpoint: str) -> None:
+def _threads_of_a_process_with_one_session(endpoint: str, io_threads: int) -> tuple[int, bool]:
     script = (
         "import os, time\n"
         "from shared.bus import Bus\n"
         "from shared.bus_config import BusConfig\n"
-        f"with Bus(BusConfig(connect=[{endpoint!r}], io_threads=1), 'plant'):\n"
+        f"with Bus(BusConfig(connect=[{endpoint!r}], io_threads={io_threads}), 'plant'):\n"
         "    time.sleep(0.3)\n"
-        "    print(os.environ['ZENOH_RUNTIME'])\n"
-        "    print(len(os.listdir('/proc/self/task')))\n")
+        "    print(len(os.listdir('/proc/self/task')), 'ZENOH_RUNTIME' in os.environ)\n")
     env = {k: v for k, v in os.environ.items() if k != "ZENOH_RUNTIME"}
     out = subprocess.run([sys.executable, "-c", script], env=env, capture_output=True, text=True, timeout=60,
-                         check=True).stdout.split("\n")
-    assert out[0] == BusConfig(io_threads=1).runtime_spec()
-    assert int(out[1]) <= 3  # the main thread and Zenoh's one worker (Zenoh's default pools add more)
+                         check=True).stdout.split()
+    return int(out[0]), out[1] == "True"
+
+
+def test_io_threads_size_zenohs_pools_for_the_process_only(endpoint: str) -> None:
+    one, left_behind = _threads_of_a_process_with_one_session(endpoint, 1)
+    default, _ = _threads_of_a_process_with_one_session(endpoint, 0)
+    assert one <= 3 < default  # main thread, Zenoh's one worker (and a helper), against Zenoh's own pools
+    assert not left_behind  # child processes size their own pools

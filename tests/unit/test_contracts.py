@@ -119,7 +119,8 @@ def test_with_a_config_file_only_explicit_options_override_it(tmp_path):
 
 
 def test_io_threads_hand_every_zenoh_runtime_to_one_pool():
-    spec = BusConfig().runtime_spec()
+    assert BusConfig().runtime_spec() is None  # the library default: Zenoh's own pools
+    spec = BusConfig(io_threads=1).runtime_spec()
     assert spec is not None and "app: (worker_threads: 1)" in spec
     assert all(f"{name}: (handover: app)" in spec for name in ("rx", "tx", "acc", "net"))
     assert "worker_threads: 3" in BusConfig(io_threads=3).runtime_spec()
