@@ -19,7 +19,7 @@ from pydantic import Field, ValidationError
 from pydantic_settings import BaseSettings, CliApp, SettingsConfigDict
 
 from shared.bus import Request, Server
-from shared.bus_config import BusConfig
+from shared.bus_config import IO_THREADS_HELP, BusConfig
 from shared.errors import EtdeepcError, InputError, SolverError
 
 log = logging.getLogger(__name__)
@@ -35,6 +35,13 @@ class ServiceSettings(BaseSettings, BusConfig):
                                       cli_avoid_json=True, extra="forbid")
 
     log_level: Literal["DEBUG", "INFO", "WARNING", "ERROR"] = Field("INFO", description="logging level")
+
+
+class SingleWorkerSettings(ServiceSettings):
+    """Settings of a service alone in its process whose threads never hold the GIL for long
+    (router, plant, mocap, solver, agent): one Zenoh worker by default, the fewest hand-offs."""
+
+    io_threads: int = Field(1, ge=0, description=IO_THREADS_HELP)
 
 
 def parse_settings(cls: type[S], argv: list[str] | None = None) -> S:

@@ -18,10 +18,9 @@ from typing import Literal
 from pydantic import Field
 from pydantic_settings import SettingsConfigDict
 
-from services.shell import POLL_S, ServiceSettings, answer_requests
+from services.shell import POLL_S, SingleWorkerSettings, answer_requests
 from shared.agent_episode import AgentPorts, EpisodePlan, run_remote_episode
 from shared.bus import Bus, Request, Subscription, open_bus
-from shared.bus_config import IO_THREADS_HELP
 from shared.deepc.config import DeePCConfig
 from shared.messages import EpisodeRequest, EpisodeSummary, PolicyAnnouncement, PolicyStatus
 from shared.policy_spec import parse_policy
@@ -32,12 +31,10 @@ from shared.topics import COMMAND, DECISION, EPISODE, POLICY, POLICY_STATUS, RES
 log = logging.getLogger(__name__)
 
 
-class AgentSettings(ServiceSettings):
+class AgentSettings(SingleWorkerSettings):
     """Settings of the agent service (env prefix ETDEEPC_AGENT_)."""
 
     model_config = SettingsConfigDict(env_prefix="ETDEEPC_AGENT_", cli_prog_name="python -m services.agent")
-
-    io_threads: int = Field(1, ge=0, description=IO_THREADS_HELP)
 
     policy: str = Field("periodic", description="periodic | threshold:<mm> | <policy file .zip>")
     reference: str = Field("circle", description="circle | multistep | file:<path.csv>")

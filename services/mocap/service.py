@@ -15,9 +15,8 @@ from typing import Literal
 from pydantic import Field
 from pydantic_settings import SettingsConfigDict
 
-from services.shell import POLL_S, ServiceSettings
+from services.shell import POLL_S, SingleWorkerSettings
 from shared.bus import open_bus
-from shared.bus_config import IO_THREADS_HELP
 from shared.errors import EtdeepcError
 from shared.messages import ArmState, TipPose, Vec3
 from shared.topics import STATE, TIP
@@ -25,12 +24,10 @@ from shared.topics import STATE, TIP
 log = logging.getLogger(__name__)
 
 
-class MocapSettings(ServiceSettings):
+class MocapSettings(SingleWorkerSettings):
     """Settings of the mocap service (env prefix ETDEEPC_MOCAP_)."""
 
     model_config = SettingsConfigDict(env_prefix="ETDEEPC_MOCAP_", cli_prog_name="python -m services.mocap")
-
-    io_threads: int = Field(1, ge=0, description=IO_THREADS_HELP)
 
     source: Literal["twin", "natnet"] = Field("twin", description="where frames come from")
     offset_mm: Vec3 = Field((0.0, 0.0, 0.0), description="calibration offset added to every frame, mm")

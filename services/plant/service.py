@@ -17,14 +17,13 @@ import numpy as np
 from pydantic import Field
 from pydantic_settings import SettingsConfigDict
 
-from services.shell import POLL_S, ServiceSettings, serve_in_thread
+from services.shell import POLL_S, SingleWorkerSettings, serve_in_thread
 from shared.arm.effects import NonIdealEffects
 from shared.arm.kinematics import check_steps
 from shared.arm.params import ArmParams
 from shared.arm.plant import TipMeasurement
 from shared.arm.twin import SimArm
 from shared.bus import Bus, Publisher, Request, Subscription, open_bus
-from shared.bus_config import IO_THREADS_HELP
 from shared.errors import EtdeepcError, InputError
 from shared.messages import ArmCommand, ArmState, ResetRequest
 from shared.topics import COMMAND, RESET, STATE
@@ -33,12 +32,10 @@ from shared.wire import branch_name, vec3
 log = logging.getLogger(__name__)
 
 
-class PlantSettings(ServiceSettings):
+class PlantSettings(SingleWorkerSettings):
     """Settings of the plant service (env prefix ETDEEPC_PLANT_)."""
 
     model_config = SettingsConfigDict(env_prefix="ETDEEPC_PLANT_", cli_prog_name="python -m services.plant")
-
-    io_threads: int = Field(1, ge=0, description=IO_THREADS_HELP)
 
     arm: Literal["twin", "serial"] = Field("twin", description="the digital twin, or the Arduino serial bridge")
     serial_port: str = Field("/dev/ttyACM0", description="serial device of the Arduino (arm = serial)")

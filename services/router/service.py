@@ -12,19 +12,16 @@ import threading
 from pydantic import Field
 from pydantic_settings import SettingsConfigDict
 
-from services.shell import POLL_S, ServiceSettings
+from services.shell import POLL_S, SingleWorkerSettings
 from shared.bus import Bus
-from shared.bus_config import IO_THREADS_HELP
 
 log = logging.getLogger(__name__)
 
 
-class RouterSettings(ServiceSettings):
+class RouterSettings(SingleWorkerSettings):
     """Settings of the router (env prefix ETDEEPC_ROUTER_); ``connect`` meshes it with other routers."""
 
     model_config = SettingsConfigDict(env_prefix="ETDEEPC_ROUTER_", cli_prog_name="python -m services.router")
-
-    io_threads: int = Field(1, ge=0, description=IO_THREADS_HELP)
 
     mode: str = Field("router", pattern="^router$", description="always router")
     connect: list[str] = Field([], description="other routers to mesh with")

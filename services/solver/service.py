@@ -17,21 +17,18 @@ from typing import Literal
 from pydantic import Field
 from pydantic_settings import SettingsConfigDict
 
-from services.shell import ServiceSettings, answer_requests
+from services.shell import SingleWorkerSettings, answer_requests
 from shared.bus import Request, open_bus
-from shared.bus_config import IO_THREADS_HELP
 from shared.messages import SolveReply, SolveRequest
 from shared.topics import SOLVE
 
 log = logging.getLogger(__name__)
 
 
-class SolverSettings(ServiceSettings):
+class SolverSettings(SingleWorkerSettings):
     """Settings of the solver service (env prefix ETDEEPC_SOLVER_)."""
 
     model_config = SettingsConfigDict(env_prefix="ETDEEPC_SOLVER_", cli_prog_name="python -m services.solver")
-
-    io_threads: int = Field(1, ge=0, description=IO_THREADS_HELP)
 
     dataset: Path | None = Field(None, description="data set (.npz from `etdeepc collect`); default: collect now")
     data_seed: int = Field(0, description="noise seed when the data set is collected here")
