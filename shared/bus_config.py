@@ -12,11 +12,13 @@ from shared.topics import DEFAULT_ARM, check_arm_id
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 RUNTIME_ENV = "ZENOH_RUNTIME"
-_RUNTIMES = ("rx", "tx", "acc", "net")  # Zenoh's runtimes besides "app"
-IO_THREADS_HELP = ("worker threads of one pool that runs all of Zenoh's runtimes in this process (fewest thread "
-                   "hand-offs per message; only for processes whose other threads never hold the GIL for long); "
-                   "0: Zenoh's default pools. Applies from the first session of a process; ZENOH_RUNTIME in the "
-                   "environment wins")
+# Zenoh's runtimes handed over to "app". Sending ("tx") keeps its own pool: a routing task that
+# blocks on a full send queue must not sit on the only thread that can drain that queue.
+_HANDED_OVER = ("rx", "acc", "net")
+IO_THREADS_HELP = ("worker threads of one pool that runs Zenoh's receive, accept, network and application work in "
+                   "this process (fewest thread hand-offs per message; sending keeps its own pool; only for "
+                   "processes whose other threads never hold the GIL for long); 0: Zenoh's default pools. Applies "
+                   "from the first session of a process; ZENOH_RUNTIME in the environment wins")
 
 
 class BusConfig(BaseModel):
@@ -50,10 +52,11 @@ class BusConfig(BaseModel):
         return config
 
     def runtime_spec(self) -> str | None:
-        """The ``ZENOH_RUNTIME`` value for ``io_threads`` (RON: every runtime handed over to ``app``)."""
+        """The ``ZENOH_RUNTIME`` value for ``io_threads`` (RON: receive, accept and network handed over to
+        ``app``; the send runtime keeps Zenoh's own pool)."""
         if self.io_threads == 0:
             return None
-        handovers = ", ".join(f"{name}: (handover: app)" for name in _RUNTIMES)
+        handovers = ", ".join(f"{name}: (handover: app)" for name in _HANDED_OVER)
         return f"({handovers}, app: (worker_threads: {self.io_threads}))"
 
     def zenoh_entries(self) -> dict[str, str]:

@@ -107,8 +107,9 @@ def bench_loop(steps: int = 1000, policy: str = "periodic", backend: str = "fast
             stop.set()
             resets.join()
         group.stop_all(["agent", "solver"])
-    if "error" in result:
-        raise EtdeepcError(f"bench episode failed: {result['error']}")
+        if "error" in result:
+            logs = "".join(f"\n--- {name} log (end) ---\n{group.log_tail(name)}" for name in ("agent", "solver"))
+            raise EtdeepcError(f"bench episode failed: {result['error']}{logs}")
     summary = result["summary"]
     ms = np.asarray(twin.latency_s[warmup:]) * 1e3
     return {"p50_ms": float(np.percentile(ms, 50)), "p99_ms": float(np.percentile(ms, 99)), "steps": int(len(ms)),

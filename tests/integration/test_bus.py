@@ -10,10 +10,13 @@ import threading
 
 import pytest
 
+from services.cli.processes import ProcessGroup
+from services.cli.up import free_endpoint
 from shared import messages as m
 from shared.bus import Bus
+from shared.bus_config import BusConfig
 from shared.codec import MessageError, RemoteError, encoding_of
-from shared.topics import ERRORS, QUERIES, TOPICS, QueryTopic, Topic
+from shared.topics import ERRORS, QUERIES, TIP, TOPICS, QueryTopic, Topic
 
 EXAMPLES: dict[type[m.Message], m.Message] = {
     m.TipPose: m.TipPose(episode=7, step=3, frame=11, x_mm=1.25, y_mm=-2.5e-3, z_mm=-92.999999999999, fresh=False),
@@ -198,5 +201,30 @@ def _threads_of_a_process_with_one_session(endpoint: str, io_threads: int) -> tu
 def test_io_threads_size_zenohs_pools_for_the_process_only(endpoint: str) -> None:
     one, left_behind = _threads_of_a_process_with_one_session(endpoint, 1)
     default, _ = _threads_of_a_process_with_one_session(endpoint, 0)
-    assert one <= 3 < default  # main thread, Zenoh's one worker (and a helper), against Zenoh's own pools
+    assert one <= 4 < default  # main thread, Zenoh's one worker, its sender (and a helper), against Zenoh's own pools
     assert not left_behind  # child processes size their own pools
+
+
+def test_the_router_service_forwards_a_burst_without_closing_a_link(tmp_path) -> None:
+    """Thousands of express messages through ``services.router`` at its default ``--io-threads 1``
+    all arrive. (Were Zenoh's transmit work on that one worker too, the router would block pushing
+    into a full send queue that only the blocked worker could drain, and close the link after 5 s.)"""
+    endpoint, count = free_endpoint(), 5000
+    env_runtime = os.environ.pop("ZENOH_RUNTIME", None)  # the router must size its own pools
+    try:
+        with ProcessGroup(tmp_path) as group:
+            group.start("router", "services.router", ["--listen", endpoint, "--log-level", "WARNING"])
+            config = BusConfig(connect=[endpoint], connect_timeout_s=30)
+            with Bus(config, "mocap") as sender, Bus(config, "agent") as receiver:
+                poses, received = receiver.fifo(TIP), []
+                publisher = sender.publisher(TIP)
+                assert publisher.wait_for_subscribers(10)
+                for i in range(count):
+                    publisher.put(m.TipPose(step=i, x_mm=0.0, y_mm=0.0, z_mm=-93.0))
+                while len(received) < count and (pose := poses.recv(10)) is not None:
+                    received.append(pose.step)
+            group.check()
+            assert received == list(range(count)), f"{len(received)} of {count} arrived:\n{group.log_tail('router')}"
+    finally:
+        if env_runtime is not None:
+            os.environ["ZENOH_RUNTIME"] = env_runtime

@@ -118,11 +118,12 @@ def test_with_a_config_file_only_explicit_options_override_it(tmp_path):
     assert config.bus_config().model_fields_set == {"zenoh_config", "connect"}
 
 
-def test_io_threads_hand_every_zenoh_runtime_to_one_pool():
+def test_io_threads_hand_zenohs_runtimes_but_sending_to_one_pool():
     assert BusConfig().runtime_spec() is None  # the library default: Zenoh's own pools
     spec = BusConfig(io_threads=1).runtime_spec()
     assert spec is not None and "app: (worker_threads: 1)" in spec
-    assert all(f"{name}: (handover: app)" in spec for name in ("rx", "tx", "acc", "net"))
+    assert all(f"{name}: (handover: app)" in spec for name in ("rx", "acc", "net"))
+    assert "tx" not in spec  # sending keeps its own pool (see the router burst test)
     assert "worker_threads: 3" in BusConfig(io_threads=3).runtime_spec()
     assert BusConfig(io_threads=0).runtime_spec() is None
     with pytest.raises(ValueError, match="io_threads"):
