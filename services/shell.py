@@ -18,6 +18,7 @@ from typing import Literal, TypeVar
 from pydantic import Field, ValidationError
 from pydantic_settings import BaseSettings, CliApp, SettingsConfigDict
 
+from services.cpu_latency import CPU_LATENCY_HELP, cpu_latency_request
 from shared.bus import Request, Server
 from shared.bus_config import IO_THREADS_HELP, BusConfig
 from shared.errors import EtdeepcError, InputError, SolverError
@@ -35,6 +36,7 @@ class ServiceSettings(BaseSettings, BusConfig):
                                       cli_avoid_json=True, extra="forbid")
 
     log_level: Literal["DEBUG", "INFO", "WARNING", "ERROR"] = Field("INFO", description="logging level")
+    cpu_latency_us: int | None = Field(None, ge=0, description=CPU_LATENCY_HELP)
 
 
 class SingleWorkerSettings(ServiceSettings):
@@ -72,7 +74,8 @@ def main(cls: type[S], run: Callable[[S, threading.Event], int], argv: list[str]
     install_stop_signals(stop)
     faulthandler.register(signal.SIGUSR1, all_threads=True)  # `kill -USR1 <pid>`: every thread's stack to stderr
     try:
-        status = run(settings, stop)
+        with cpu_latency_request(settings.cpu_latency_us):
+            status = run(settings, stop)
         log.info("stopped (status %d)", status)
         return status
     except EtdeepcError as exc:

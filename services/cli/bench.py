@@ -6,6 +6,7 @@ import argparse
 
 from services.cli.options import add_controller_options, controller_from_args, emit_json
 from services.cli.provenance import provenance
+from services.cpu_latency import CPU_LATENCY_HELP
 
 
 def cmd_bench_solver(args: argparse.Namespace) -> int:
@@ -68,8 +69,11 @@ def cmd_bench_train(args: argparse.Namespace) -> int:
 def cmd_bench_loop(args: argparse.Namespace) -> int:
     """Pose -> decision -> (solve) -> command round trip through the real agent and solver processes."""
     from services.cli.bench_loop import bench_loop
+    from services.cpu_latency import cpu_latency_request
 
-    _report(bench_loop(args.steps, args.policy, args.backend, mode=args.mode), args)
+    with cpu_latency_request(args.cpu_latency_us):
+        record = bench_loop(args.steps, args.policy, args.backend, mode=args.mode)
+    _report(record | {"cpu_latency_us": args.cpu_latency_us}, args)
     return 0
 
 
@@ -130,6 +134,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--backend", choices=("fast", "clarabel"), default="fast", help="solver backend (default fast)")
     p.add_argument("--mode", choices=("client", "peer"), default="client",
                    help="client: everything through the router (default); peer: direct links after discovery")
+    p.add_argument("--cpu-latency-us", type=int, default=None, metavar="US", help=CPU_LATENCY_HELP)
     p.add_argument("--json", action="store_true", help="print one JSON object on the last line")
     p.set_defaults(func=cmd_bench_loop)
     p = targets.add_parser("recorder", help="recorder write rate and loss", description=cmd_bench_recorder.__doc__)
