@@ -6,7 +6,7 @@ import argparse
 
 from services.cli.options import add_controller_options, controller_from_args, emit_json
 from services.cli.provenance import provenance
-from services.cpu_latency import CPU_LATENCY_HELP
+from services.cpu_latency import CPU_LATENCY_HELP, cpu_latency_request
 
 
 def cmd_bench_solver(args: argparse.Namespace) -> int:
@@ -69,7 +69,6 @@ def cmd_bench_train(args: argparse.Namespace) -> int:
 def cmd_bench_loop(args: argparse.Namespace) -> int:
     """Pose -> decision -> (solve) -> command round trip through the real agent and solver processes."""
     from services.cli.bench_loop import bench_loop
-    from services.cpu_latency import cpu_latency_request
 
     with cpu_latency_request(args.cpu_latency_us):
         record = bench_loop(args.steps, args.policy, args.backend, mode=args.mode)

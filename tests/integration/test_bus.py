@@ -205,26 +205,22 @@ def test_io_threads_size_zenohs_pools_for_the_process_only(endpoint: str) -> Non
     assert not left_behind  # child processes size their own pools
 
 
-def test_the_router_service_forwards_a_burst_without_closing_a_link(tmp_path) -> None:
+def test_the_router_service_forwards_a_burst_without_closing_a_link(tmp_path, monkeypatch) -> None:
     """Thousands of express messages through ``services.router`` at its default ``--io-threads 1``
     all arrive. (Were Zenoh's transmit work on that one worker too, the router would block pushing
     into a full send queue that only the blocked worker could drain, and close the link after 5 s.)"""
     endpoint, count = free_endpoint(), 5000
-    env_runtime = os.environ.pop("ZENOH_RUNTIME", None)  # the router must size its own pools
-    try:
-        with ProcessGroup(tmp_path) as group:
-            group.start("router", "services.router", ["--listen", endpoint, "--log-level", "WARNING"])
-            config = BusConfig(connect=[endpoint], connect_timeout_s=30)
-            with Bus(config, "mocap") as sender, Bus(config, "agent") as receiver:
-                poses, received = receiver.fifo(TIP), []
-                publisher = sender.publisher(TIP)
-                assert publisher.wait_for_subscribers(10)
-                for i in range(count):
-                    publisher.put(m.TipPose(step=i, x_mm=0.0, y_mm=0.0, z_mm=-93.0))
-                while len(received) < count and (pose := poses.recv(10)) is not None:
-                    received.append(pose.step)
-            group.check()
-            assert received == list(range(count)), f"{len(received)} of {count} arrived:\n{group.log_tail('router')}"
-    finally:
-        if env_runtime is not None:
-            os.environ["ZENOH_RUNTIME"] = env_runtime
+    monkeypatch.delenv("ZENOH_RUNTIME", raising=False)  # the router must size its own pools
+    with ProcessGroup(tmp_path) as group:
+        group.start("router", "services.router", ["--listen", endpoint, "--log-level", "WARNING"])
+        config = BusConfig(connect=[endpoint], connect_timeout_s=30)
+        with Bus(config, "mocap") as sender, Bus(config, "agent") as receiver:
+            poses, received = receiver.fifo(TIP), []
+            publisher = sender.publisher(TIP)
+            assert publisher.wait_for_subscribers(10)
+            for i in range(count):
+                publisher.put(m.TipPose(step=i, x_mm=0.0, y_mm=0.0, z_mm=-93.0))
+            while len(received) < count and (pose := poses.recv(10)) is not None:
+                received.append(pose.step)
+        group.check()
+        assert received == list(range(count)), f"{len(received)} of {count} arrived:\n{group.log_tail('router')}"
