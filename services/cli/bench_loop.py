@@ -10,6 +10,7 @@ router round trips) and the command; the twin's step is outside it.
 
 from __future__ import annotations
 
+import os
 import tempfile
 import threading
 import time
@@ -72,7 +73,8 @@ def bench_loop(steps: int = 1000, policy: str = "periodic", backend: str = "fast
     """Run one episode of ``steps`` through the real agent and solver; latency percentiles in ms.
 
     ``mode="client"`` routes every message through the router; ``"peer"`` lets the sessions open
-    direct links once the router has introduced them.
+    direct links once the router has introduced them. ``cpus`` in the result is the CPU affinity
+    the processes ran with (``taskset`` changes it; the services inherit it).
     """
     endpoint = free_endpoint()
     with tempfile.TemporaryDirectory(prefix="etdeepc-bench-") as tmp, open_router([endpoint], io_threads=1) as router, \
@@ -114,7 +116,7 @@ def bench_loop(steps: int = 1000, policy: str = "periodic", backend: str = "fast
     ms = np.asarray(twin.latency_s[warmup:]) * 1e3
     return {"p50_ms": float(np.percentile(ms, 50)), "p99_ms": float(np.percentile(ms, 99)), "steps": int(len(ms)),
             "mean_ms": float(ms.mean()), "max_ms": float(ms.max()), "warmup_steps": warmup, "policy": policy,
-            "backend": backend, "trigger_rate": summary.trigger_rate,
+            "backend": backend, "trigger_rate": summary.trigger_rate, "cpus": sorted(os.sched_getaffinity(0)),
             "solve_round_trip_mean_ms": 1e3 * summary.decision_time_s / max(summary.solves, 1),
             "links": "tcp loopback, " + ("client sessions through one router" if mode == "client"
                                          else "peers introduced by one router")}

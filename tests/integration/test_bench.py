@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -22,6 +23,7 @@ def test_bench_loop_reports_latency_percentiles():
     assert {"p50_ms", "p99_ms", "steps"} <= set(record)
     assert record["steps"] == 40 and 0 < record["p50_ms"] <= record["p99_ms"]
     assert record["trigger_rate"] == 1.0 and "git_revision" in record["provenance"]
+    assert record["cpus"] == sorted(os.sched_getaffinity(0))
 
 
 def test_bench_recorder_counts_every_message():
