@@ -71,7 +71,7 @@ def cmd_bench_loop(args: argparse.Namespace) -> int:
     from services.cli.bench_loop import bench_loop
 
     with cpu_latency_request(args.cpu_latency_us):
-        record = bench_loop(args.steps, args.policy, args.backend, mode=args.mode)
+        record = bench_loop(args.steps, args.policy, args.backend, mode=args.mode, repeats=args.repeats)
     _report(record | {"cpu_latency_us": args.cpu_latency_us}, args)
     return 0
 
@@ -128,7 +128,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=cmd_bench_train)
     p = targets.add_parser("loop", help="distributed loop round trip over the router",
                            description=cmd_bench_loop.__doc__)
-    p.add_argument("--steps", type=int, default=1000, help="control steps timed (default 1000)")
+    p.add_argument("--steps", type=int, default=1000,
+                   help="episode length; the first 20 steps are warm-up and not timed (default 1000)")
+    p.add_argument("--repeats", type=int, default=1,
+                   help="episodes, each with fresh processes; percentiles over all of them (default 1)")
     p.add_argument("--policy", default="periodic", help="trigger policy of the agent (default periodic)")
     p.add_argument("--backend", choices=("fast", "clarabel"), default="fast", help="solver backend (default fast)")
     p.add_argument("--mode", choices=("client", "peer"), default="client",

@@ -10,6 +10,7 @@ router round trips) and the command; the twin's step is outside it.
 
 from __future__ import annotations
 
+import logging
 import os
 import tempfile
 import threading
@@ -25,10 +26,12 @@ from shared.arm.params import ArmParams
 from shared.arm.twin import SimArm
 from shared.bus import Bus, Request, open_router
 from shared.bus_config import BusConfig
-from shared.errors import EtdeepcError
-from shared.messages import ArmState, EpisodeRequest, ResetRequest, TipPose
+from shared.errors import EtdeepcError, InputError
+from shared.messages import ArmState, EpisodeRequest, EpisodeSummary, ResetRequest, TipPose
 from shared.topics import COMMAND, RESET, RUN, TIP
 from shared.wire import vec3
+
+log = logging.getLogger(__name__)
 
 
 class TwinStandIn:
@@ -68,13 +71,11 @@ class TwinStandIn:
             self._publish(command.step, measured.tip_mm)
 
 
-def bench_loop(steps: int = 1000, policy: str = "periodic", backend: str = "fast", warmup: int = 20,
-               mode: str = "client") -> dict:
-    """Run one episode of ``steps`` through the real agent and solver; latency percentiles in ms.
+def run_once(steps: int, policy: str, backend: str, mode: str) -> tuple[np.ndarray, EpisodeSummary]:
+    """One episode of ``steps`` through fresh agent and solver processes: (per-step latency, s; summary).
 
     ``mode="client"`` routes every message through the router; ``"peer"`` lets the sessions open
-    direct links once the router has introduced them. ``cpus`` in the result is the CPU affinity
-    the processes ran with (``taskset`` changes it; the services inherit it).
+    direct links once the router has introduced them.
     """
     endpoint = free_endpoint()
     with tempfile.TemporaryDirectory(prefix="etdeepc-bench-") as tmp, open_router([endpoint], io_threads=1) as router, \
@@ -112,11 +113,35 @@ def bench_loop(steps: int = 1000, policy: str = "periodic", backend: str = "fast
         if "error" in result:
             logs = "".join(f"\n--- {name} log (end) ---\n{group.log_tail(name)}" for name in ("agent", "solver"))
             raise EtdeepcError(f"bench episode failed: {result['error']}{logs}")
-    summary = result["summary"]
-    ms = np.asarray(twin.latency_s[warmup:]) * 1e3
+    return np.asarray(twin.latency_s), result["summary"]
+
+
+def bench_loop(steps: int = 1000, policy: str = "periodic", backend: str = "fast", warmup: int = 20,
+               mode: str = "client", repeats: int = 1) -> dict:
+    """``repeats`` episodes of ``steps`` (see :func:`run_once`); latency percentiles in ms.
+
+    The first ``warmup`` steps of each run are dropped; ``p50_ms`` and ``p99_ms`` are over the
+    timed steps of all runs together, and ``runs`` gives each run's own. ``cpus`` is the CPU
+    affinity the processes ran with (``taskset`` changes it; the services inherit it).
+    """
+    if repeats < 1:
+        raise InputError("repeats", f"must be at least 1, got {repeats}")
+    if steps <= warmup:
+        raise InputError("steps", f"must exceed the {warmup} warm-up steps, got {steps}")
+    timed, summaries, runs = [], [], []
+    for i in range(repeats):
+        latency_s, summary = run_once(steps, policy, backend, mode)
+        ms = latency_s[warmup:] * 1e3
+        timed.append(ms)
+        summaries.append(summary)
+        runs.append({"p50_ms": float(np.percentile(ms, 50)), "p99_ms": float(np.percentile(ms, 99))})
+        log.info("run %d of %d: p50 %.3f ms, p99 %.3f ms", i + 1, repeats, runs[-1]["p50_ms"], runs[-1]["p99_ms"])
+    ms = np.concatenate(timed)
+    solves = sum(s.solves for s in summaries)
     return {"p50_ms": float(np.percentile(ms, 50)), "p99_ms": float(np.percentile(ms, 99)), "steps": int(len(ms)),
-            "mean_ms": float(ms.mean()), "max_ms": float(ms.max()), "warmup_steps": warmup, "policy": policy,
-            "backend": backend, "trigger_rate": summary.trigger_rate, "cpus": sorted(os.sched_getaffinity(0)),
-            "solve_round_trip_mean_ms": 1e3 * summary.decision_time_s / max(summary.solves, 1),
+            "mean_ms": float(ms.mean()), "max_ms": float(ms.max()), "runs": runs, "warmup_steps": warmup,
+            "policy": policy, "backend": backend, "trigger_rate": float(np.mean([s.trigger_rate for s in summaries])),
+            "cpus": sorted(os.sched_getaffinity(0)),
+            "solve_round_trip_mean_ms": 1e3 * sum(s.decision_time_s for s in summaries) / max(solves, 1),
             "links": "tcp loopback, " + ("client sessions through one router" if mode == "client"
                                          else "peers introduced by one router")}

@@ -19,11 +19,21 @@ def bench(*args: str) -> dict:
 
 
 def test_bench_loop_reports_latency_percentiles():
-    record = bench("loop", "--steps", "60")
+    record = bench("loop", "--steps", "60", "--repeats", "2")
     assert {"p50_ms", "p99_ms", "steps"} <= set(record)
-    assert record["steps"] == 40 and 0 < record["p50_ms"] <= record["p99_ms"]
+    assert record["steps"] == 2 * 40 and 0 < record["p50_ms"] <= record["p99_ms"]
+    runs = record["runs"]
+    assert len(runs) == 2 and all(0 < run["p50_ms"] <= run["p99_ms"] for run in runs)
+    assert min(run["p50_ms"] for run in runs) <= record["p50_ms"] <= max(run["p50_ms"] for run in runs)
     assert record["trigger_rate"] == 1.0 and "git_revision" in record["provenance"]
     assert record["cpus"] == sorted(os.sched_getaffinity(0))
+
+
+def test_bench_loop_names_a_bad_setting():
+    for args, field in ((["--repeats", "0"], "repeats"), (["--steps", "20"], "steps")):
+        done = subprocess.run([sys.executable, "-m", "services.cli.main", "bench", "loop", *args], cwd=ROOT,
+                              capture_output=True, text=True, timeout=60)
+        assert done.returncode == 2 and field in done.stderr, done.stderr
 
 
 def test_bench_recorder_counts_every_message():
