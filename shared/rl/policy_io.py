@@ -16,10 +16,12 @@ from typing import Any
 import numpy as np
 
 from shared.errors import InputError
+from shared.rl.network import DenseNet, dense_net
 from shared.rl.normalisation import Scales
 from shared.trigger.policies import LearnedPolicy
 
 FORMAT = "etdeepc-policy/1"
+TIE_FLOOR = 1e-5  # below this logit gap (or draw-probability gap) torch decides even if the bound is smaller
 META_ENTRY = "etdeepc.json"
 
 
@@ -81,12 +83,18 @@ def scales_of(meta: dict[str, Any]) -> Scales | None:
 
 
 def greedy_act(model, scales: Scales | None = None, clip: float = 10.0) -> Callable[[np.ndarray], int]:
-    """obs (6,) raw mm -> greedy action in {0, 1}: argmax of the logits (PPO, A2C) or of Q (DQN).
-
-    Calls the network directly (no SB3 ``predict`` wrapper, no torch distribution): the same
-    action as ``model.predict(obs, deterministic=True)`` at a third of the cost.
-    """
+    """obs (6,) raw mm -> greedy action in {0, 1}: argmax of the logits (PPO, A2C) or of Q (DQN)."""
     return NetworkActor(model, scales, clip).act
+
+
+def decision_head(policy) -> DenseNet | None:
+    """The numpy twin of the layers that map an observation to the action logits (actor-critic
+    policies) or Q values (DQN); None for an architecture it does not know."""
+    if hasattr(policy, "action_net"):
+        return dense_net(policy.pi_features_extractor, policy.mlp_extractor.policy_net, policy.action_net)
+    if hasattr(policy, "q_net"):
+        return dense_net(policy.q_net.features_extractor, policy.q_net.q_net)
+    return None
 
 
 class NetworkActor:
@@ -98,6 +106,12 @@ class NetworkActor:
         clip: clip of normalised observations.
         temperature: None for greedy actions; T > 0 samples from softmax(logits / T) (actor-critic
             policies only), seeded per episode by :meth:`reseed`.
+
+    The network runs as float64 numpy (:mod:`shared.rl.network`, a tenth of torch's cost). Where
+    float32 rounding could change the action (logits within the rounding bound of a tie, or a
+    sampling draw within it of the action probability), torch decides, so every action is the
+    one ``model.predict(obs, deterministic=True)`` (or the tempered draw) gives. ``torch_calls``
+    counts those.
     """
 
     def __init__(self, model, scales: Scales | None = None, clip: float = 10.0,
@@ -111,6 +125,8 @@ class NetworkActor:
         if temperature is not None and not (temperature > 0 and hasattr(self.policy, "action_net")):
             raise InputError("eval_temperature", f"{temperature!r}: sampling needs T > 0 and an actor-critic policy")
         self.temperature = temperature
+        self.head = decision_head(self.policy)
+        self.torch_calls = 0
         self.rng = np.random.default_rng(0)
 
     def reseed(self, seed: int | None) -> None:
@@ -119,22 +135,47 @@ class NetworkActor:
 
     def act(self, observation: np.ndarray) -> int:
         """Action in {0, 1} for a raw observation (6,) in mm."""
-        import torch as th
-
         obs = np.asarray(observation, dtype=np.float64)
         if self.scales is not None:
             obs = self.scales.observation(obs, self.clip)
-        tensor = th.as_tensor(obs, dtype=th.float32).reshape(1, -1)
+        if self.temperature is None:
+            if self.head is not None:
+                z, bound = self.head.forward(obs)
+                if abs(z[1] - z[0]) > max(bound[0] + bound[1], TIE_FLOOR):
+                    return int(z[1] > z[0])
+            return self._torch_greedy(obs)
+        draw = self.rng.random()
+        if self.head is not None:
+            z, bound = self.head.forward(obs)
+            p_one = 1.0 / (1.0 + np.exp((z[0] - z[1]) / self.temperature))
+            if abs(draw - p_one) > (bound[0] + bound[1]) / (4 * self.temperature) + TIE_FLOOR:
+                return int(draw < p_one)  # dp/dz <= 1 / (4 T)
+        return int(draw < self._torch_p_one(obs))
+
+    def _tensor(self, obs: np.ndarray):
+        import torch as th
+
+        self.torch_calls += 1
+        return th.as_tensor(obs, dtype=th.float32).reshape(1, -1)
+
+    def _torch_greedy(self, obs: np.ndarray) -> int:
+        import torch as th
+
+        tensor = self._tensor(obs)
         with th.no_grad():
-            if self.temperature is not None:
-                logits = self.policy.action_net(self.policy.mlp_extractor.forward_actor(
-                    self.policy.extract_features(tensor, self.policy.pi_features_extractor)))
-                z = logits[0].double().numpy() / self.temperature
-                p_one = 1.0 / (1.0 + np.exp(z[0] - z[1]))
-                return int(self.rng.random() < p_one)
             action = self.policy(tensor, deterministic=True)[0] if self.lean else \
                 self.policy._predict(tensor, deterministic=True)
         return int(action[0])
+
+    def _torch_p_one(self, obs: np.ndarray) -> float:
+        import torch as th
+
+        tensor = self._tensor(obs)
+        with th.no_grad():
+            logits = self.policy.action_net(self.policy.mlp_extractor.forward_actor(
+                self.policy.extract_features(tensor, self.policy.pi_features_extractor)))
+        z = logits[0].double().numpy() / self.temperature
+        return float(1.0 / (1.0 + np.exp(z[0] - z[1])))
 
 
 def learned(model, meta: dict[str, Any], name: str) -> LearnedPolicy:
