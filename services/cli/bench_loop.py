@@ -5,7 +5,9 @@ stands in for plant and mocap (it declares their liveliness tokens, answers ``pl
 steps the twin on each command; its embedded router has one Zenoh worker, as the router service
 has by default). The timed span starts when a tip pose is published and ends when
 the command it causes arrives, so it holds the agent's policy, supervisor, the solver query (two
-router round trips) and the command; the twin's step is outside it.
+router round trips) and the command; the twin's step is outside it. The stand-in also takes the
+agent's decision messages (a recorder would), which tell the steps that solved from those that
+did not.
 """
 
 from __future__ import annotations
@@ -28,7 +30,7 @@ from shared.bus import Bus, Request, open_router
 from shared.bus_config import BusConfig
 from shared.errors import EtdeepcError, InputError
 from shared.messages import ArmState, EpisodeRequest, EpisodeSummary, ResetRequest, TipPose
-from shared.topics import COMMAND, RESET, RUN, TIP
+from shared.topics import COMMAND, DECISION, RESET, RUN, TIP
 from shared.wire import vec3
 
 log = logging.getLogger(__name__)
@@ -41,6 +43,7 @@ class TwinStandIn:
         self.arm = SimArm(ArmParams(), seed=0)
         self.poses = bus.publisher(TIP)
         self.commands = bus.fifo(COMMAND)
+        self.decisions = bus.fifo(DECISION)
         self.episode = 0
         self.published_at: dict[int, float] = {}
         self.latency_s: list[float] = []
@@ -70,9 +73,23 @@ class TwinStandIn:
             measured = self.arm.step(np.asarray(command.motor_steps))
             self._publish(command.step, measured.tip_mm)
 
+    def solved(self, steps: int, timeout_s: float = 10.0) -> np.ndarray:
+        """(steps,) bool: delta_t of each step, from the agent's decision messages (sent after each command)."""
+        flags: dict[int, bool] = {}
+        deadline = time.monotonic() + timeout_s
+        while len(flags) < steps and (remaining := deadline - time.monotonic()) > 0:
+            decision = self.decisions.recv_where(lambda d: d.episode == self.episode, remaining)
+            if decision is not None:
+                flags[decision.step] = decision.solve
+        if len(flags) < steps:
+            raise EtdeepcError(f"bench: decision messages of {steps - len(flags)} of {steps} steps did not arrive")
+        return np.array([flags[t] for t in range(steps)])
 
-def run_once(steps: int, policy: str, backend: str, mode: str) -> tuple[np.ndarray, EpisodeSummary]:
-    """One episode of ``steps`` through fresh agent and solver processes: (per-step latency, s; summary).
+
+def run_once(steps: int, policy: str, backend: str, mode: str) -> tuple[np.ndarray, np.ndarray, EpisodeSummary]:
+    """One episode of ``steps`` through fresh agent and solver processes.
+
+    Returns the per-step latency (steps,) s, whether each step solved (steps,) bool, and the summary.
 
     ``mode="client"`` routes every message through the router; ``"peer"`` lets the sessions open
     direct links once the router has introduced them.
@@ -107,13 +124,14 @@ def run_once(steps: int, policy: str, backend: str, mode: str) -> tuple[np.ndarr
             episode.start()
             twin.serve(steps, stop)
             episode.join(60)
+            solved = twin.solved(steps) if "error" not in result else None
             stop.set()
             resets.join()
         group.stop_all(["agent", "solver"])
         if "error" in result:
             logs = "".join(f"\n--- {name} log (end) ---\n{group.log_tail(name)}" for name in ("agent", "solver"))
             raise EtdeepcError(f"bench episode failed: {result['error']}{logs}")
-    return np.asarray(twin.latency_s), result["summary"]
+    return np.asarray(twin.latency_s), solved, result["summary"]
 
 
 def bench_loop(steps: int = 1000, policy: str = "periodic", backend: str = "fast", warmup: int = 20,
@@ -121,27 +139,38 @@ def bench_loop(steps: int = 1000, policy: str = "periodic", backend: str = "fast
     """``repeats`` episodes of ``steps`` (see :func:`run_once`); latency percentiles in ms.
 
     The first ``warmup`` steps of each run are dropped; ``p50_ms`` and ``p99_ms`` are over the
-    timed steps of all runs together, and ``runs`` gives each run's own. ``cpus`` is the CPU
+    timed steps of all runs together, ``solving_steps`` and ``skipping_steps`` split them by
+    delta_t, and ``runs`` gives each run's own. ``cpus`` is the CPU
     affinity the processes ran with (``taskset`` changes it; the services inherit it).
     """
     if repeats < 1:
         raise InputError("repeats", f"must be at least 1, got {repeats}")
     if steps <= warmup:
         raise InputError("steps", f"must exceed the {warmup} warm-up steps, got {steps}")
-    timed, summaries, runs = [], [], []
+    timed, kinds, summaries, runs = [], [], [], []
     for i in range(repeats):
-        latency_s, summary = run_once(steps, policy, backend, mode)
+        latency_s, solved, summary = run_once(steps, policy, backend, mode)
         ms = latency_s[warmup:] * 1e3
         timed.append(ms)
+        kinds.append(solved[warmup:])
         summaries.append(summary)
-        runs.append({"p50_ms": float(np.percentile(ms, 50)), "p99_ms": float(np.percentile(ms, 99))})
+        runs.append(_percentiles(ms))
         log.info("run %d of %d: p50 %.3f ms, p99 %.3f ms", i + 1, repeats, runs[-1]["p50_ms"], runs[-1]["p99_ms"])
-    ms = np.concatenate(timed)
+    ms, solved = np.concatenate(timed), np.concatenate(kinds)
     solves = sum(s.solves for s in summaries)
-    return {"p50_ms": float(np.percentile(ms, 50)), "p99_ms": float(np.percentile(ms, 99)), "steps": int(len(ms)),
-            "mean_ms": float(ms.mean()), "max_ms": float(ms.max()), "runs": runs, "warmup_steps": warmup,
+    return {**_percentiles(ms), "steps": int(len(ms)), "mean_ms": float(ms.mean()), "max_ms": float(ms.max()),
+            "solving_steps": _percentiles(ms[solved]) | {"steps": int(solved.sum())},
+            "skipping_steps": _percentiles(ms[~solved]) | {"steps": int((~solved).sum())},
+            "runs": runs, "warmup_steps": warmup,
             "policy": policy, "backend": backend, "trigger_rate": float(np.mean([s.trigger_rate for s in summaries])),
             "cpus": sorted(os.sched_getaffinity(0)),
             "solve_round_trip_mean_ms": 1e3 * sum(s.decision_time_s for s in summaries) / max(solves, 1),
             "links": "tcp loopback, " + ("client sessions through one router" if mode == "client"
                                          else "peers introduced by one router")}
+
+
+def _percentiles(ms: np.ndarray) -> dict[str, float | None]:
+    """p50 and p99 of latencies in ms (None for no steps)."""
+    if len(ms) == 0:
+        return {"p50_ms": None, "p99_ms": None}
+    return {"p50_ms": float(np.percentile(ms, 50)), "p99_ms": float(np.percentile(ms, 99))}

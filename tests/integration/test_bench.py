@@ -27,6 +27,16 @@ def test_bench_loop_reports_latency_percentiles():
     assert min(run["p50_ms"] for run in runs) <= record["p50_ms"] <= max(run["p50_ms"] for run in runs)
     assert record["trigger_rate"] == 1.0 and "git_revision" in record["provenance"]
     assert record["cpus"] == sorted(os.sched_getaffinity(0))
+    assert record["solving_steps"]["steps"] == 80 and record["solving_steps"]["p50_ms"] == record["p50_ms"]
+    assert record["skipping_steps"] == {"p50_ms": None, "p99_ms": None, "steps": 0}
+
+
+def test_bench_loop_splits_solving_and_skipping_steps():
+    # A trigger that never proposes: only the supervisor solves, at t = 0, 25, 50 (plan used up
+    # after N - 1 = 24 reuses); of the timed steps 20..59 that leaves 25 and 50.
+    record = bench("loop", "--steps", "60", "--policy", "threshold:1000")
+    assert (record["solving_steps"]["steps"], record["skipping_steps"]["steps"]) == (2, 38)
+    assert all(record[kind]["p50_ms"] > 0 for kind in ("solving_steps", "skipping_steps"))
 
 
 def test_bench_loop_names_a_bad_setting():
