@@ -38,9 +38,10 @@ class DenseNet:
     def __init__(self, layers: list[Dense]) -> None:
         if not layers:
             raise ValueError("a network needs at least one layer")
-        self.layers = [(np.asarray(d.weight, dtype=np.float64), np.asarray(d.bias, dtype=np.float64),
-                        np.abs(np.asarray(d.weight, dtype=np.float64)), np.abs(np.asarray(d.bias, dtype=np.float64)),
-                        ACTIVATIONS[d.activation] if d.activation else None) for d in layers]
+        self.layers = []
+        for d in layers:
+            w, b = np.asarray(d.weight, dtype=np.float64), np.asarray(d.bias, dtype=np.float64)
+            self.layers.append((w, b, np.abs(w), np.abs(b), ACTIVATIONS[d.activation] if d.activation else None))
         fan_ins = sum(w.shape[1] + 1 for w, *_ in self.layers)
         self.rounding = SAFETY * UNIT_ROUNDOFF_F32 * (1 + fan_ins)
 

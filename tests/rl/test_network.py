@@ -84,5 +84,11 @@ def test_sampled_actions_equal_torchs_draws(small_controller):
 def test_unknown_layers_have_no_numpy_twin():
     assert dense_net(th.nn.Sequential(th.nn.Linear(6, 4), th.nn.LayerNorm(4))) is None
     assert dense_net(th.nn.Sequential(th.nn.Linear(6, 4), th.nn.ReLU(), th.nn.ReLU())) is None
-    net = dense_net(th.nn.Flatten(), th.nn.Sequential(th.nn.Linear(6, 4), th.nn.Tanh()), th.nn.Linear(4, 2))
-    assert [layer[4] is not None for layer in net.layers] == [True, False]
+    th.manual_seed(0)
+    modules = (th.nn.Flatten(), th.nn.Sequential(th.nn.Linear(6, 4), th.nn.Tanh()), th.nn.Linear(4, 2))
+    net, obs = dense_net(*modules), _observations(50)
+    with th.no_grad():
+        expected = th.nn.Sequential(*modules)(th.as_tensor(obs, dtype=th.float32)).double().numpy()
+    for o, tz in zip(obs, expected, strict=True):
+        z, bound = net.forward(o)
+        assert np.all(np.abs(z - tz) <= bound)
