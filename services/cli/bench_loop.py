@@ -124,9 +124,9 @@ def run_once(steps: int, policy: str, backend: str, mode: str) -> tuple[np.ndarr
             episode.start()
             twin.serve(steps, stop)
             episode.join(60)
-            solved = twin.solved(steps) if "error" not in result else None
             stop.set()
             resets.join()
+            solved = twin.solved(steps) if "error" not in result else None
         group.stop_all(["agent", "solver"])
         if "error" in result:
             logs = "".join(f"\n--- {name} log (end) ---\n{group.log_tail(name)}" for name in ("agent", "solver"))
