@@ -8,6 +8,7 @@ its liveliness token, then loop until ``stop`` is set (SIGTERM or SIGINT). Tests
 from __future__ import annotations
 
 import faulthandler
+import gc
 import logging
 import signal
 import sys
@@ -19,7 +20,7 @@ from pydantic import Field, ValidationError
 from pydantic_settings import BaseSettings, CliApp, SettingsConfigDict
 
 from services.cpu_latency import CPU_LATENCY_HELP, cpu_latency_request
-from shared.bus import Request, Server
+from shared.bus import Bus, Request, Server
 from shared.bus_config import IO_THREADS_HELP, BusConfig
 from shared.errors import EtdeepcError, InputError, SolverError
 
@@ -27,6 +28,8 @@ log = logging.getLogger(__name__)
 
 S = TypeVar("S", bound="ServiceSettings")
 POLL_S = 0.2  # how often a waiting service loop looks at its stop flag
+FREEZE_HEAP_HELP = ("once started, and before each episode, collect garbage and freeze what survives (gc.freeze), "
+                    "so that no full collection over the start-up heap (20-80 ms) pauses a control step")
 
 
 class ServiceSettings(BaseSettings, BusConfig):
@@ -37,6 +40,7 @@ class ServiceSettings(BaseSettings, BusConfig):
 
     log_level: Literal["DEBUG", "INFO", "WARNING", "ERROR"] = Field("INFO", description="logging level")
     cpu_latency_us: int | None = Field(None, ge=0, description=CPU_LATENCY_HELP)
+    freeze_heap: bool = Field(True, description=FREEZE_HEAP_HELP)
 
 
 class SingleWorkerSettings(ServiceSettings):
@@ -84,6 +88,26 @@ def main(cls: type[S], run: Callable[[S, threading.Event], int], argv: list[str]
     except TimeoutError as exc:
         log.error("%s", exc)
         return 3
+
+
+def settle_heap() -> None:
+    """Collect garbage now and move every surviving object to the permanent generation (``gc.freeze``).
+
+    A service's start-up leaves some 10^5 objects tracked by the collector (numpy, scipy, pydantic,
+    Zenoh, torch). Left alone, the collector's occasional full pass walks all of them, which takes
+    20-80 ms on the step it happens to fall on. Frozen objects are still freed by reference
+    counting; only cycles among them are never collected, and start-up leaves none that matter.
+    """
+    gc.collect()
+    gc.freeze()
+
+
+def declare_ready(bus: Bus, settings: ServiceSettings) -> None:
+    """End of a service's start-up: settle the heap (unless ``freeze_heap`` is off), then declare
+    the liveliness token (after everything else is declared)."""
+    if settings.freeze_heap:
+        settle_heap()
+    bus.declare_alive()
 
 
 def answer_requests(server: Server, handle: Callable[[Request], None], stop: threading.Event) -> None:

@@ -19,6 +19,9 @@ IO_THREADS_HELP = ("worker threads of one pool that runs Zenoh's receive, accept
                    "this process (fewest thread hand-offs per message; sending keeps its own pool; only for "
                    "processes whose other threads never hold the GIL for long); 0: Zenoh's default pools. Applies "
                    "from the first session of a process; ZENOH_RUNTIME in the environment wins")
+SHARED_MEMORY_HELP = ("let Zenoh hand payloads over 3 KB to sessions on the same host through shared memory; off: "
+                      "every message crosses its link, as between hosts (Zenoh sets the memory up when the first "
+                      "such payload goes out, which stalls that message by 10-25 ms)")
 
 
 class BusConfig(BaseModel):
@@ -38,6 +41,7 @@ class BusConfig(BaseModel):
     zenoh_config: Path | None = Field(None, description="Zenoh JSON5 file applied before the options above")
     arm_id: str = Field(DEFAULT_ARM, description="arm the keys belong to: softarm/<arm_id>/...")
     io_threads: int = Field(0, ge=0, description=IO_THREADS_HELP)
+    shared_memory: bool = Field(False, description=SHARED_MEMORY_HELP)
 
     @field_validator("arm_id")
     @classmethod
@@ -77,6 +81,8 @@ class BusConfig(BaseModel):
                 entries["connect/timeout_ms"] = json.dumps(int(self.connect_timeout_s * 1000))
         if "listen" in given and self.listen:
             entries["listen/endpoints"] = json.dumps(self.listen)
+        if "shared_memory" in given:
+            entries["transport/shared_memory/enabled"] = json.dumps(self.shared_memory)
         return entries
 
 

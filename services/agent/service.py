@@ -18,7 +18,7 @@ from typing import Literal
 from pydantic import Field
 from pydantic_settings import SettingsConfigDict
 
-from services.shell import POLL_S, SingleWorkerSettings, answer_requests
+from services.shell import POLL_S, SingleWorkerSettings, answer_requests, declare_ready, settle_heap
 from shared.agent_episode import AgentPorts, EpisodePlan, run_remote_episode
 from shared.bus import Bus, Request, Subscription, open_bus
 from shared.deepc.config import DeePCConfig
@@ -86,6 +86,8 @@ class Agent:
         if not self.solver.wait_for_server(s.solve_deadline_s):
             log.warning("episode %d: no solver on %s; every step without a plan holds the last command",
                         episode, self.solver.key)
+        if s.freeze_heap:
+            settle_heap()  # what the last episode and a newly loaded policy left, before the first step
         log.info("episode %d: %s on %s, %d steps, seed %s", episode, self.policy.name, plan.reference,
                  plan.steps, plan.seed)
         summary, _ = run_remote_episode(self.ports, self.policy, plan, episode, self.config)
@@ -126,7 +128,7 @@ def run(settings: AgentSettings, stop: threading.Event) -> int:
         runs = bus.serve(RUN)
         watcher = threading.Thread(target=agent.watch_policies, args=(stop,), name="policies")
         watcher.start()
-        bus.declare_alive()
+        declare_ready(bus, settings)
         log.info("agent ready (%s, %s)", agent.policy.name, settings.clock)
         try:
             if settings.autostart:

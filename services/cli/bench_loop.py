@@ -2,12 +2,12 @@
 
 An embedded router on loopback; the solver and the agent run as their own processes; this process
 stands in for plant and mocap (it declares their liveliness tokens, answers ``plant/reset`` and
-steps the twin on each command; its embedded router has one Zenoh worker, as the router service
-has by default). The timed span starts when a tip pose is published and ends when
-the command it causes arrives, so it holds the agent's policy, supervisor, the solver query (two
-router round trips) and the command; the twin's step is outside it. The stand-in also takes the
-agent's decision messages (a recorder would), which tell the steps that solved from those that
-did not.
+steps the twin on each command). As the router and plant services do by default, its embedded
+router has one Zenoh worker, and it settles its heap before the run. The timed span starts when a
+tip pose is published and ends when the command it causes arrives, so it holds the agent's policy,
+supervisor, the solver query (two router round trips) and the command; the twin's step is outside
+it. The stand-in also takes the agent's decision messages (a recorder would), which tell the steps
+that solved from those that did not.
 """
 
 from __future__ import annotations
@@ -23,7 +23,7 @@ import numpy as np
 
 from services.cli.processes import ProcessGroup
 from services.cli.up import free_endpoint
-from services.shell import serve_in_thread
+from services.shell import serve_in_thread, settle_heap
 from shared.arm.params import ArmParams
 from shared.arm.twin import SimArm
 from shared.bus import Bus, Request, open_router
@@ -106,6 +106,7 @@ def run_once(steps: int, policy: str, backend: str, mode: str) -> tuple[np.ndarr
             twin = TwinStandIn(bus)
             stop = threading.Event()
             resets = serve_in_thread(bus.serve(RESET), twin.reset, stop)
+            settle_heap()
             bus.declare_alive()
             router.wait_alive(["agent", "solver"], 120)
             group.check()

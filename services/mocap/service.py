@@ -15,7 +15,7 @@ from typing import Literal
 from pydantic import Field
 from pydantic_settings import SettingsConfigDict
 
-from services.shell import POLL_S, SingleWorkerSettings
+from services.shell import POLL_S, SingleWorkerSettings, declare_ready
 from shared.bus import open_bus
 from shared.errors import EtdeepcError
 from shared.messages import ArmState, TipPose, Vec3
@@ -54,7 +54,7 @@ def run(settings: MocapSettings, stop: threading.Event) -> int:
     with open_bus(settings, "mocap") as bus:
         states = bus.fifo(STATE)
         poses = bus.publisher(TIP)
-        bus.declare_alive()
+        declare_ready(bus, settings)
         log.info("mocap (twin source) ready on %s", bus.key(TIP))
         frame, last_frame_at, stale = 0, time.monotonic(), False
         while not stop.is_set():

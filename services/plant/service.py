@@ -17,7 +17,7 @@ import numpy as np
 from pydantic import Field
 from pydantic_settings import SettingsConfigDict
 
-from services.shell import POLL_S, SingleWorkerSettings, serve_in_thread
+from services.shell import POLL_S, SingleWorkerSettings, declare_ready, serve_in_thread
 from shared.arm.effects import NonIdealEffects
 from shared.arm.kinematics import check_steps
 from shared.arm.params import ArmParams
@@ -104,7 +104,7 @@ def run(settings: PlantSettings, stop: threading.Event) -> int:
         commands = bus.fifo(COMMAND) if settings.clock == "lockstep" else bus.latest(COMMAND)
         resets = bus.serve(RESET)
         reset_thread = serve_in_thread(resets, plant.reset, stop)
-        bus.declare_alive()
+        declare_ready(bus, settings)
         log.info("plant (%s, %s) ready on %s", settings.arm, settings.clock, bus.key(COMMAND))
         try:
             if settings.clock == "lockstep":

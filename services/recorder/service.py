@@ -19,7 +19,7 @@ from pathlib import Path
 from pydantic import Field
 from pydantic_settings import SettingsConfigDict
 
-from services.shell import ServiceSettings, serve_in_thread
+from services.shell import ServiceSettings, declare_ready, serve_in_thread
 from shared.bus import Bus, Raw, Request, open_bus
 from shared.channels import FifoChannel
 from shared.messages import RecorderStatus, StatusRequest
@@ -85,7 +85,7 @@ def run(settings: RecorderSettings, stop: threading.Event) -> int:
         inbox: FifoChannel[Raw] = FifoChannel()
         subscriber = bus.subscribe_raw(settings.key_expr, inbox)
         status_thread = serve_in_thread(bus.serve(RECORDER_STATUS), recorder.status, stop)
-        bus.declare_alive()
+        declare_ready(bus, settings)
         log.info("recording %s to %s", settings.key_expr, settings.out)
         last_flush = time.monotonic()
         try:

@@ -16,7 +16,7 @@ from pathlib import Path
 from pydantic import Field
 from pydantic_settings import SettingsConfigDict
 
-from services.shell import ServiceSettings
+from services.shell import ServiceSettings, declare_ready
 from shared.bus import open_bus
 from shared.codec import encoding_of
 from shared.errors import EtdeepcError
@@ -67,7 +67,7 @@ def run(settings: ReplaySettings, stop: threading.Event) -> int:
                     len(recording.messages))
     with open_bus(settings, "replay") as bus:
         publishers = {key: bus.raw_publisher(key) for key in dict.fromkeys(m.key for m in messages)}
-        bus.declare_alive()
+        declare_ready(bus, settings)
         if settings.wait_for:
             bus.wait_alive(settings.wait_for, settings.peer_timeout_s)
             for key, publisher in publishers.items():  # the awaited services subscribe; let the routes settle

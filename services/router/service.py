@@ -12,7 +12,7 @@ import threading
 from pydantic import Field
 from pydantic_settings import SettingsConfigDict
 
-from services.shell import POLL_S, SingleWorkerSettings
+from services.shell import POLL_S, SingleWorkerSettings, declare_ready
 from shared.bus import Bus
 
 log = logging.getLogger(__name__)
@@ -31,7 +31,7 @@ class RouterSettings(SingleWorkerSettings):
 def run(settings: RouterSettings, stop: threading.Event) -> int:
     """Route until ``stop``."""
     with Bus(settings.bus_config(), "router") as bus:
-        bus.declare_alive()
+        declare_ready(bus, settings)
         log.info("router listening on %s", ", ".join(settings.listen))
         while not stop.wait(POLL_S):
             pass

@@ -17,7 +17,7 @@ from typing import Literal
 from pydantic import Field
 from pydantic_settings import SettingsConfigDict
 
-from services.shell import SingleWorkerSettings, answer_requests
+from services.shell import SingleWorkerSettings, answer_requests, declare_ready
 from shared.bus import Request, open_bus
 from shared.messages import SolveReply, SolveRequest
 from shared.topics import SOLVE
@@ -52,7 +52,7 @@ def run(settings: SolverSettings, stop: threading.Event) -> int:
 
     with open_bus(settings, "solver") as bus:
         server = bus.serve(SOLVE)
-        bus.declare_alive()
+        declare_ready(bus, settings)
         log.info("solver %s ready on %s (backend %s, r = %d)", settings.replica, server.key, solver.name,
                  controller.model.r)
         answer_requests(server, handle, stop)

@@ -17,7 +17,7 @@ from pathlib import Path
 from pydantic import Field, ValidationError
 from pydantic_settings import SettingsConfigDict
 
-from services.shell import ServiceSettings, answer_requests
+from services.shell import ServiceSettings, answer_requests, declare_ready
 from shared.bus import Client, Publisher, Request, open_bus
 from shared.errors import EtdeepcError
 from shared.messages import PolicyAnnouncement, SolveReply, SolveRequest, TrainAccepted, TrainProgress, TrainRequest
@@ -111,7 +111,7 @@ def run(settings: TrainerSettings, stop: threading.Event) -> int:
         trainer = Trainer(settings, bus.publisher(PROGRESS, express=False), bus.publisher(POLICY, express=False),
                           bus.client(SOLVE, settings.solve_deadline_s))
         server = bus.serve(TRAIN)
-        bus.declare_alive()
+        declare_ready(bus, settings)
         log.info("trainer ready on %s (jobs write to %s)", server.key, settings.out_dir)
         answer_requests(server, trainer.handle, stop)
         if trainer.running:

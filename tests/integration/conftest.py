@@ -66,10 +66,15 @@ class RunningService:
 
 @pytest.fixture
 def services() -> Iterator[Callable[..., RunningService]]:
-    """Start services in threads: ``start(run, settings)``; all are stopped (and checked) at teardown."""
+    """Start services in threads: ``start(run, settings)``; all are stopped (and checked) at teardown.
+
+    They run with ``freeze_heap`` off unless a test sets it: the heap is the test process's.
+    """
     running: list[RunningService] = []
 
     def start(run: Callable, settings: object, name: str | None = None) -> RunningService:
+        if getattr(settings, "freeze_heap", False) and "freeze_heap" not in settings.model_fields_set:
+            settings = settings.model_copy(update={"freeze_heap": False})  # the test process's heap is not theirs
         stop = threading.Event()
         service = RunningService(name or run.__module__, None, stop)  # type: ignore[arg-type]
 

@@ -59,11 +59,18 @@ def test_compose_rejects_a_broken_file(tmp_path):
 
 
 @pytest.mark.parametrize("name", ["router", "client", "peer"])
-def test_zenoh_configs_load_with_multicast_off(name):
+def test_zenoh_configs_load_with_multicast_and_shared_memory_off(name):
     config = BusConfig(zenoh_config=ROOT / "deploy" / "zenoh" / f"{name}.json5")
     zconf = zenoh_config(config)
     assert json.loads(zconf.get_json("mode")) == name
     assert json.loads(zconf.get_json("scouting/multicast/enabled")) is False
+    assert json.loads(zconf.get_json("transport/shared_memory/enabled")) is False
+
+
+@pytest.mark.parametrize("wanted", [False, True])
+def test_the_shared_memory_option_reaches_zenoh(wanted):
+    zconf = zenoh_config(BusConfig(shared_memory=wanted))
+    assert json.loads(zconf.get_json("transport/shared_memory/enabled")) is wanted
 
 
 def test_a_zenoh_config_file_with_explicit_overrides_reaches_the_router(endpoint):

@@ -104,6 +104,7 @@ def test_bus_config_defaults_to_a_client_without_multicast():
     assert json.loads(entries["scouting/multicast/enabled"]) is False
     assert json.loads(entries["connect/endpoints"]) == ["tcp/127.0.0.1:7447"]
     assert json.loads(entries["connect/timeout_ms"]) == 10000
+    assert json.loads(entries["transport/shared_memory/enabled"]) is False  # every message crosses its link
 
 
 def test_a_router_does_not_dial_the_client_default():
