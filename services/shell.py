@@ -28,8 +28,8 @@ log = logging.getLogger(__name__)
 
 S = TypeVar("S", bound="ServiceSettings")
 POLL_S = 0.2  # how often a waiting service loop looks at its stop flag
-FREEZE_HEAP_HELP = ("once started, and before each episode, collect garbage and freeze what survives (gc.freeze), "
-                    "so that no full collection over the start-up heap (20-80 ms) pauses a control step")
+FREEZE_HEAP_HELP = ("once started (the agent also before each episode), collect garbage and freeze what survives "
+                    "(gc.freeze), so that no full collection over the start-up heap (20-80 ms) pauses a control step")
 
 
 class ServiceSettings(BaseSettings, BusConfig):
