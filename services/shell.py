@@ -96,7 +96,8 @@ def settle_heap() -> None:
     A service's start-up leaves some 10^5 objects tracked by the collector (numpy, scipy, pydantic,
     Zenoh, torch). Left alone, the collector's occasional full pass walks all of them, which takes
     20-80 ms on the step it happens to fall on. Frozen objects are still freed by reference
-    counting; only cycles among them are never collected, and start-up leaves none that matter.
+    counting; one that later ends up in an unreachable cycle is never freed, a small price for
+    objects that mostly live as long as the service.
     """
     gc.collect()
     gc.freeze()
