@@ -31,6 +31,12 @@ def garbage_cycle() -> weakref.ref:
     return weakref.ref(_Cycle())
 
 
+def frozen(obj: object) -> bool:
+    """Whether the tracked ``obj`` sits in the permanent generation (``gc.get_objects`` leaves it out)."""
+    assert gc.is_tracked(obj)
+    return not any(o is obj for o in gc.get_objects())
+
+
 @pytest.fixture
 def manual_gc() -> Iterator[None]:
     """Automatic collection off; whatever the services froze is unfrozen again afterwards."""
@@ -44,18 +50,19 @@ def manual_gc() -> Iterator[None]:
 
 @pytest.mark.parametrize("freeze", [True, False])
 def test_a_service_settles_its_heap_before_it_is_alive(services, bus: Bus, bus_config, manual_gc, freeze):
-    frozen, cycle = gc.get_freeze_count(), garbage_cycle()
+    live, cycle = [object()], garbage_cycle()
     services(run_mocap, settings_for(MocapSettings, bus_config, freeze_heap=freeze))
     bus.wait_alive(["mocap"], 30)
     assert (cycle() is None) is freeze
-    assert (gc.get_freeze_count() > frozen) is freeze
+    assert frozen(live) is freeze
 
 
 def test_the_agent_settles_its_heap_before_each_episode(services, bus: Bus, bus_config, dataset_file, manual_gc):
     start_loop_services(services, bus_config, dataset_file, freeze_heap=True)
     bus.wait_alive(["plant", "mocap", "solver", "agent"], 60)
-    frozen, cycle = gc.get_freeze_count(), garbage_cycle()
+    live, cycle = [object()], garbage_cycle()
+    assert not frozen(live)
     runs = bus.client(RUN, 60)
     assert runs.wait_for_server(10)
     assert runs.call(EpisodeRequest(steps=5, seed=0)).steps == 5
-    assert cycle() is None and gc.get_freeze_count() > frozen
+    assert cycle() is None and frozen(live)
