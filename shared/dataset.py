@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import logging
+import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -62,11 +63,15 @@ class Dataset:
                 u, y, meta = data["u_steps"], data["y_mm"], json.loads(str(data["meta"]))
         except FileNotFoundError:
             raise DatasetError(f"{path}: no such data set file") from None
-        except (OSError, ValueError, KeyError, EOFError) as exc:
+        except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as exc:
             reason = "not an .npz archive" if "pickle" in str(exc) else str(exc)
             raise DatasetError(f"{path}: not a readable etdeepc data set ({reason})") from None
+        if not isinstance(meta, dict):
+            raise DatasetError(f"{path}: meta is a JSON {type(meta).__name__}, expected an object")
         if meta.get("format") != FORMAT:
             raise DatasetError(f"{path}: format {meta.get('format')!r}, expected {FORMAT!r}")
+        if not (np.issubdtype(u.dtype, np.number) and np.issubdtype(y.dtype, np.number)):
+            raise DatasetError(f"{path}: u_steps ({u.dtype}) and y_mm ({y.dtype}) must be numeric")
         if u.ndim != 2 or u.shape[1] != 3 or y.shape != u.shape:
             raise DatasetError(f"{path}: u_steps {u.shape} and y_mm {y.shape} must both be (T, 3)")
         if not (np.all(np.isfinite(u)) and np.all(np.isfinite(y))):

@@ -14,8 +14,16 @@ def stage_reward(error_mm: np.ndarray, solved: bool, rho: float, weight: float =
 
 
 def rmse_mm(y_mm: np.ndarray, r_mm: np.ndarray, window: int | None = RMSE_WINDOW) -> float:
-    """sqrt(mean ||y_t - r_t||^2) over the last ``window`` steps (all steps when None)."""
+    """sqrt(mean ||y_t - r_t||^2) over the last ``window`` steps (all steps when None, or when there are fewer).
+
+    See :func:`rmse_window` for the span actually used.
+    """
     err = np.asarray(y_mm) - np.asarray(r_mm)
     if window is not None:
         err = err[-window:]
     return float(np.sqrt(np.mean(np.sum(err**2, axis=1))))
+
+
+def rmse_window(steps: int, window: int | None = RMSE_WINDOW) -> int:
+    """Number of steps :func:`rmse_mm` averages over in an episode of ``steps`` steps."""
+    return steps if window is None else min(window, steps)

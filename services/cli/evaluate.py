@@ -14,6 +14,7 @@ from services.cli.provenance import provenance
 from shared.arm.params import ArmParams
 from shared.episode import EpisodeLog, twin_episode
 from shared.errors import InputError
+from shared.metrics import RMSE_WINDOW, rmse_window
 from shared.policy_spec import parse_policy
 from shared.progress import progress
 from shared.references import by_name
@@ -46,10 +47,13 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     controller = controller_from_args(args)
     run = twin_episode(controller, policy, reference, args.seed, args.rho, show_progress=True)
     metrics = run.metrics()
+    if metrics["steps"] < RMSE_WINDOW:
+        log.warning("the episode has %d steps, fewer than the %d-step RMSE window: rmse_mm covers all of them, "
+                    "start transient included", metrics["steps"], RMSE_WINDOW)
     record = {key: metrics[key] for key in REPORTED} | {
         "solves": metrics["solves"], "solve_failures": metrics["solve_failures"], "policy": policy.name,
         "reference": args.reference, "seed": args.seed, "backend": controller.solver.name,
-        "rank": controller.model.r, "rho": args.rho, "rmse_window_steps": 144,
+        "rank": controller.model.r, "rho": args.rho, "rmse_window_steps": rmse_window(metrics["steps"]),
     }
     if args.plot:
         record["plot"] = str(plot_episodes({policy.name: run}, args.plot,

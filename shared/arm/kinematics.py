@@ -41,7 +41,10 @@ def pose_from_tip(x_mm: float, y_mm: float, z_mm: float) -> tuple[float, float]:
 
 def check_steps(steps: object, actuator: Actuator, field: str = "steps") -> np.ndarray:
     """Validate a motor command: shape (3,), finite, within +-``actuator.max_abs_steps``."""
-    arr = np.asarray(steps, dtype=float) if not isinstance(steps, np.ndarray) else steps.astype(float)
+    try:
+        arr = np.asarray(steps, dtype=float) if not isinstance(steps, np.ndarray) else steps.astype(float)
+    except (TypeError, ValueError) as exc:
+        raise InputError(field, f"not 3 numbers ({exc})") from None
     if arr.shape != (3,):
         raise InputError(field, f"expected 3 step counts, got shape {arr.shape}")
     if not np.all(np.isfinite(arr)):

@@ -56,19 +56,30 @@ class HankelModel:
         return self.yp.shape[0] // self.config.t_ini
 
 
-def choose_rank(singular_values: np.ndarray, rank: int, config: DeePCConfig) -> int:
-    """The truncation r the configuration asks for, never above the numerical ``rank``."""
+def choose_rank(singular_values: np.ndarray, rank: int, config: DeePCConfig, n_past_inputs: int) -> int:
+    """The truncation r the configuration asks for, never above the numerical ``rank``.
+
+    r must exceed ``n_past_inputs`` = m T_ini, the number of hard equalities U_p g = u_ini of
+    eq. (7): at r <= m T_ini they fix g_bar and leave the plan no freedom.
+    """
     if config.energy_fraction is not None:
         energy = np.cumsum(singular_values**2) / np.sum(singular_values**2)
-        return min(int(np.searchsorted(energy, config.energy_fraction) + 1), rank)
-    if config.rank == "full":
-        return rank
-    if config.rank > rank:
+        r, field = min(int(np.searchsorted(energy, config.energy_fraction) + 1), rank), "energy_fraction"
+    elif config.rank == "full":
+        r, field = rank, "rank"
+    elif config.rank > rank:
         raise InputError(
             "rank", f"r = {config.rank} exceeds the numerical rank {rank} of the Hankel matrix; "
             f"columns beyond it are numerically zero (use r <= {rank} or 'full')"
         )
-    return config.rank
+    else:
+        r, field = config.rank, "rank"
+    if r <= n_past_inputs:
+        asked = f"energy fraction {config.energy_fraction:g} keeps r = {r}" if field == "energy_fraction" \
+            else f"r = {r}"
+        raise InputError(field, f"{asked}, but r must exceed the {n_past_inputs} past-input equalities "
+                                f"(m T_ini) or the plan has no freedom (numerical rank: {rank})")
+    return r
 
 
 def build_model(u_data: np.ndarray, y_data: np.ndarray, config: DeePCConfig) -> HankelModel:
@@ -83,9 +94,9 @@ def build_model(u_data: np.ndarray, y_data: np.ndarray, config: DeePCConfig) -> 
     stacked = np.vstack((h_u, h_y))
     w, sv, _ = np.linalg.svd(stacked, full_matrices=False)
     rank = numerical_rank(sv, stacked.shape)
-    r = choose_rank(sv, rank, config)
-    reduced = w[:, :r] * sv[:r]  # H V_1 = W_1 Sigma_1
     m, p = u_data.shape[1], y_data.shape[1]
+    r = choose_rank(sv, rank, config, m * config.t_ini)
+    reduced = w[:, :r] * sv[:r]  # H V_1 = W_1 Sigma_1
     split_u = m * config.t_ini
     n_u = m * depth
     split_y = n_u + p * config.t_ini

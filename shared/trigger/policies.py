@@ -45,8 +45,9 @@ class ThresholdPolicy(_Deterministic):
     """Static rule of the reference: solve when ||r_{t-1} - y_{t-1}|| exceeds a threshold (mm)."""
 
     def __init__(self, threshold_mm: float) -> None:
-        if not np.isfinite(threshold_mm) or threshold_mm < 0:
-            raise InputError("threshold_mm", f"must be a finite number >= 0, got {threshold_mm}")
+        if isinstance(threshold_mm, bool) or not isinstance(threshold_mm, int | float | np.floating | np.integer) \
+                or not np.isfinite(threshold_mm) or threshold_mm < 0:
+            raise InputError("threshold_mm", f"must be a finite number >= 0, got {threshold_mm!r}")
         self.threshold_mm = float(threshold_mm)
         self.name = f"threshold:{self.threshold_mm:g}"
 

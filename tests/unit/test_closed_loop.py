@@ -7,8 +7,8 @@ from shared.arm.params import ArmParams
 from shared.arm.twin import SimArm
 from shared.controller import build_controller
 from shared.episode import run_episode
-from shared.errors import SolverError
-from shared.metrics import rmse_mm, stage_reward
+from shared.errors import InputError, SolverError
+from shared.metrics import rmse_mm, rmse_window, stage_reward
 from shared.references import circle, multistep
 from shared.trigger.loop import EventTriggeredLoop
 from shared.trigger.policies import PeriodicPolicy, ThresholdPolicy
@@ -108,3 +108,12 @@ def test_rmse_windows():
     r[:56, 0] = 10.0
     assert rmse_mm(y, r) == 0.0
     assert rmse_mm(y, r, None) == pytest.approx(np.sqrt(56 * 100 / 200))
+    assert rmse_mm(y[:100], r[:100]) == pytest.approx(np.sqrt(56 * 100 / 100))  # shorter than the window: all
+    assert (rmse_window(200), rmse_window(100), rmse_window(200, None)) == (144, 100, 200)
+
+
+@pytest.mark.parametrize("bad", [-0.1, float("nan"), "0.2", None, True])
+def test_bad_thresholds_name_the_field(bad):
+    with pytest.raises(InputError) as info:
+        ThresholdPolicy(bad)
+    assert info.value.field == "threshold_mm"

@@ -39,3 +39,17 @@ def test_unreadable_data_sets(tmp_path, dataset):
     np.savez(wrong, u_steps=np.zeros((10, 2)), y_mm=np.zeros((10, 3)), meta=json.dumps({"format": "etdeepc-dataset/1"}))
     with pytest.raises(DatasetError, match=r"\(T, 3\)"):
         Dataset.load(wrong)
+    truncated = tmp_path / "truncated.npz"
+    full = dataset.save(tmp_path / "full.npz").read_bytes()
+    truncated.write_bytes(full[: len(full) // 2])
+    with pytest.raises(DatasetError, match="not a readable"):
+        Dataset.load(truncated)
+    listed = tmp_path / "listed.npz"
+    np.savez(listed, u_steps=np.zeros((10, 3)), y_mm=np.zeros((10, 3)), meta=json.dumps([1, 2]))
+    with pytest.raises(DatasetError, match="meta is a JSON list"):
+        Dataset.load(listed)
+    words = tmp_path / "words.npz"
+    meta = json.dumps({"format": "etdeepc-dataset/1"})
+    np.savez(words, u_steps=np.full((10, 3), "a"), y_mm=np.zeros((10, 3)), meta=meta)
+    with pytest.raises(DatasetError, match="must be numeric"):
+        Dataset.load(words)

@@ -48,6 +48,16 @@ def test_rank_choices(dataset):
         DeePCConfig(rank=0)
 
 
+@pytest.mark.parametrize(("config", "field"), [(DeePCConfig(rank=60), "rank"),
+                                               (DeePCConfig(energy_fraction=0.9999), "energy_fraction")])
+def test_rank_leaving_the_plan_no_freedom_is_refused(dataset, config, field):
+    # U_p g = u_ini are m T_ini = 60 equalities: with r <= 60 they fix g_bar
+    with pytest.raises(InputError, match="must exceed the 60 past-input equalities") as info:
+        build_model(dataset.u_steps, dataset.y_mm, config)
+    assert info.value.field == field
+    assert build_model(dataset.u_steps, dataset.y_mm, DeePCConfig(rank=61)).r == 61
+
+
 def test_scaled_cost_equals_the_physical_cost_of_eq7(controller):
     """J evaluated in scaled units equals eq. (7) written out in steps and mm."""
     model, problem, cfg = controller.model, controller.problem, controller.model.config

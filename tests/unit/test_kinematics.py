@@ -55,6 +55,13 @@ def test_bad_steps_are_rejected_with_the_field_name(params, bad, field_text):
     assert info.value.field == "command"
 
 
+@pytest.mark.parametrize("bad", [["a", "b", "c"], [1, [2], 3]])
+def test_non_numeric_steps_are_rejected_with_the_field_name(params, bad):
+    with pytest.raises(InputError, match="not 3 numbers") as info:
+        check_steps(bad, params.actuator, field="command")
+    assert info.value.field == "command"
+
+
 def test_workspace_distance(params):
     on_surface = np.array(tip_from_pose(0.5, 1.0, 93.0))
     assert workspace_distance(on_surface, params)[0] == pytest.approx(0.0, abs=1e-9)
