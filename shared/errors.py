@@ -2,7 +2,21 @@
 
 
 class EtdeepcError(Exception):
-    """Base class of every error the core raises on purpose."""
+    """Base class of every error the core raises on purpose.
+
+    Errors pickle with their message and attributes, whatever their constructor takes, so one
+    raised in a worker process reaches the parent intact.
+    """
+
+    def __reduce__(self) -> tuple:
+        return _rebuild, (type(self), str(self), self.__dict__)
+
+
+def _rebuild(cls: type[EtdeepcError], text: str, state: dict) -> EtdeepcError:
+    error = cls.__new__(cls)
+    Exception.__init__(error, text)
+    error.__dict__.update(state)
+    return error
 
 
 class InputError(EtdeepcError, ValueError):

@@ -1,9 +1,11 @@
 """`etdeepc sweep`: train and evaluate every (algorithm, rho, seed) cell in parallel -> Table I.
 
 Cells run in ``--jobs`` worker processes (one torch thread each) and are resumable: a cell with
-a ``result.json`` of the same configuration is skipped. The parent then adds periodic DeePC
-(fast and Clarabel backends) and the threshold rule tuned to PPO's trigger rate at each rho,
-and writes ``table1.md``, ``table1.csv`` and ``table1.json`` into ``--out``.
+a ``result.json`` of the same configuration is skipped (see :mod:`shared.rl.sweep`); every
+cell is checked before any work starts. The parent then adds periodic DeePC (fast and Clarabel
+backends) and the threshold rule tuned to PPO's trigger rate at each rho, and writes
+``table1.md``, ``table1.csv`` and ``table1.json`` into ``--out``, unless a task failed: then the
+finished cells are kept and an earlier table is left as it was.
 """
 
 from __future__ import annotations
@@ -40,15 +42,30 @@ def _cell_task(cell, sweep, out: Path) -> dict:
     return run_cell(cell, sweep, out)
 
 
+def _cached(path: Path, **settings: object) -> dict | None:
+    """A baseline file made with ``settings`` (each a key of the file), else None."""
+    if not path.is_file():
+        return None
+    found = json.loads(path.read_text())
+    return found if all(found.get(key) == value for key, value in settings.items()) else None
+
+
+def _write(path: Path, record: dict) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    part = path.with_name(path.name + ".part")
+    part.write_text(json.dumps(record, indent=2) + "\n")
+    part.replace(path)
+
+
 def _periodic_task(seed: int, backend: str, data_seed: int, out: Path) -> dict:
     from shared.rl.sweep import periodic_baseline
 
     path = out / "baselines" / f"periodic_{backend}_seed{seed}.json"
-    if path.is_file():
-        return json.loads(path.read_text())
-    result = periodic_baseline([seed], backend, data_seed)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(result, indent=2) + "\n")
+    if (done := _cached(path, data_seed=data_seed)) is not None:
+        return done
+    result = periodic_baseline([seed], backend, data_seed) | {"data_seed": data_seed,
+                                                             "provenance": provenance(seed=seed)}
+    _write(path, result)
     return result
 
 
@@ -115,29 +132,36 @@ def _thresholds(results: list[dict], sweep, out: Path) -> dict[float, dict]:
             continue
         target = sum(rates) / len(rates)
         path = out / "baselines" / f"threshold_rho{rho:g}.json"
-        if path.is_file() and json.loads(path.read_text())["target_rate"] == target:
-            found[rho] = json.loads(path.read_text())
+        if (done := _cached(path, target_rate=target, seeds=sweep.eval_seeds, data_seed=data_seed)) is not None:
+            found[rho] = done
             continue
         tuned = tune_threshold(_controller("fast", data_seed), target, circle(ArmParams()), sweep.eval_seeds)
         found[rho] = tuned | evaluate_policy(ThresholdPolicy(tuned["threshold_mm"]), rho, sweep.eval_seeds,
-                                             "fast", data_seed)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        path.write_text(json.dumps(found[rho], indent=2) + "\n")
+                                             "fast", data_seed) | {"data_seed": data_seed,
+                                                                   "provenance": provenance(seeds=sweep.eval_seeds)}
+        _write(path, found[rho])
     return found
 
 
 def cmd_sweep(args: argparse.Namespace) -> int:
     """Train and evaluate the grid in parallel; write table1.md/.csv/.json (Table I of the paper)."""
     from shared.rl import table
-    from shared.rl.sweep import periodic_baseline
+    from shared.rl.sweep import check_cells, periodic_baseline
 
     sweep = sweep_config(args)
     if args.jobs < 1:
         raise InputError("jobs", f"must be >= 1, got {args.jobs}")
     clarabel_seeds = [] if args.clarabel_seeds == "none" else parse_seeds(args.clarabel_seeds)
     out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise InputError("out", f"{out} is a file, not a directory")
+    done = check_cells(sweep, out)
+    log.info("%d of %d cells already done as asked", done, len(sweep.algos) * len(sweep.rhos) * len(sweep.seeds))
     out.mkdir(parents=True, exist_ok=True)
     results, periodic_clarabel, failures = _run_pool(sweep, out, clarabel_seeds, args.jobs)
+    if failures:
+        raise EtdeepcError(f"{len(failures)} task(s) failed: {', '.join(failures)}; the finished cells are kept "
+                           f"and no table was written (rerun to retry them)")
     data_seed = sweep.train.get("data_seed", 0)
     periodic_fast = periodic_baseline(sweep.eval_seeds, "fast", data_seed)
     clarabel = {"runs": [r for p in periodic_clarabel for r in p["runs"]]} if periodic_clarabel else None
@@ -152,12 +176,10 @@ def cmd_sweep(args: argparse.Namespace) -> int:
               "circles, never on the test circle.")
     (out / "table1.md").write_text(table.markdown(rows, found, header))
     (out / "table1.csv").write_text(table.csv_text(rows))
-    record = {"rows": rows, "checks": found, "sweep": sweep.model_dump(mode="json"), "failures": failures,
+    record = {"rows": rows, "checks": found, "sweep": sweep.model_dump(mode="json"),
               "clarabel_seeds": clarabel_seeds, "provenance": provenance(seeds=sweep.seeds)}
     (out / "table1.json").write_text(json.dumps(record, indent=2) + "\n")
     print((out / "table1.md").read_text())
-    if failures:
-        raise EtdeepcError(f"{len(failures)} task(s) failed: {', '.join(failures)} (rerun to retry them)")
     return 0
 
 

@@ -1,7 +1,9 @@
 """Table I sweep: one cell = train one (algorithm, rho, seed) and evaluate it on the test circle.
 
 A cell's directory holds the training run's files and ``result.json``, written last and
-atomically, so an interrupted sweep resumes by skipping the cells that have one. Each policy is
+atomically, so an interrupted sweep resumes by skipping the cells that have one. A cell trained
+as asked but evaluated otherwise (other noise seeds, Clarabel timing added or dropped) is
+evaluated again without retraining; one trained otherwise is refused. Each policy is
 evaluated as its algorithm is tested (PPO and DQN greedy, A2C sampled at its evaluation
 temperature) on the paper's circle over ``eval_seeds`` (noise seeds) with the fast backend; for
 PPO the decision time is also measured with the Clarabel backend (the paper's cost profile).
@@ -23,8 +25,10 @@ from shared.arm.params import ArmParams
 from shared.controller import Controller
 from shared.episode import twin_episode
 from shared.errors import InputError
+from shared.provenance import provenance
 from shared.references import circle
 from shared.rl.agents import Algo
+from shared.rl.config import validated
 from shared.rl.env import default_controller
 from shared.rl.evaluation import mean_metrics
 from shared.rl.policy_io import load_policy
@@ -62,7 +66,13 @@ class Cell:
         return f"{self.algo}_rho{self.rho:g}_seed{self.seed}"
 
     def train_config(self, sweep: SweepConfig) -> TrainConfig:
-        return TrainConfig(algo=self.algo, rho=self.rho, seed=self.seed, steps=sweep.steps, **sweep.train)
+        """The cell's training run; raises :class:`InputError` naming a bad ``train`` field."""
+        return validated(TrainConfig, {"algo": self.algo, "rho": self.rho, "seed": self.seed, "steps": sweep.steps,
+                                       **sweep.train})
+
+    def evaluation(self, sweep: SweepConfig) -> dict[str, list[int]]:
+        """Noise seeds of the cell's test episodes, per backend."""
+        return {"fast": sweep.eval_seeds, "clarabel": sweep.eval_seeds[:1] if self.algo in sweep.clarabel_algos else []}
 
 
 def cells(sweep: SweepConfig) -> list[Cell]:
@@ -82,6 +92,23 @@ def finished(directory: Path, config: TrainConfig) -> dict | None:
     return result
 
 
+def evaluated_as(result: dict) -> dict[str, list[int]]:
+    """Noise seeds per backend that a cell's ``result.json`` was evaluated on (see :meth:`Cell.evaluation`)."""
+    return {"fast": result["fast"]["seeds"], "clarabel": result["clarabel"]["seeds"] if "clarabel" in result else []}
+
+
+def check_cells(sweep: SweepConfig, out: Path) -> int:
+    """Validate every cell's configuration and refuse cells done otherwise, before any work starts.
+
+    Returns the number of cells already finished as asked.
+    """
+    done = 0
+    for cell in cells(sweep):
+        result = finished(Path(out) / "runs" / cell.name, cell.train_config(sweep))
+        done += result is not None and evaluated_as(result) == cell.evaluation(sweep)
+    return done
+
+
 @functools.lru_cache(maxsize=2)
 def _controller(backend: str, data_seed: int) -> Controller:
     controller = default_controller(data_seed)
@@ -98,22 +125,26 @@ def evaluate_policy(policy, rho: float, seeds: list[int], backend: str = "fast",
 
 
 def run_cell(cell: Cell, sweep: SweepConfig, out: Path) -> dict:
-    """Train (unless done) and evaluate one cell; writes and returns its ``result.json``."""
+    """Train (unless done) and evaluate (unless done so) one cell; writes and returns its ``result.json``."""
     directory = Path(out) / "runs" / cell.name
     config = cell.train_config(sweep)
     done = finished(directory, config)
-    if done is not None:
+    seeds = cell.evaluation(sweep)
+    if done is not None and evaluated_as(done) == seeds:
         return done | {"skipped": True}
-    policy_path = run_training(config, directory)
-    policy = load_policy(policy_path)
+    if done is None:
+        run_training(config, directory)
+    else:
+        log.info("%s: trained as asked, evaluated on %s; evaluating on %s", cell.name, evaluated_as(done), seeds)
+    policy = load_policy(directory / "policy.zip")
     result: dict[str, Any] = {"cell": cell.name, "algo": cell.algo, "rho": cell.rho, "seed": cell.seed,
                               "train_config": config.model_dump(mode="json"),
-                              "fast": evaluate_policy(policy, cell.rho, sweep.eval_seeds, "fast", config.data_seed)}
-    if cell.algo in sweep.clarabel_algos:
-        result["clarabel"] = evaluate_policy(policy, cell.rho, sweep.eval_seeds[:1], "clarabel", config.data_seed)
+                              "fast": evaluate_policy(policy, cell.rho, seeds["fast"], "fast", config.data_seed)}
+    if seeds["clarabel"]:
+        result["clarabel"] = evaluate_policy(policy, cell.rho, seeds["clarabel"], "clarabel", config.data_seed)
     training = json.loads((directory / "config.json").read_text())
     result |= {"selected": training["selected"], "training_s": training["timings"]["total_s"],
-               "provenance": training["provenance"]}
+               "provenance": training["provenance"], "evaluation_provenance": provenance(seeds=sweep.eval_seeds)}
     part = directory / "result.json.part"
     part.write_text(json.dumps(result, indent=2) + "\n")
     part.replace(directory / "result.json")

@@ -67,6 +67,20 @@ class TrainConfig(BaseModel):
                          randomisation=self.randomisation, normalisation=self.normalisation)
 
 
+def replaces_best(value: float, best: dict[str, Any] | None) -> tuple[bool, int]:
+    """Whether a checkpoint with validation score ``value`` replaces ``best``, and how many
+    checkpoints then share the kept score.
+
+    A tie goes to the later checkpoint: the same validation score after more training. (Policies
+    that always solve score exactly alike, so at small rho every checkpoint ties.)
+    """
+    if best is None or value > best["val_score"]:
+        return True, 1
+    if value == best["val_score"]:
+        return True, best.get("ties", 1) + 1
+    return False, best.get("ties", 1)
+
+
 class _Validator:
     """Scores the current greedy policy on the validation references and keeps the best weights."""
 
@@ -92,9 +106,10 @@ class _Validator:
         value = float(sum(score(r, self.config.rho, self.env.nominal_scales()) for r in runs) / len(runs))
         means = mean_metrics(runs)
         row = {"val_score": value, "val_trigger_rate": means["trigger_rate"], "val_rmse_mm": means["rmse_mm"]}
-        if self.best is None or value > self.best["val_score"]:
+        keep, ties = replaces_best(value, self.best)
+        if keep:
             self.model.save(self.best_path)
-            self.best = {"episode": episode, "timesteps": timesteps} | row
+            self.best = {"episode": episode, "timesteps": timesteps, "ties": ties} | row
         self.timings.validation_s += time.perf_counter() - start
         return row
 

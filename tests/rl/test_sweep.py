@@ -13,15 +13,19 @@ from shared.rl import table
 from shared.rl.sweep import Cell, SweepConfig, finished
 
 
+def _tiny(out, eval_seeds: str = "0") -> list[str]:
+    return ["-q", "sweep", "--algos", "ppo", "--rhos", "0.5,1.0", "--seeds", "0", "--steps", "400",
+            "--eval-seeds", eval_seeds, "--clarabel-seeds", "none", "--jobs", "2", "--out", str(out)]
+
+
 def test_tiny_sweep_writes_table_and_resumes(tmp_path, capsys) -> None:
-    argv = ["-q", "sweep", "--algos", "ppo", "--rhos", "0.5,1.0", "--seeds", "0", "--steps", "400",
-            "--eval-seeds", "0", "--clarabel-seeds", "none", "--jobs", "2", "--out", str(tmp_path)]
+    argv = _tiny(tmp_path)
     assert main(argv) == 0
     record = json.loads((tmp_path / "table1.json").read_text())
     methods = [(r["method"], r["rho"]) for r in record["rows"]]
     assert methods[:2] == [("PPO", 0.5), ("PPO", 1.0)] and ("DeePC (periodic)", None) in methods
     assert sum(m.startswith("Threshold") for m, _ in methods) == 2
-    assert record["provenance"]["git_revision"] and record["failures"] == []
+    assert record["provenance"]["git_revision"]
     assert "PPO rho=1.0 <= 40 % triggers, RMSE <= 0.35 mm" in record["checks"]
     rows = list(csv.DictReader((tmp_path / "table1.csv").read_text().splitlines()))
     assert rows[0]["paper_trigger_pct_mean"] == "44.4" and float(rows[0]["trigger_pct_mean"]) > 0
@@ -30,6 +34,21 @@ def test_tiny_sweep_writes_table_and_resumes(tmp_path, capsys) -> None:
     capsys.readouterr()
     assert main(argv) == 0  # resumed: the finished cells are not trained again
     assert (tmp_path / "runs" / "ppo_rho0.5_seed0" / "result.json").stat().st_mtime_ns == stamp
+    cell = tmp_path / "runs" / "ppo_rho1_seed0"
+    trained = (cell / "policy.zip").stat().st_mtime_ns
+    assert main(_tiny(tmp_path, "0,1")) == 0  # other test seeds: evaluated, not retrained
+    result = json.loads((cell / "result.json").read_text())
+    assert result["fast"]["seeds"] == [0, 1] and len(result["fast"]["runs"]) == 2
+    assert (cell / "policy.zip").stat().st_mtime_ns == trained
+    assert json.loads((tmp_path / "table1.json").read_text())["sweep"]["eval_seeds"] == [0, 1]
+    table_before = (tmp_path / "table1.md").read_bytes()
+    (cell / "policy.zip").write_bytes(b"not a zip")  # its evaluation fails in the worker process
+    capsys.readouterr()
+    assert main(argv) == 2
+    assert "ppo_rho1_seed0" in capsys.readouterr().err and (tmp_path / "table1.md").read_bytes() == table_before
+    (cell / "policy.zip").unlink()
+    (cell / "result.json").unlink()
+    assert main(argv) == 0  # retrained
     figures = tmp_path / "figures"
     assert main(["-q", "figures", "--runs", str(tmp_path / "runs"), "--out", str(figures), "--eval-seeds", "0"]) == 0
     for name in ("fig3_rho_effect", "fig4_multistep", "training_curves", "path3d", "learned_vs_threshold"):
@@ -47,6 +66,19 @@ def test_a_cell_done_with_another_configuration_is_refused(tmp_path) -> None:
     assert finished(directory, other) is not None
     with pytest.raises(InputError, match="another configuration"):
         finished(directory, cell.train_config(SweepConfig(steps=2000)))
+
+
+def test_a_stale_cell_or_a_bad_setting_stops_the_sweep_before_any_work(tmp_path, capsys) -> None:
+    argv = _tiny(tmp_path)
+    stale = tmp_path / "runs" / "ppo_rho0.5_seed0"
+    stale.mkdir(parents=True)
+    other = Cell("ppo", 0.5, 0).train_config(SweepConfig(steps=1000))
+    (stale / "result.json").write_text(json.dumps({"train_config": other.model_dump(mode="json")}))
+    assert main(argv) == 2
+    assert "another configuration" in capsys.readouterr().err
+    assert not (tmp_path / "runs" / "ppo_rho1_seed0").exists() and not (tmp_path / "table1.md").exists()
+    assert main([*argv, "--reference", "square"]) == 2
+    assert "reference.kind" in capsys.readouterr().err
 
 
 def _row(method: str, rho, trigger: float, rmse: float) -> dict:

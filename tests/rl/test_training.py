@@ -21,7 +21,7 @@ from shared.references import circle
 from shared.rl.agents import hyperparameters, make_model
 from shared.rl.env import SoftArmTriggerEnv
 from shared.rl.policy_io import greedy_act, load_model, load_policy, save_policy
-from shared.rl.training import TrainConfig, run_training
+from shared.rl.training import TrainConfig, replaces_best, run_training
 from shared.trigger.policies import LearnedPolicy
 
 
@@ -78,6 +78,15 @@ def test_run_training_writes_policy_curve_and_provenance(tmp_path) -> None:
         meta = json.loads(archive.read("etdeepc.json"))
     assert meta["algo"] == "ppo" and meta["rho"] == 1.0 and meta["checkpoint"] == "validation"
     assert meta["episode"] == record["selected"]["episode"]
+
+
+def test_validation_ties_go_to_the_later_checkpoint() -> None:
+    assert replaces_best(-5.0, None) == (True, 1)
+    best = {"val_score": -5.0, "ties": 1}
+    assert replaces_best(-6.0, best) == (False, 1)
+    assert replaces_best(-5.0, best) == (True, 2)
+    assert replaces_best(-5.0, best | {"ties": 2}) == (True, 3)
+    assert replaces_best(-4.0, best | {"ties": 3}) == (True, 1)
 
 
 def test_cli_train_then_evaluate(tmp_path, capsys) -> None:
