@@ -3,6 +3,7 @@
 #
 #   docker compose --profile sim up -d      # digital twin: plant and mocap simulated, one episode on start
 #   docker compose --profile hw up -d       # real arm: serial bridge and OptiTrack reader on this host
+#                                           # (both still to come: see the hardware section below)
 #   docker compose logs -f agent
 #   docker compose down                     # the recorder gets SIGTERM and finishes its MCAP file
 #
@@ -40,15 +41,17 @@ services:
     ports:
       - "7447:7447"
     healthcheck:
-      # The REST plugin answers a query on the project's keys (an empty list) once the router runs.
-      test: ["CMD", "wget", "-q", "-O", "/dev/null", "http://127.0.0.1:8000/softarm/**"]
+      # The REST plugin answers once the router runs; the router's admin-space entry is a query
+      # that no service's queryable sees.
+      test: ["CMD", "wget", "-q", "-O", "/dev/null", "http://127.0.0.1:8000/@/*/router"]
       <<: *health
       start_period: 10s
 
   recorder:
     <<: *service
     profiles: [sim, hw]
-    command: [services.recorder, --zenoh-config, /etc/etdeepc/zenoh/client.json5, --out, /data/runs/recording.mcap]
+    # One new file per start: /data/runs/recording-<UTC time>.mcap (a restart never overwrites one).
+    command: [services.recorder, --zenoh-config, /etc/etdeepc/zenoh/client.json5]
     stop_grace_period: 30s  # SIGTERM: drain the queue, write the summary and footer
     healthcheck:
       test: [CMD, etdeepc, alive, recorder, --zenoh-config, /etc/etdeepc/zenoh/client.json5]
@@ -109,9 +112,12 @@ services:
       <<: *health
 
   # --- hardware: Arduino over USB serial, OptiTrack NatNet over UDP multicast ----------------------
+  # The serial bridge and the NatNet reader are not part of this build yet: until they are, these
+  # two services exit with status 2 saying so, and are not restarted.
   plant-hw:
     <<: *service
     profiles: [hw]
+    restart: "no"
     devices:
       - /dev/ttyACM0:/dev/ttyACM0
     command: [services.plant, --zenoh-config, /etc/etdeepc/zenoh/client.json5, --arm, serial,
@@ -134,6 +140,7 @@ services:
   mocap-hw:
     <<: *service
     profiles: [hw]
+    restart: "no"
     network_mode: host  # NatNet multicast does not cross Docker's bridge network
     command: [services.mocap, --mode, client, --connect, tcp/127.0.0.1:7447, --source, natnet]
     healthcheck:

@@ -17,7 +17,7 @@ from collections.abc import Callable
 from typing import Literal, TypeVar
 
 from pydantic import Field, ValidationError
-from pydantic_settings import BaseSettings, CliApp, SettingsConfigDict
+from pydantic_settings import BaseSettings, CliApp, SettingsConfigDict, SettingsError
 
 from services.cpu_latency import CPU_LATENCY_HELP, cpu_latency_request
 from shared.bus import Bus, Request, Server
@@ -69,7 +69,7 @@ def main(cls: type[S], run: Callable[[S, threading.Event], int], argv: list[str]
     """Entry point of ``python -m services.<name>``: parse, configure logging, run until stopped."""
     try:
         settings = parse_settings(cls, argv)
-    except ValidationError as exc:
+    except (ValidationError, SettingsError) as exc:
         print(f"invalid settings: {exc}", file=sys.stderr)
         return 2
     logging.basicConfig(level=settings.log_level, stream=sys.stderr,
@@ -82,12 +82,12 @@ def main(cls: type[S], run: Callable[[S, threading.Event], int], argv: list[str]
             status = run(settings, stop)
         log.info("stopped (status %d)", status)
         return status
-    except EtdeepcError as exc:
-        log.error("%s", exc)
-        return 2
     except TimeoutError as exc:
         log.error("%s", exc)
         return 3
+    except (EtdeepcError, OSError) as exc:  # OSError: e.g. an output path it may not write
+        log.error("%s", exc)
+        return 2
 
 
 def settle_heap() -> None:

@@ -8,6 +8,7 @@ are those of ``etdeepc evaluate``.
 
 from __future__ import annotations
 
+import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, replace
@@ -50,8 +51,12 @@ class AgentPorts:
 
 
 def run_remote_episode(ports: AgentPorts, policy: TriggerPolicy, plan: EpisodePlan, episode: int,
-                       config: DeePCConfig | None = None) -> tuple[EpisodeSummary, EpisodeLog]:
-    """Run one episode over the bus; returns the summary message and the per-step log."""
+                       config: DeePCConfig | None = None,
+                       stop: threading.Event | None = None) -> tuple[EpisodeSummary, EpisodeLog]:
+    """Run one episode over the bus; returns the summary message and the per-step log.
+
+    Raises :class:`shared.remote_plant.EpisodeCancelledError` at the next step once ``stop`` is set.
+    """
     config = config or DeePCConfig()
     reference = by_name(plan.reference, ArmParams(), plan.steps)
     loop = EventTriggeredLoop(RemoteSolve(ports.solve, config.horizon), config)
@@ -69,9 +74,9 @@ def run_remote_episode(ports: AgentPorts, policy: TriggerPolicy, plan: EpisodePl
 
     plant_ports = replace(ports.plant, send=send_then_publish)
     if plan.clock == "lockstep":
-        link = LockstepLink(plant_ports, episode, plan.pose_timeout_s)
+        link = LockstepLink(plant_ports, episode, plan.pose_timeout_s, stop)
     else:
-        link = WallClockLink(plant_ports, episode, plan.rate_hz, plan.pose_timeout_s, plan.settle_s)
+        link = WallClockLink(plant_ports, episode, plan.rate_hz, plan.pose_timeout_s, plan.settle_s, stop=stop)
 
     start = time.perf_counter()
     log = run_episode(link, loop, policy, reference, rho=plan.rho, seed=plan.seed, on_step=hold)

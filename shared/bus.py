@@ -211,8 +211,11 @@ class Bus:
         """Declare this service's liveliness token (after everything else is declared)."""
         self._tokens.append(self.session.liveliness().declare_token(alive_key(self.service, self.arm_id)))
 
-    def wait_alive(self, services: Iterable[str], timeout_s: float) -> None:
-        """Block until every named service has its token; raises TimeoutError naming the missing ones."""
+    def wait_alive(self, services: Iterable[str], timeout_s: float, stop: threading.Event | None = None) -> bool:
+        """Block until every named service has its token; raises TimeoutError naming the missing ones.
+
+        Returns False (and stops waiting within 0.1 s) when ``stop`` is set first, else True.
+        """
         wanted, present = set(services), set()
         cond = threading.Condition()
 
@@ -224,13 +227,18 @@ class Bus:
 
         sub = self.session.liveliness().declare_subscriber(alive_pattern(self.arm_id), on_token, history=True)
         try:
+            deadline = time.monotonic() + timeout_s
             with cond:
-                ready = cond.wait_for(lambda: wanted <= present, timeout_s)
+                while not (ready := wanted <= present) and (left := deadline - time.monotonic()) > 0:
+                    if stop is not None and stop.is_set():
+                        return False
+                    cond.wait(min(left, 0.1) if stop is not None else left)
                 missing = sorted(wanted - present)
         finally:
             sub.undeclare()
         if not ready:
             raise TimeoutError(f"not alive after {timeout_s:g} s: {', '.join(missing)}")
+        return True
 
     def alive(self, timeout_s: float = 1.0) -> set[str]:
         """Names of the services whose tokens are present now."""

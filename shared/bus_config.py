@@ -77,8 +77,8 @@ class BusConfig(BaseModel):
         dial = "connect" in self.model_fields_set if self.mode == "router" else "connect" in given
         if dial and self.connect:
             entries["connect/endpoints"] = json.dumps(self.connect)
-            if self.mode != "router":
-                entries["connect/timeout_ms"] = json.dumps(int(self.connect_timeout_s * 1000))
+        if "connect_timeout_s" in given and self.mode != "router":
+            entries["connect/timeout_ms"] = json.dumps(int(self.connect_timeout_s * 1000))
         if "listen" in given and self.listen:
             entries["listen/endpoints"] = json.dumps(self.listen)
         if "shared_memory" in given:

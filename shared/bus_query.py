@@ -8,6 +8,7 @@ A query waits in a FIFO until the service thread takes it; a malformed request g
 from __future__ import annotations
 
 import functools
+import logging
 import threading
 import time
 from typing import TYPE_CHECKING, Generic, TypeVar
@@ -25,6 +26,7 @@ if TYPE_CHECKING:
 
 Q = TypeVar("Q", bound=Message)
 R = TypeVar("R", bound=Message)
+log = logging.getLogger(__name__)
 _ZENOH_TIMEOUT = b"Timeout"  # payload of the error reply Zenoh makes up when a query's deadline passes
 
 
@@ -50,6 +52,7 @@ class Request(Generic[Q, R]):
 
     def __init__(self, query: zenoh.Query, key: zenoh.KeyExpr, message: Q, reply_model: type[R]) -> None:
         self._query, self.key, self.message, self._reply_model = query, key, message, reply_model
+        self.answered = False
 
     def reply(self, reply: R) -> None:
         """Answer with the reply model."""
@@ -57,10 +60,16 @@ class Request(Generic[Q, R]):
             raise TypeError(f"{self.key} replies {self._reply_model.__name__}, not {type(reply).__name__}")
         with self._query as query:
             query.reply(self.key, encode(reply), encoding=_encoding(self._reply_model))
+        self.answered = True
 
     def fail(self, kind: ErrorKind, message: str, field: str | None = None) -> None:
-        """Answer with a typed :class:`ErrorReply`."""
+        """Answer with a typed :class:`ErrorReply`; after an answer (a handler that failed once it had
+        replied) the error is only logged, the query being finished."""
+        if self.answered:
+            log.error("%s: %s error after the reply was sent: %s", self.key, kind, message)
+            return
         reply_error(self._query, ErrorReply(kind=kind, field=field, message=message))
+        self.answered = True
 
 
 def reply_error(query: zenoh.Query, error: ErrorReply) -> None:
@@ -92,13 +101,17 @@ class Server(Generic[Q, R]):
                 message = decode(self.topic.request, payload.to_bytes() if payload else b"", self.key, encoding)
             except MessageError as exc:
                 self.bus.report(exc, self.key, "invalid_request")
-                reply_error(query, ErrorReply(kind="invalid_request", message=str(exc)))
+                reply_error(query, ErrorReply(kind="invalid_request", field=exc.field, message=str(exc)))
                 continue
             return Request(query, self._key_expr, message, self.topic.reply)
 
 
 class Client(Generic[Q, R]):
     """Queries one queryable key with a fixed deadline.
+
+    Every queryable on the key gets the query and :meth:`call` takes the first reply (no
+    consolidation): with several replicas the fastest answers, and a slow or hung one costs
+    nothing.
 
     :meth:`call` returns the reply model or raises :class:`TimeoutError` (no queryable, or none
     answered within the deadline), :class:`RemoteError` (typed error reply) or
@@ -113,6 +126,7 @@ class Client(Generic[Q, R]):
                                                         congestion_control=zenoh.CongestionControl.BLOCK)
         else:
             self._querier = bus.session.declare_querier(self.key, timeout=timeout_s, express=True,
+                                                        consolidation=zenoh.ConsolidationMode.NONE,
                                                         congestion_control=zenoh.CongestionControl.BLOCK)
 
     def wait_for_server(self, timeout_s: float) -> bool:

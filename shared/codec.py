@@ -21,13 +21,15 @@ class MessageError(EtdeepcError):
         key: key expression the payload arrived on.
         model: name of the expected model.
         detail: what was wrong (first validation errors, or the type mismatch).
+        field: the first offending field, when one is to blame.
     """
 
-    def __init__(self, key: str, model: str, detail: str) -> None:
+    def __init__(self, key: str, model: str, detail: str, field: str | None = None) -> None:
         super().__init__(f"{key}: invalid {model} payload: {detail}")
         self.key = key
         self.model = model
         self.detail = detail
+        self.field = field
 
 
 class RemoteError(EtdeepcError):
@@ -66,9 +68,10 @@ def decode(model: type[M], payload: bytes, key: str, encoding: str | None = None
     try:
         return model.model_validate_json(payload)
     except ValidationError as exc:
+        errors = exc.errors()
         problems = "; ".join(f"{'.'.join(str(p) for p in err['loc']) or '<root>'}: {err['msg']}"
-                             for err in exc.errors()[:3])
-        raise MessageError(key, model.__name__, problems) from None
+                             for err in errors[:3])
+        raise MessageError(key, model.__name__, problems, ".".join(str(p) for p in errors[0]["loc"]) or None) from None
     except (ValueError, TypeError) as exc:  # e.g. bytes that are not UTF-8
         raise MessageError(key, model.__name__, str(exc)) from None
 

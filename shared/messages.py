@@ -25,7 +25,8 @@ def now_ns() -> int:
 class Message(BaseModel):
     """Base of every message: frozen, no extra fields, versioned, time-stamped."""
 
-    model_config = ConfigDict(frozen=True, extra="forbid", serialize_by_alias=True, validate_by_name=True)
+    model_config = ConfigDict(frozen=True, extra="forbid", serialize_by_alias=True, validate_by_name=True,
+                              allow_inf_nan=False)
 
     version: Literal[1] = Field(1, description="schema version of this message")
     stamp_ns: int = Field(default_factory=now_ns, ge=0, description="creation time, ns since the Unix epoch")
@@ -93,7 +94,7 @@ class SolveReply(Message):
     solver_id: str = Field(description="name of the replica that answered")
 
 
-ErrorKind = Literal["invalid_request", "input", "solver", "plant", "busy", "internal"]
+ErrorKind = Literal["invalid_request", "input", "solver", "plant", "busy", "cancelled", "internal"]
 
 
 class ErrorReply(Message):

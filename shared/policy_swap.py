@@ -2,7 +2,8 @@
 
 A new policy file is validated first (readable, SHA-256 as announced, loads, answers a probe
 observation with a 0/1 action); only then is it queued, and the swap happens at the start of the
-next step. A bad file leaves the old policy in place.
+next step, where the new policy is reseeded with the episode's seed. A bad file leaves the old
+policy in place.
 """
 
 from __future__ import annotations
@@ -52,11 +53,18 @@ class SwitchablePolicy:
         self._pending: TriggerPolicy | None = None
         self._lock = threading.Lock()
         self._load = load
+        self._seed: int | None = None
 
     @property
     def name(self) -> str:
         """Name of the policy in use."""
         return self._active.name
+
+    @property
+    def next_name(self) -> str:
+        """Name of the policy the next step will use (the pending one, if any)."""
+        pending = self._pending
+        return (pending or self._active).name
 
     @property
     def pending(self) -> TriggerPolicy | None:
@@ -70,13 +78,17 @@ class SwitchablePolicy:
 
     def reset(self, seed: int | None) -> None:
         """Start an episode with the active policy."""
+        self._seed = seed
         self._active.reset(seed)
 
     def propose(self, observation: np.ndarray) -> bool:
-        """Swap in a pending policy, then ask the active one."""
+        """Swap in a pending policy (reseeded with the episode's seed), then ask the active one."""
         if self._pending is not None:
             with self._lock:
-                self._active, self._pending = self._pending or self._active, None
+                swapped, self._pending = self._pending, None
+            if swapped is not None:
+                swapped.reset(self._seed)  # the probe drew from its sampler; start it as the episode says
+                self._active = swapped
         return self._active.propose(observation)
 
     def offer(self, path: str, sha256: str | None = None) -> Offer:

@@ -11,6 +11,7 @@ distributed loop is the in-process loop with the plant call replaced:
 
 from __future__ import annotations
 
+import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -27,6 +28,15 @@ PoseWait = Callable[[Callable[[TipPose], bool] | None, float], TipPose | None]
 
 class PlantTimeoutError(EtdeepcError):
     """The plant (or the mocap) did not answer in time."""
+
+
+class EpisodeCancelledError(EtdeepcError):
+    """The agent was asked to stop during an episode."""
+
+
+def _check(stop: threading.Event | None, episode: int, step: int) -> None:
+    if stop is not None and stop.is_set():
+        raise EpisodeCancelledError(f"episode {episode} cancelled before step {step}: the agent is stopping")
 
 
 @dataclass
@@ -47,8 +57,9 @@ class PlantPorts:
 class LockstepLink:
     """Plant protocol over the bus, one pose per command (see the module docstring)."""
 
-    def __init__(self, ports: PlantPorts, episode: int, pose_timeout_s: float) -> None:
-        self.ports, self.episode, self.pose_timeout_s = ports, episode, pose_timeout_s
+    def __init__(self, ports: PlantPorts, episode: int, pose_timeout_s: float,
+                 stop: threading.Event | None = None) -> None:
+        self.ports, self.episode, self.pose_timeout_s, self.stop = ports, episode, pose_timeout_s, stop
         self.t = 0
 
     def reset(self, seed: int | None = None) -> TipMeasurement:
@@ -58,7 +69,8 @@ class LockstepLink:
         return self._pose(-1)
 
     def step(self, steps: np.ndarray) -> TipMeasurement:
-        """Send u_t and wait for the pose that answers it."""
+        """Send u_t and wait for the pose that answers it (:class:`EpisodeCancelledError` once ``stop`` is set)."""
+        _check(self.stop, self.episode, self.t)
         self.ports.send(ArmCommand(episode=self.episode, step=self.t, motor_steps=vec3(steps)))
         pose = self._pose(self.t)
         self.t += 1
@@ -81,21 +93,23 @@ class WallClockLink:
 
     A fixed delay between command and measurement (the reference host waits about 0.1 s; default
     min(0.1 s, half the period)) keeps the pose fresh even when a step's computation runs late; a
-    pose that has not arrived is held (``fresh=False``).
+    pose that has not arrived is held (``fresh=False``), until none has come for
+    ``pose_timeout_s``: then the plant is taken for dead (:class:`PlantTimeoutError`).
     """
 
     def __init__(self, ports: PlantPorts, episode: int, rate_hz: float, pose_timeout_s: float,
                  settle_s: float | None = None, clock: Callable[[], float] = time.monotonic,
-                 sleep: Callable[[float], None] = time.sleep) -> None:
+                 sleep: Callable[[float], None] = time.sleep, stop: threading.Event | None = None) -> None:
         settle_s = min(0.1, 0.5 / rate_hz) if settle_s is None else settle_s
         if not 0.0 <= settle_s < 1.0 / rate_hz:
             raise InputError("settle_s", f"must lie in [0, {1.0 / rate_hz:g}) s, the control period")
         self.ports, self.episode, self.pose_timeout_s = ports, episode, pose_timeout_s
         self.period_s, self.settle_s = 1.0 / rate_hz, settle_s
-        self.clock, self.sleep = clock, sleep
+        self.clock, self.sleep, self.stop = clock, sleep, stop
         self.t = 0
         self.next_tick = 0.0
         self.last: TipMeasurement | None = None
+        self.last_fresh_at = 0.0
 
     def reset(self, seed: int | None = None) -> TipMeasurement:
         """Reset the plant and wait for its first pose of this episode."""
@@ -104,16 +118,21 @@ class WallClockLink:
         if pose is None:
             raise PlantTimeoutError(f"no tip pose after the reset of episode {self.episode}")
         self.t, self.next_tick, self.last = 0, self.clock(), measurement(pose)
+        self.last_fresh_at = self.next_tick
         return self.last
 
     def step(self, steps: np.ndarray) -> TipMeasurement:
         """Send u_t, read the newest pose ``settle_s`` later (held if none), return at the next tick."""
+        _check(self.stop, self.episode, self.t)
         self.ports.send(ArmCommand(episode=self.episode, step=self.t, motor_steps=vec3(steps)))
         self.t += 1
         self._sleep_until(self.clock() + self.settle_s)
         pose = self.ports.wait_pose(lambda p: p.episode == self.episode, 0.0)
         if pose is not None:
-            self.last = measurement(pose)
+            self.last, self.last_fresh_at = measurement(pose), self.clock()
+        elif self.clock() - self.last_fresh_at > self.pose_timeout_s:
+            raise PlantTimeoutError(f"no tip pose for episode {self.episode} in the last {self.pose_timeout_s:g} s "
+                                    f"(step {self.t - 1})")
         elif self.last is not None:
             self.last = TipMeasurement(self.last.tip_mm, fresh=False, fk_branch=None)
         self.next_tick = max(self.next_tick + self.period_s, self.clock())  # a late step does not shorten the next

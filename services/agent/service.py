@@ -21,11 +21,12 @@ from pydantic_settings import SettingsConfigDict
 from services.shell import POLL_S, SingleWorkerSettings, answer_requests, declare_ready, settle_heap
 from shared.agent_episode import AgentPorts, EpisodePlan, run_remote_episode
 from shared.bus import Bus, Request, Subscription, open_bus
+from shared.codec import RemoteError
 from shared.deepc.config import DeePCConfig
 from shared.messages import EpisodeRequest, EpisodeSummary, PolicyAnnouncement, PolicyStatus
 from shared.policy_spec import parse_policy
 from shared.policy_swap import SwitchablePolicy
-from shared.remote_plant import PlantPorts, PlantTimeoutError
+from shared.remote_plant import EpisodeCancelledError, PlantPorts, PlantTimeoutError
 from shared.topics import COMMAND, DECISION, EPISODE, POLICY, POLICY_STATUS, RESET, RUN, SOLVE, TIP
 
 log = logging.getLogger(__name__)
@@ -58,8 +59,8 @@ class AgentSettings(SingleWorkerSettings):
 class Agent:
     """Episode runner and policy holder of one agent process."""
 
-    def __init__(self, settings: AgentSettings, bus: Bus) -> None:
-        self.settings, self.bus = settings, bus
+    def __init__(self, settings: AgentSettings, bus: Bus, stop: threading.Event | None = None) -> None:
+        self.settings, self.bus, self.stop = settings, bus, stop
         self.policy = SwitchablePolicy(parse_policy(settings.policy))
         tips: Subscription = bus.latest(TIP)
         commands, decisions = bus.publisher(COMMAND), bus.publisher(DECISION)
@@ -90,18 +91,23 @@ class Agent:
             settle_heap()  # what the last episode and a newly loaded policy left, before the first step
         log.info("episode %d: %s on %s, %d steps, seed %s", episode, self.policy.name, plan.reference,
                  plan.steps, plan.seed)
-        summary, _ = run_remote_episode(self.ports, self.policy, plan, episode, self.config)
+        summary, _ = run_remote_episode(self.ports, self.policy, plan, episode, self.config, self.stop)
         self.summaries.put(summary)
         log.info("episode %d: RMSE %.4f mm, trigger rate %.3f, %d solve failures, %.2f s", episode,
                  summary.rmse_mm, summary.trigger_rate, summary.solve_failures, summary.wall_time_s)
         return summary
 
     def handle(self, request: Request[EpisodeRequest, EpisodeSummary]) -> None:
-        """Answer an ``agent/run`` request with the summary (a silent plant is a ``plant`` error)."""
+        """Answer an ``agent/run`` request with the summary (a silent or failing plant is a ``plant``
+        error; an episode cut short by a stop request is ``cancelled``)."""
         try:
             summary = self.run_episode(request.message)
-        except PlantTimeoutError as exc:
+        except (PlantTimeoutError, TimeoutError, RemoteError) as exc:  # the reset's reply is late or an error
             request.fail("plant", str(exc))
+            return
+        except EpisodeCancelledError as exc:
+            log.info("%s", exc)
+            request.fail("cancelled", str(exc))
             return
         request.reply(summary)
 
@@ -118,25 +124,27 @@ class Agent:
             else:
                 log.warning("policy %s rejected: %s; keeping %s", announcement.path, offer.reason, self.policy.name)
             self.statuses.put(PolicyStatus(path=announcement.path, accepted=offer.accepted,
-                                           active_policy=self.policy.name, reason=offer.reason))
+                                           active_policy=self.policy.next_name, reason=offer.reason))
 
 
 def run(settings: AgentSettings, stop: threading.Event) -> int:
     """Serve episode requests (and run ``autostart`` episodes) until ``stop``."""
     with open_bus(settings, "agent") as bus:
-        agent = Agent(settings, bus)
+        agent = Agent(settings, bus, stop)
         runs = bus.serve(RUN)
         watcher = threading.Thread(target=agent.watch_policies, args=(stop,), name="policies")
         watcher.start()
         declare_ready(bus, settings)
         log.info("agent ready (%s, %s)", agent.policy.name, settings.clock)
         try:
-            if settings.autostart:
-                bus.wait_alive(settings.require, settings.peer_timeout_s)
+            if settings.autostart and bus.wait_alive(settings.require, settings.peer_timeout_s, stop):
                 for _ in range(settings.autostart):
                     if stop.is_set():
                         break
-                    agent.run_episode(EpisodeRequest())
+                    try:
+                        agent.run_episode(EpisodeRequest())
+                    except EpisodeCancelledError as exc:
+                        log.info("%s", exc)
             if not (settings.autostart and settings.exit_when_done):
                 answer_requests(runs, agent.handle, stop)
         finally:

@@ -22,9 +22,19 @@ log = logging.getLogger(__name__)
 _PR_SET_PDEATHSIG = 1
 
 
-def _die_with_parent() -> None:  # runs in the child between fork and exec
+def _libc_prctl():
+    """libc's ``prctl``, looked up in the parent: the child, forked from a process that runs
+    Zenoh's threads, must not load libraries between fork and exec."""
     with contextlib.suppress(OSError, AttributeError):  # elsewhere the parent's own clean-up still applies
-        ctypes.CDLL(None, use_errno=True).prctl(_PR_SET_PDEATHSIG, signal.SIGTERM)
+        return ctypes.CDLL(None, use_errno=True).prctl
+    return None
+
+
+_PRCTL = _libc_prctl() if sys.platform.startswith("linux") else None
+
+
+def _die_with_parent() -> None:  # runs in the child between fork and exec
+    _PRCTL(_PR_SET_PDEATHSIG, int(signal.SIGTERM))
 
 
 class ChildExitedError(EtdeepcError):
@@ -57,7 +67,7 @@ class ProcessGroup:
         with (self.log_dir / f"{name}.log").open("w") as out:
             child = subprocess.Popen([sys.executable, "-m", module, *args], stdout=out, stderr=subprocess.STDOUT,
                                      stdin=subprocess.DEVNULL, cwd=cwd, start_new_session=True,
-                                     preexec_fn=_die_with_parent if sys.platform.startswith("linux") else None)
+                                     preexec_fn=_die_with_parent if _PRCTL is not None else None)
         self.children[name] = child
         log.debug("started %s (pid %d)", name, child.pid)
         return child
@@ -75,20 +85,28 @@ class ProcessGroup:
         return "\n".join(path.read_text(errors="replace").splitlines()[-lines:]) if path.exists() else ""
 
     def stop(self, name: str) -> int:
-        """SIGTERM, wait up to ``grace_s``, then SIGKILL; returns the exit status."""
-        child = self.children.pop(name)
-        if child.poll() is None:
-            child.send_signal(signal.SIGTERM)
-            try:
-                child.wait(self.grace_s)
-            except subprocess.TimeoutExpired:
-                log.warning("%s did not stop within %.0f s: killing it (its stacks are in %s)", name, self.grace_s,
-                            self.log_dir / f"{name}.log")
-                child.send_signal(signal.SIGUSR1)  # services dump every thread's stack on SIGUSR1
-                with contextlib.suppress(subprocess.TimeoutExpired):
-                    child.wait(0.5)
+        """SIGTERM, wait up to ``grace_s``, then SIGKILL; returns the exit status.
+
+        The child is forgotten only once it has ended: interrupted while waiting (a second Ctrl-C),
+        it is killed on the way out.
+        """
+        child = self.children[name]
+        try:
+            if child.poll() is None:
+                child.send_signal(signal.SIGTERM)
+                try:
+                    child.wait(self.grace_s)
+                except subprocess.TimeoutExpired:
+                    log.warning("%s did not stop within %.0f s: killing it (its stacks are in %s)", name,
+                                self.grace_s, self.log_dir / f"{name}.log")
+                    child.send_signal(signal.SIGUSR1)  # services dump every thread's stack on SIGUSR1
+                    with contextlib.suppress(subprocess.TimeoutExpired):
+                        child.wait(0.5)
+        finally:
+            if child.poll() is None:
                 child.kill()
                 child.wait()
+            del self.children[name]
         self.exit_codes[name] = child.returncode
         return child.returncode
 

@@ -22,6 +22,7 @@ from pydantic_settings import SettingsConfigDict
 from services.shell import ServiceSettings, declare_ready, serve_in_thread
 from shared.bus import Bus, Raw, Request, open_bus
 from shared.channels import FifoChannel
+from shared.errors import InputError
 from shared.messages import RecorderStatus, StatusRequest
 from shared.provenance import git_revision, versions
 from shared.recording import RecordingWriter
@@ -79,7 +80,9 @@ class Recorder:
 
 
 def run(settings: RecorderSettings, stop: threading.Event) -> int:
-    """Record until ``stop``, then drain the queue and finish the file."""
+    """Record until ``stop``, then drain the queue and finish the file (never over an existing one)."""
+    if settings.out.exists():
+        raise InputError("out", f"{settings.out} exists; the recorder does not overwrite a recording")
     with open_bus(settings, "recorder") as bus:
         recorder = Recorder(settings, bus)
         inbox: FifoChannel[Raw] = FifoChannel()

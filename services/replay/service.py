@@ -69,7 +69,8 @@ def run(settings: ReplaySettings, stop: threading.Event) -> int:
         publishers = {key: bus.raw_publisher(key) for key in dict.fromkeys(m.key for m in messages)}
         declare_ready(bus, settings)
         if settings.wait_for:
-            bus.wait_alive(settings.wait_for, settings.peer_timeout_s)
+            if not bus.wait_alive(settings.wait_for, settings.peer_timeout_s, stop):
+                return 0
             for key, publisher in publishers.items():  # the awaited services subscribe; let the routes settle
                 if not publisher.wait_for_subscribers(2.0):
                     log.warning("%s: no subscriber yet; its messages may go nowhere", key)

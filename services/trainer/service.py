@@ -25,6 +25,7 @@ from shared.policy_swap import sha256_of
 from shared.topics import POLICY, PROGRESS, SOLVE, TRAIN
 
 log = logging.getLogger(__name__)
+_REQUEST_FIELD = {"algo": "algorithm"}  # TrainConfig's names of TrainRequest's fields, where they differ
 
 
 class TrainerSettings(ServiceSettings):
@@ -52,6 +53,7 @@ class Trainer:
         self.threads: list[threading.Thread] = []
         self.cancel = threading.Event()
         self.lock = threading.Lock()
+        self.jobs = 0
 
     def handle(self, request: Request[TrainRequest, TrainAccepted]) -> None:
         """Validate the job, answer with its id, start it."""
@@ -62,13 +64,16 @@ class Trainer:
             config = TrainConfig(algo=job.algorithm, rho=job.rho, seed=job.seed, steps=job.steps)
         except ValidationError as exc:
             first = exc.errors()[0]
-            request.fail("input", first["msg"], ".".join(str(p) for p in first["loc"]))
+            field = ".".join(str(p) for p in first["loc"])
+            request.fail("input", first["msg"], _REQUEST_FIELD.get(field, field))
             return
         with self.lock:
             if len(self.running) >= self.settings.max_jobs:
                 request.fail("busy", f"{len(self.running)} job(s) running: {', '.join(sorted(self.running))}")
                 return
-            job_id = f"{config.algo}-rho{config.rho:g}-seed{config.seed}-{time.strftime('%Y%m%dT%H%M%S')}"
+            self.jobs += 1
+            job_id = (f"{config.algo}-rho{config.rho:g}-seed{config.seed}-{time.strftime('%Y%m%dT%H%M%S')}"
+                      f"-{self.jobs}")
             self.running.add(job_id)
         out_dir = self.settings.out_dir / job_id
         request.reply(TrainAccepted(job_id=job_id, out_dir=str(out_dir)))
@@ -86,7 +91,12 @@ class Trainer:
                 raise JobCancelledError(f"job {job_id} cancelled at step {done}: the trainer is stopping")
             self.progress.put(TrainProgress(job_id=job_id, step=done, total_steps=total))
 
-        solve = RemoteSolve(self.solver.call, self.settings.horizon) if job.remote_solver else None
+        def call_solver(request: SolveRequest) -> SolveReply:
+            if self.cancel.is_set():  # with the solver gone too, every step would wait out the deadline
+                raise JobCancelledError(f"job {job_id} cancelled: the trainer is stopping")
+            return self.solver.call(request)
+
+        solve = RemoteSolve(call_solver, self.settings.horizon) if job.remote_solver else None
         log.info("job %s: %s rho %g seed %d, %d steps%s", job_id, config.algo, config.rho, config.seed,
                  config.steps, " (remote solver)" if solve else "")
         try:

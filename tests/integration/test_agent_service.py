@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import threading
+import time
 
 import pytest
 
@@ -133,3 +134,27 @@ def test_stale_or_foreign_poses_do_not_confuse_lockstep(services, bus: Bus, bus_
             tips.put(TipPose(episode=1, step=step, x_mm=50.0, y_mm=50.0, z_mm=-50.0))
         summary = bus.client(RUN, 60).call(EpisodeRequest(steps=20, seed=1))
     assert summary.steps == 20 and summary.solve_failures == 0 and summary.rmse_full_mm < 40
+
+
+def test_a_stop_request_ends_a_running_episode_at_the_next_step(services, bus: Bus, bus_config):
+    services(run_plant, settings_for(PlantSettings, bus_config), "plant")
+    services(run_mocap, settings_for(MocapSettings, bus_config), "mocap")
+    agent = services(run_agent, settings_for(AgentSettings, bus_config, solve_deadline_s=0.2), "agent")
+    bus.wait_alive(["plant", "mocap", "agent"], 30)
+    decisions = bus.fifo(DECISION)
+    outcome: dict[str, Exception] = {}
+
+    def run() -> None:
+        try:
+            bus.client(RUN, 60).call(EpisodeRequest(steps=1000))  # without a solver: 0.2 s per step
+        except RemoteError as exc:
+            outcome["error"] = exc
+
+    caller = threading.Thread(target=run)
+    caller.start()
+    assert decisions.recv(10) is not None  # the episode runs
+    start = time.monotonic()
+    assert agent.stop(5) == 0
+    assert time.monotonic() - start < 2.0
+    caller.join(5)
+    assert outcome["error"].reply.kind == "cancelled" and "the agent is stopping" in outcome["error"].reply.message

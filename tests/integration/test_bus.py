@@ -133,7 +133,28 @@ def test_malformed_request_gets_a_typed_error_reply(bus: Bus, bus_config) -> Non
         reply = next(iter(replies))
     assert reply.err is not None
     error = m.ErrorReply.model_validate_json(reply.err.payload.to_bytes())
-    assert error.kind == "invalid_request" and "u_ini_steps" in error.message
+    assert error.kind == "invalid_request" and "u_ini_steps" in error.message and error.field == "request_id"
+
+
+def test_a_handler_failing_after_its_reply_does_not_stop_the_server(bus: Bus, bus_config) -> None:
+    import threading
+
+    from services.shell import serve_in_thread
+    from shared.topics import RUN
+
+    def handle(request) -> None:
+        request.reply(EXAMPLES[m.EpisodeSummary])
+        raise ValueError("after the reply")
+
+    stop = threading.Event()
+    thread = serve_in_thread(bus.serve(RUN), handle, stop)
+    with Bus(bus_config, "plant") as other:
+        client = other.client(RUN, 5)
+        assert client.wait_for_server(5)
+        assert [client.call(m.EpisodeRequest(steps=k)).steps for k in (1, 2)] == [200, 200]
+    assert thread.is_alive()
+    stop.set()
+    thread.join(5)
 
 
 def test_query_without_server_times_out_and_error_reply_raises(bus: Bus) -> None:

@@ -5,12 +5,14 @@ from __future__ import annotations
 
 import importlib.util
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
 
 import pytest
 
+from services.cli.up import free_endpoint
 from shared.bus import Bus, zenoh_config
 from shared.bus_config import BusConfig
 from shared.topics import SERVICES
@@ -38,7 +40,7 @@ def test_compose_file_validates(profile):
     assert done.returncode == 0, done.stderr
     services = json.loads(done.stdout)["services"]
     assert services["router"]["image"].startswith("eclipse/zenoh:")
-    assert "healthcheck" in services["router"]
+    assert services["router"]["healthcheck"]["test"][-1].endswith("/@/*/router")  # reaches no service
     ours = {name: spec for name, spec in services.items() if name != "router"}
     assert all(spec["image"] == "etdeepc:0.1.0" and spec["build"]["dockerfile"] == "deploy/Dockerfile"
                for spec in ours.values())
@@ -48,6 +50,8 @@ def test_compose_file_validates(profile):
     assert set(ours) == expected
     if profile:
         assert services["recorder"]["stop_grace_period"] == "30s"
+    if profile == "hw":  # the serial bridge and the NatNet reader exit with status 2 until they are built
+        assert services["plant-hw"]["restart"] == services["mocap-hw"]["restart"] == "no"
 
 
 def test_compose_rejects_a_broken_file(tmp_path):
@@ -80,6 +84,14 @@ def test_a_zenoh_config_file_with_explicit_overrides_reaches_the_router(endpoint
         agent.wait_alive(["plant"], 10)
 
 
+def test_the_router_config_answers_the_healthcheck_query_from_its_admin_space():
+    config = BusConfig(zenoh_config=ROOT / "deploy" / "zenoh" / "router.json5", mode="router",
+                       listen=[free_endpoint()])
+    with Bus(config, "router") as router:
+        keys = [str(reply.ok.key_expr) for reply in router.session.get("@/*/router", timeout=5) if reply.ok]
+    assert len(keys) == 1 and keys[0].endswith("/router")
+
+
 def test_dockerfile_installs_the_project_and_runs_services():
     text = (ROOT / "deploy" / "Dockerfile").read_text()
     assert "FROM python:3.11" in text and "pip install" in text and 'ENTRYPOINT ["python", "-m"]' in text
@@ -97,6 +109,19 @@ def test_invalid_settings_exit_with_status_2():
     done = subprocess.run([sys.executable, "-m", "services.plant", "--rate-hz", "-4"], cwd=ROOT,
                           capture_output=True, text=True, timeout=60)
     assert done.returncode == 2 and "rate_hz" in done.stderr
+    env = os.environ | {"ETDEEPC_AGENT_CONNECT": "tcp/10.0.0.1:7447"}  # a list setting that is not JSON
+    done = subprocess.run([sys.executable, "-m", "services.agent"], cwd=ROOT, env=env, capture_output=True,
+                          text=True, timeout=60)
+    assert done.returncode == 2 and "invalid settings" in done.stderr and "connect" in done.stderr
+
+
+def test_the_recorder_never_overwrites_a_recording(tmp_path):
+    taken = tmp_path / "r.mcap"
+    taken.write_bytes(b"an earlier recording")
+    done = subprocess.run([sys.executable, "-m", "services.recorder", "--out", str(taken)], cwd=ROOT,
+                          capture_output=True, text=True, timeout=60)
+    assert done.returncode == 2 and "does not overwrite" in done.stderr
+    assert taken.read_bytes() == b"an earlier recording"
 
 
 def test_alive_command_for_healthchecks(endpoint):

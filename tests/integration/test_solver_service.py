@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import threading
 import time
 
 import numpy as np
@@ -10,7 +11,7 @@ import pytest
 from services.solver.service import SolverSettings
 from services.solver.service import run as run_solver
 from shared.codec import RemoteError
-from shared.messages import SolveRequest
+from shared.messages import SolveReply, SolveRequest
 from shared.references import circle, preview
 from shared.topics import SOLVE
 from shared.wire import solve_request
@@ -64,3 +65,36 @@ def test_two_replicas_serve_one_key(services, solver, bus, bus_config, dataset_f
     assert np.array_equal(replies[0].u_steps, replies[1].u_steps)  # stateless: same data, same answer
     b.stop()
     assert solver.call(request).solver_id == "solver-a"  # the other replica keeps the key served
+
+
+def test_the_first_replica_to_answer_wins(bus, params):
+    """A slow replica on the key does not hold back the fast one's reply."""
+    u_ini, y_ini, ref = instance(params)
+    stop = threading.Event()
+
+    def replica(name: str, delay_s: float) -> threading.Thread:
+        server = bus.serve(SOLVE)
+
+        def answer() -> None:
+            while not stop.is_set():
+                if (request := server.next(0.05)) is not None:
+                    time.sleep(delay_s)
+                    request.reply(SolveReply(request_id=request.message.request_id, u_steps=ref.tolist(),
+                                             y_mm=ref.tolist(), active_bounds=0, backend="stub", iterations=0,
+                                             solve_time_s=delay_s, solver_id=name))
+        thread = threading.Thread(target=answer, daemon=True)
+        thread.start()
+        return thread
+
+    threads = [replica("slow", 1.5), replica("fast", 0.0)]
+    client = bus.client(SOLVE, 3)
+    assert client.wait_for_server(5)
+    try:
+        for k in range(2):
+            start = time.monotonic()
+            reply = client.call(solve_request(u_ini, y_ini, ref, request_id=k))
+            assert reply.solver_id == "fast" and time.monotonic() - start < 1.0
+    finally:
+        stop.set()
+        for thread in threads:
+            thread.join(5)

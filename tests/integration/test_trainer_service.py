@@ -27,7 +27,7 @@ def test_training_job_announces_a_policy_the_running_agent_switches_to(services,
     train = bus.client(TRAIN, 30)
     with pytest.raises(RemoteError) as info:
         train.call(TrainRequest(algorithm="sac", steps=100))
-    assert info.value.reply.kind == "input" and info.value.reply.field == "algo"
+    assert info.value.reply.kind == "input" and info.value.reply.field == "algorithm"
     accepted = train.call(TrainRequest(algorithm="ppo", rho=0.5, seed=0, steps=200, remote_solver=True))
     with pytest.raises(RemoteError) as info:
         train.call(TrainRequest(algorithm="dqn", steps=200))

@@ -6,6 +6,7 @@ import json
 
 import numpy as np
 import pytest
+from pydantic import ValidationError
 
 from shared import messages as m
 from shared.bus_config import BusConfig, router_config
@@ -78,6 +79,13 @@ def test_floats_survive_the_wire_bit_for_bit():
     assert np.array_equal(np.asarray(back.u_ini_steps), values)
 
 
+def test_a_non_finite_number_never_goes_out():
+    with pytest.raises(ValidationError, match="finite"):
+        m.TipPose(x_mm=float("nan"), y_mm=0.0, z_mm=-93.0)
+    with pytest.raises(ValidationError, match="finite"):
+        m.ArmCommand(step=0, motor_steps=(0.0, float("inf"), 0.0))
+
+
 def test_summary_uses_the_evaluate_key_return():
     summary = m.EpisodeSummary(policy="periodic", reference="circle", seed=0, rho=0.5, clock="lockstep", steps=1,
                                rmse_mm=0.1, rmse_full_mm=0.2, trigger_rate=1.0, decision_time_s=0.0, return_=-1.5,
@@ -92,6 +100,8 @@ def test_summary_uses_the_evaluate_key_return():
     (b'{"x_mm": 1, "y_mm": 2, "z_mm": 3, "colour": "red"}', None, "colour"),
     (b'{"x_mm": 1, "y_mm": 2, "z_mm": 3}', "application/json;ArmCommand", "payload is a ArmCommand"),
     (b'{"x_mm": 1, "y_mm": 2, "z_mm": 3, "version": 2}', None, "version"),
+    (b'{"x_mm": NaN, "y_mm": 2, "z_mm": 3}', None, "x_mm: Input should be a finite number"),
+    (b'{"x_mm": 1, "y_mm": 1e999, "z_mm": 3}', None, "y_mm: Input should be a finite number"),
 ])
 def test_bad_payloads_raise_message_error(payload, encoding, match):
     with pytest.raises(MessageError, match=match):
@@ -115,8 +125,10 @@ def test_a_router_does_not_dial_the_client_default():
 
 def test_with_a_config_file_only_explicit_options_override_it(tmp_path):
     config = BusConfig(zenoh_config=tmp_path / "c.json5", connect=["tcp/router:7447"])
-    assert set(config.zenoh_entries()) == {"connect/endpoints", "connect/timeout_ms"}
+    assert set(config.zenoh_entries()) == {"connect/endpoints"}  # the file's connect timeout stays
     assert config.bus_config().model_fields_set == {"zenoh_config", "connect"}
+    timeout = BusConfig(zenoh_config=tmp_path / "c.json5", connect_timeout_s=3).zenoh_entries()
+    assert timeout == {"connect/timeout_ms": "3000"}
 
 
 def test_io_threads_hand_zenohs_runtimes_but_sending_to_one_pool():

@@ -13,7 +13,7 @@ from shared.errors import InputError, SolverError
 from shared.messages import ArmCommand, ArmState, ErrorReply, ResetRequest, SolveRequest, TipPose
 from shared.policy_swap import SwitchablePolicy, sha256_of
 from shared.references import circle, preview
-from shared.remote_plant import LockstepLink, PlantPorts, PlantTimeoutError, WallClockLink
+from shared.remote_plant import EpisodeCancelledError, LockstepLink, PlantPorts, PlantTimeoutError, WallClockLink
 from shared.remote_solve import RemoteSolve, answer
 from shared.trigger.policies import PeriodicPolicy, ThresholdPolicy
 
@@ -129,12 +129,35 @@ def test_wall_clock_link_keeps_time_and_holds_the_last_pose():
     with pytest.raises(InputError, match="settle_s"):
         WallClockLink(Wire().ports(), episode=2, rate_hz=4.0, pose_timeout_s=0.1, settle_s=0.3)
     wire = Wire(answer_steps={0})
-    link = WallClockLink(wire.ports(), episode=2, rate_hz=4.0, pose_timeout_s=0.1, clock=lambda: now[0], sleep=sleep)
+    link = WallClockLink(wire.ports(), episode=2, rate_hz=4.0, pose_timeout_s=0.6, clock=lambda: now[0], sleep=sleep)
     link.reset(0)
     first = link.step(np.zeros(3))
     held = link.step(np.zeros(3))
     assert sleeps == pytest.approx([0.1, 0.15, 0.1, 0.15])  # settle, then the rest of the 4 Hz period
     assert first.fresh and not held.fresh and np.array_equal(first.tip_mm, held.tip_mm)
+    link.step(np.zeros(3))  # 0.5 s since the last pose: still held
+    with pytest.raises(PlantTimeoutError, match="in the last 0.6 s"):  # 0.75 s: the plant is taken for dead
+        link.step(np.zeros(3))
+
+
+@pytest.mark.parametrize("clock", ["lockstep", "wallclock"])
+def test_a_stop_request_cancels_the_episode_at_the_next_step(controller, clock):
+    from shared.agent_episode import AgentPorts, EpisodePlan, run_remote_episode
+
+    wire, stop = Wire(), threading.Event()
+
+    def send(command: ArmCommand) -> None:
+        if command.step == 2:
+            stop.set()
+        wire.send(command)
+
+    ports = AgentPorts(plant=PlantPorts(wire.reset, send, wire.wait_pose),
+                       solve=lambda request: answer(controller.solver, request, "here"),
+                       publish_decision=lambda _decision: None)
+    plan = EpisodePlan(steps=50, clock=clock, rate_hz=100.0, settle_s=0.0)
+    with pytest.raises(EpisodeCancelledError, match="before step 3"):
+        run_remote_episode(ports, PeriodicPolicy(), plan, episode=2, stop=stop)
+    assert [c.step for c in wire.sent] == [0, 1, 2]
 
 
 def test_switchable_policy_validates_before_it_swaps(tmp_path):
@@ -153,8 +176,31 @@ def test_switchable_policy_validates_before_it_swaps(tmp_path):
     assert "not a policy" in policy.offer(str(bad)).reason
     assert policy.name == "periodic" and policy.propose(np.zeros(6)) is True
     assert policy.offer(str(good), sha256_of(good)).accepted
-    assert policy.name == "periodic"  # the swap waits for the next step
+    assert policy.name == "periodic" and policy.next_name == "threshold:1e+09"  # the swap waits for the next step
     assert policy.propose(np.ones(6)) is False and policy.name == "threshold:1e+09"
+
+
+def test_a_swapped_in_policy_starts_from_the_episode_seed(tmp_path):
+    class Seeded:
+        name = "seeded"
+
+        def __init__(self) -> None:
+            self.seeds: list[int | None] = []
+
+        def reset(self, seed: int | None) -> None:
+            self.seeds.append(seed)
+
+        def propose(self, observation: np.ndarray) -> bool:
+            return True
+
+    new, file = Seeded(), tmp_path / "new.zip"
+    file.write_bytes(b"weights")
+    policy = SwitchablePolicy(PeriodicPolicy(), lambda path: new)
+    policy.reset(7)
+    policy.propose(np.zeros(6))
+    assert policy.offer(str(file)).accepted and new.seeds == []
+    policy.propose(np.zeros(6))
+    assert policy.name == "seeded" and new.seeds == [7]
 
 
 def test_latest_channel_keeps_only_the_newest():
