@@ -123,9 +123,10 @@ class TriggerDecision(Message):
 
 
 class EpisodeRequest(Message):
-    """Run one episode (``agent/run``); unset fields take the agent's settings."""
+    """Run one episode (``agent/run``); unset fields take the agent's settings (the policy: the one in use)."""
 
-    policy: str | None = Field(None, description="periodic | threshold:<mm> | <policy file>")
+    policy: str | None = Field(None, description="periodic | threshold:<mm> | <policy file>; the agent keeps "
+                               "using it afterwards, as it does a policy the trainer announces")
     reference: str | None = Field(None, description="circle | multistep | file:<path.csv>")
     steps: int | None = Field(None, ge=1)
     seed: int | None = None

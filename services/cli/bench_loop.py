@@ -17,6 +17,7 @@ import os
 import tempfile
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -60,12 +61,14 @@ class TwinStandIn:
         self.published_at[step] = time.perf_counter()
         self.poses.put(pose)
 
-    def serve(self, steps: int, stop: threading.Event) -> None:
-        """Answer ``steps`` commands (the round trip is timed from pose t-1 to command t)."""
+    def serve(self, steps: int, stop: threading.Event, check: Callable[[], None]) -> None:
+        """Answer ``steps`` commands (the round trip is timed from pose t-1 to command t); ``check``
+        runs whenever no command came for 0.2 s (it raises when a child process has died)."""
         for _ in range(steps):
             command = None
             while command is None and not stop.is_set():
-                command = self.commands.recv(0.2)
+                if (command := self.commands.recv(0.2)) is None:
+                    check()
             if command is None:
                 return
             arrived = time.perf_counter()
@@ -123,8 +126,10 @@ def run_once(steps: int, policy: str, backend: str, mode: str) -> tuple[np.ndarr
 
             episode = threading.Thread(target=run, daemon=True)
             episode.start()
-            twin.serve(steps, stop)
+            twin.serve(steps, stop, group.check)
             episode.join(60)
+            if episode.is_alive():
+                result.setdefault("error", TimeoutError("no episode summary within 60 s of the last command"))
             stop.set()
             resets.join()
             solved = twin.solved(steps) if "error" not in result else None

@@ -59,6 +59,8 @@ def cmd_figures(args: argparse.Namespace) -> int:
     params = ArmParams()
     ppo = {rho: load_policy(d / "policy.zip") for (algo, rho, seed), d in sorted(runs.items())
            if algo == "ppo" and seed == args.seed}
+    if args.compare_rho is not None and args.compare_rho not in ppo:  # before any figure is made
+        raise InputError("compare_rho", f"no PPO run with rho={args.compare_rho:g} (have {sorted(ppo)})")
     out = Path(args.out)
     written = []
     for name, reference, plot in (("fig3_rho_effect.png", circle(params), rl_plots.rho_effect),
@@ -73,8 +75,6 @@ def cmd_figures(args: argparse.Namespace) -> int:
             curves.setdefault(algo, {}).setdefault(rho, []).append(directory / "curve.csv")
     written.append(rl_plots.training_curves(curves, out / "training_curves.png"))
     rho = args.compare_rho if args.compare_rho is not None else max(ppo)
-    if rho not in ppo:
-        raise InputError("compare_rho", f"no PPO run with rho={rho:g} (have {sorted(ppo)})")
     reference = circle(params)
     learned = [twin_episode(controller, ppo[rho], reference, s, rho).metrics() for s in seeds]
     rate = float(np.mean([m["trigger_rate"] for m in learned]))

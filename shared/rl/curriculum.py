@@ -20,6 +20,9 @@ from shared.rl.config import CurriculumConfig, ReferenceConfig
 # test seeds. (theta deg, period samples, sense, phase deg)
 VALIDATION_CIRCLES = {"circle_35deg_reversed": (35.0, 120, -1.0, 90.0), "circle_50deg": (50.0, 160, 1.0, 200.0)}
 VALIDATION_SEED_BASE = 10_000
+# Normalisation's calibration circle: neither the test circle nor a validation one, with the test
+# circle's period, so that the 144-step window spans one period (theta deg, period, sense, phase deg).
+CALIBRATION_CIRCLE = (40.0, 144, -1.0, 45.0)
 
 
 def random_circle(rng: np.random.Generator, config: CurriculumConfig, params: ArmParams, steps: int) -> np.ndarray:
@@ -56,11 +59,17 @@ def sample_reference(rng: np.random.Generator, config: ReferenceConfig, params: 
     return random_holds(rng, config.curriculum, params, steps)
 
 
+def _circle(params: ArmParams, steps: int, theta_deg: float, period: int, sense: float,
+            phase_deg: float) -> np.ndarray:
+    direction = math.radians(phase_deg) + sense * 2.0 * math.pi * np.arange(steps) / period
+    return tips_from_poses(np.full(steps, math.radians(theta_deg)), direction, params)
+
+
+def calibration_reference(params: ArmParams, steps: int) -> np.ndarray:
+    """(steps, 3) mm: the circle normalisation calibrates on (never the test circle)."""
+    return _circle(params, steps, *CALIBRATION_CIRCLE)
+
+
 def validation_references(params: ArmParams, steps: int) -> dict[str, np.ndarray]:
     """Named validation references for checkpoint selection (never the test circle)."""
-    k = np.arange(steps)
-    found = {}
-    for name, (theta_deg, period, sense, phase_deg) in VALIDATION_CIRCLES.items():
-        direction = math.radians(phase_deg) + sense * 2.0 * math.pi * k / period
-        found[name] = tips_from_poses(np.full(steps, math.radians(theta_deg)), direction, params)
-    return found
+    return {name: _circle(params, steps, *circle) for name, circle in VALIDATION_CIRCLES.items()}

@@ -12,7 +12,8 @@ from shared.arm.twin import SimArm
 from shared.controller import Controller
 from shared.episode import run_episode
 from shared.metrics import RMSE_WINDOW
-from shared.references import circle
+from shared.references import EPISODE_STEPS
+from shared.rl.curriculum import calibration_reference
 from shared.trigger.policies import PeriodicPolicy
 
 CALIBRATION_SEED = 20_000  # noise seed of calibration episodes, apart from test and validation seeds
@@ -44,9 +45,13 @@ class Scales:
 
 def calibrate(controller: Controller, weight: float, effects: NonIdealEffects | None = None,
               params: ArmParams | None = None, seed: int = CALIBRATION_SEED) -> Scales:
-    """Run periodic DeePC on the paper's circle in the domain ``effects`` and measure its scales."""
+    """Run periodic DeePC on the calibration circle in the domain ``effects`` and measure its scales.
+
+    The calibration circle (:data:`shared.rl.curriculum.CALIBRATION_CIRCLE`) is not the test
+    circle, so nothing the scales shape (observation, reward, validation score) has seen it.
+    """
     params = params or ArmParams()
-    reference = circle(params)
+    reference = calibration_reference(params, EPISODE_STEPS)
     log = run_episode(SimArm(params, effects, seed=seed), controller.loop(), PeriodicPolicy(), reference,
                       rho=0.0, seed=seed)
     error = reference - np.asarray(log.y_mm)

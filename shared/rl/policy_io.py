@@ -78,8 +78,18 @@ def load_model(path: Path):
 
 
 def scales_of(meta: dict[str, Any]) -> Scales | None:
-    """Nominal observation scales stored with a normalised policy."""
-    return None if meta.get("scales") is None else Scales(**meta["scales"])
+    """Nominal observation scales stored with a normalised policy; :class:`InputError` for malformed ones."""
+    raw = meta.get("scales")
+    if raw is None:
+        return None
+    try:
+        scales = Scales(**raw)
+        values = np.array([scales.error_mm, scales.delta_mm, scales.stage_cost], dtype=float)
+    except (TypeError, ValueError) as exc:
+        raise InputError("scales", f"malformed observation scales {raw!r} ({exc})") from None
+    if not (np.all(np.isfinite(values)) and np.all(values > 0)):
+        raise InputError("scales", f"observation scales must be finite and > 0, got {raw!r}")
+    return scales
 
 
 def greedy_act(model, scales: Scales | None = None, clip: float = 10.0) -> Callable[[np.ndarray], int]:
@@ -194,4 +204,7 @@ def load_policy(path: Path) -> LearnedPolicy:
     model, meta = load_model(path)
     path = Path(path)
     label = path.parent.name if path.stem in ("policy", "final") and path.parent.name else path.stem
-    return learned(model, meta, f"{meta['algo']}:{label}")
+    try:
+        return learned(model, meta, f"{meta['algo']}:{label}")
+    except InputError as exc:
+        raise InputError(str(path), str(exc)) from None

@@ -27,6 +27,7 @@ import torch as th
 from pydantic import BaseModel, ConfigDict, Field
 from stable_baselines3.common.callbacks import CallbackList
 
+from shared.errors import InputError
 from shared.provenance import provenance
 from shared.rl.agents import Algo, hyperparameters, make_model
 from shared.rl.callbacks import CurveRecorder, PhaseTimer, ProgressReporter, TimedEnv, Timings
@@ -127,6 +128,8 @@ def run_training(config: TrainConfig, out_dir: Path, on_progress: Callable[[int,
         timings: filled with where the wall time went (env, rollouts, updates, validation).
     """
     out_dir = Path(out_dir)
+    if out_dir.exists() and not out_dir.is_dir():
+        raise InputError("out", f"{out_dir} is a file, not a directory")
     out_dir.mkdir(parents=True, exist_ok=True)
     timings = timings if timings is not None else Timings()
     th.set_num_threads(config.torch_threads)

@@ -123,6 +123,27 @@ def test_incompatible_or_foreign_policy_files_are_named(tmp_path, capsys) -> Non
     err = capsys.readouterr().err.strip()
     assert str(foreign) in err and len(err.splitlines()) == 1
 
+    class Shaped(gym.Env):  # the trigger MDP's spaces, nothing else
+        observation_space = gym.spaces.Box(-np.inf, np.inf, (6,), np.float32)
+        action_space = gym.spaces.Discrete(2)
+
+    shaped = PPO("MlpPolicy", Shaped(), n_steps=64, batch_size=64, device="cpu")
+    for scales in ({"foo": 1.0}, {"error_mm": "a", "delta_mm": 1.0, "stage_cost": 1.0},
+                   {"error_mm": 0.0, "delta_mm": 1.0, "stage_cost": 1.0}):
+        damaged = save_policy(shaped, tmp_path / "damaged.zip", {"algo": "ppo", "scales": scales})
+        with pytest.raises(InputError, match="scales") as info:
+            load_policy(damaged)
+        assert info.value.field == str(damaged)
+
+
+def test_an_output_path_that_is_a_file_is_named(tmp_path, capsys) -> None:
+    taken = tmp_path / "taken"
+    taken.write_text("")
+    assert main(["train", "--algo", "ppo", "--rho", "1", "--steps", "200", "--out", str(taken)]) == 2
+    assert "is a file, not a directory" in capsys.readouterr().err
+    assert main(["sweep", "--algos", "ppo", "--rhos", "1", "--seeds", "0", "--out", str(taken)]) == 2
+    assert "is a file, not a directory" in capsys.readouterr().err
+
 
 def test_normalised_randomised_curriculum_run_applies_its_scales_when_loaded(tmp_path) -> None:
     config = TrainConfig(algo="ppo", rho=1.0, steps=400, selection="last", reference={"kind": "curriculum"},
