@@ -98,7 +98,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     targets = bench.add_subparsers(dest="target", required=True, metavar="TARGET")
     p = targets.add_parser("solver", help="QP backends: speed and exactness", description=cmd_bench_solver.__doc__)
     p.add_argument("--clarabel-instances", type=int, default=60,
-                   help="instances per kind solved by clarabel (it takes ~0.3 s each; default 60)")
+                   help="instances per kind solved by clarabel (it takes ~0.4 s each; default 60)")
     p.add_argument("--json", action="store_true", help="print one JSON object on the last line")
     add_controller_options(p, backend=False)
     p.set_defaults(func=cmd_bench_solver)

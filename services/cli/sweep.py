@@ -192,7 +192,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--seeds", default="0-4", help="training seeds, e.g. 0-4 (default 0-4)")
     p.add_argument("--eval-seeds", default="0-4", help="noise seeds of the test episodes (default 0-4)")
     p.add_argument("--clarabel-seeds", default="0-4",
-                   help="noise seeds of periodic DeePC timed with Clarabel (~1 min each), or none (default 0-4)")
+                   help="noise seeds of periodic DeePC timed with Clarabel (~1.5 min each), or none (default 0-4)")
     p.add_argument("--jobs", type=int, default=2, help="parallel worker processes (default 2)")
     p.add_argument("--out", type=Path, default=Path("results"), help="output directory (default results)")
     add_train_options(p)

@@ -91,7 +91,7 @@ class RandomisationConfig(_Frozen):
 class NormalisationConfig(_Frozen):
     """Optional scaling that makes rho mean the same in every domain (off for Table I).
 
-    When enabled, a periodic-DeePC calibration episode on the paper's circle measures, in the
+    When enabled, a periodic-DeePC calibration episode on the calibration circle (not the test circle) measures, in the
     episode's domain, the RMS tracking error sigma_e and error change sigma_de (mm, pooled over
     axes) and the mean stage cost c = mean ||e||^2_W over the last 144 steps. The observation
     becomes clip([e / sigma_e, de / sigma_de], +-clip) and the reward

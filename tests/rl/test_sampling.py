@@ -34,18 +34,24 @@ def test_sampling_is_reproducible_per_episode_seed(a2c):
     assert 0 < sum(first) < len(first)  # a fresh policy is near 50/50: sampling gives both actions
 
 
-def test_sampled_rate_follows_the_tempered_softmax(a2c):
+def test_sampled_rate_follows_the_tempered_softmax(small_controller):
     import torch as th
 
-    actor = NetworkActor(a2c, temperature=0.5)
-    obs = np.zeros(6)
+    env = SoftArmTriggerEnv({"rho": 1.0}, controller=small_controller)
+    model = make_model("a2c", env, hyperparameters("a2c"), seed=4)
     with th.no_grad():
-        logits = a2c.policy.action_net(a2c.policy.mlp_extractor.forward_actor(th.zeros(1, 6)))[0].numpy()
-    p_one = 1.0 / (1.0 + np.exp((logits[0] - logits[1]) / 0.5))
-    draws = [actor.act(obs) for _ in range(4000)]
-    assert np.mean(draws) == pytest.approx(p_one, abs=0.03)
-    greedy = learned(a2c, {}, "a2c")
-    assert all(greedy.propose(obs) == int(p_one > 0.5) for _ in range(10))
+        model.policy.action_net.bias.copy_(th.tensor([0.0, 0.8]))  # logits differ by ~0.8 at zero error
+        logits = model.policy.action_net(model.policy.mlp_extractor.forward_actor(th.zeros(1, 6)))[0].numpy()
+
+    def p_one(temperature: float) -> float:
+        return float(1.0 / (1.0 + np.exp((logits[0] - logits[1]) / temperature)))
+
+    assert p_one(0.5) - p_one(1.0) > 0.1  # the temperature matters at this state
+    actor, obs = NetworkActor(model, temperature=0.5), np.zeros(6)
+    rate = np.mean([actor.act(obs) for _ in range(4000)])
+    assert rate == pytest.approx(p_one(0.5), abs=0.03)
+    greedy = learned(model, {}, "a2c")
+    assert all(greedy.propose(obs) == int(p_one(0.5) > 0.5) for _ in range(10))
 
 
 def test_sampling_needs_a_positive_temperature(a2c):

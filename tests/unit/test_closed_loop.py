@@ -89,11 +89,10 @@ def test_solver_absent_from_the_start_holds_the_rest_pose(controller, params):
     assert log.failures == 10 and log.reasons == ["empty"] * 10  # no plan ever arrived
 
 
-@pytest.mark.parametrize("backend", ["fast", "clarabel"])
-def test_closed_loop_is_the_same_with_either_backend(backend, small_dataset, small_config, params):
+def test_closed_loop_is_the_same_with_either_backend(small_dataset, small_config, params):
     ref = circle(params, 40)
     fast = build_controller(small_dataset, small_config, "fast")
-    other = build_controller(small_dataset, small_config, backend)
+    other = build_controller(small_dataset, small_config, "clarabel")
     a, b = _run(fast, PeriodicPolicy(), ref), _run(other, PeriodicPolicy(), ref)
     commands_a, commands_b = np.array(a.commands), np.array(b.commands)
     # Plans can differ by a fraction of a step in flat directions of the cost; rounding then

@@ -69,10 +69,12 @@ def test_a_service_holds_the_request_while_it_runs(tmp_path, monkeypatch, keep_s
     assert seen == [struct.pack("=i", 0)]
 
 
-def test_a_service_that_cannot_make_the_request_exits_naming_the_device(tmp_path, monkeypatch, caplog,
+def test_a_service_that_cannot_make_the_request_exits_naming_the_device(tmp_path, monkeypatch, caplog, capfd,
                                                                         keep_signal_handlers):
     monkeypatch.setattr(cpu_latency, "DEVICE", tmp_path / "absent")
     with caplog.at_level(logging.ERROR):
         assert main(_Settings, lambda settings, stop: 0, ["--cpu-latency-us", "0"]) == 2
     assert "absent" in caplog.text
-    assert main(_Settings, lambda settings, stop: 0, ["--cpu-latency-us", "-3"]) == 2  # rejected by the settings
+    capfd.readouterr()
+    assert main(_Settings, lambda settings, stop: 0, ["--cpu-latency-us", "-3"]) == 2
+    assert "invalid settings" in capfd.readouterr().err  # rejected by the settings, before any device

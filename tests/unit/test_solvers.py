@@ -66,8 +66,8 @@ def test_active_set_warm_start_reuses_the_previous_active_set(controller, params
     assert again.iterations < first.iterations
 
 
-@pytest.mark.parametrize("backend", ["fast", "clarabel"])
-def test_backends_agree_on_a_small_problem(backend, small_dataset, small_config, params):
+def test_backends_agree_on_a_small_problem(small_dataset, small_config, params):
+    backend = "clarabel"
     ctrl = build_controller(small_dataset, small_config, backend)
     fast = build_controller(small_dataset, small_config, "fast").solver
     u_ini, y_ini = np.zeros((4, 3)), np.tile([0.0, 0.0, -93.0], (4, 1))

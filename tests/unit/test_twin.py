@@ -50,8 +50,10 @@ def _quiet(**effects) -> SimArm:
 
 def test_effects_off_by_default_reproduce_the_ideal_twin():
     assert not NonIdealEffects().active
-    ideal, explicit = _quiet(), SimArm(ArmParams(noise_std_mm=0.0), NonIdealEffects(), seed=0)
-    assert np.array_equal(ideal.step(COMMAND).tip_mm, explicit.step(COMMAND).tip_mm)
+    default = SimArm(ArmParams(noise_std_mm=0.0), seed=0)  # no effects given
+    statics = SimArm(ArmParams(noise_std_mm=0.0), seed=0)  # its static tendon model alone
+    for _ in range(3):  # no lag, rate limit, backlash, offset or latency: the commanded pose at once
+        assert np.array_equal(default.step(COMMAND).tip_mm, statics.true_tip(COMMAND)[0])
 
 
 def test_rate_limit_caps_the_motion_per_sample():
