@@ -31,7 +31,7 @@ class BusConfig(BaseModel):
     options given explicitly (command line, environment, constructor) override it.
     """
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
     mode: Literal["client", "peer", "router"] = Field("client", description="Zenoh session mode")
     connect: list[str] = Field([DEFAULT_ENDPOINT], description="endpoints to connect to, e.g. tcp/host:7447")

@@ -93,21 +93,27 @@ def check_workspace(reference: np.ndarray, params: ArmParams, field: str = "refe
 
 
 def from_csv(path: Path, params: ArmParams) -> np.ndarray:
-    """Read a reference CSV with header ``x_mm,y_mm,z_mm`` (one row per step) and check it."""
+    """Read a reference CSV with header ``x_mm,y_mm,z_mm`` (one row per step; UTF-8, a byte-order
+    mark allowed) and check it."""
     try:
-        with Path(path).open(newline="") as handle:
+        with Path(path).open(newline="", encoding="utf-8-sig") as handle:
             reader = csv.DictReader(handle)
             missing = {"x_mm", "y_mm", "z_mm"} - set(reader.fieldnames or [])
             if missing:
                 raise InputError(str(path), f"missing column(s) {sorted(missing)}; need x_mm,y_mm,z_mm")
             rows = []
             for number, row in enumerate(reader):
+                if None in row:  # more fields than the header names
+                    raise InputError(f"{path} row {number}", f"{len(reader.fieldnames) + len(row[None])} fields, "
+                                                             f"the header names {len(reader.fieldnames)}")
                 try:
                     rows.append([float(row["x_mm"]), float(row["y_mm"]), float(row["z_mm"])])
                 except (TypeError, ValueError):
                     raise InputError(f"{path} row {number}", f"not a number in {row}") from None
     except OSError as exc:
         raise InputError(str(path), f"cannot read reference file ({exc.strerror})") from None
+    except (UnicodeDecodeError, csv.Error) as exc:
+        raise InputError(str(path), f"not a UTF-8 CSV file ({exc})") from None
     if not rows:
         raise InputError(str(path), "no rows")
     return check_workspace(np.array(rows), params, field=str(path))

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from services.cli.options import add_controller_options, controller_from_args, emit_json
+from services.cli.options import add_controller_options, controller_from_args, emit_json, positive_int, seed_arg
 from services.cli.provenance import provenance
 from services.cpu_latency import CPU_LATENCY_HELP, cpu_latency_request
 
@@ -97,31 +97,33 @@ def register(sub: argparse._SubParsersAction) -> None:
     bench = sub.add_parser("bench", help="benchmarks of the real code paths", description=__doc__)
     targets = bench.add_subparsers(dest="target", required=True, metavar="TARGET")
     p = targets.add_parser("solver", help="QP backends: speed and exactness", description=cmd_bench_solver.__doc__)
-    p.add_argument("--clarabel-instances", type=int, default=60,
+    p.add_argument("--clarabel-instances", type=positive_int, default=60,
                    help="instances per kind solved by clarabel (it takes ~0.4 s each; default 60)")
     p.add_argument("--json", action="store_true", help="print one JSON object on the last line")
     add_controller_options(p, backend=False)
     p.set_defaults(func=cmd_bench_solver)
     p = targets.add_parser("arm", help="forward kinematics: speed and accuracy", description=cmd_bench_arm.__doc__)
-    p.add_argument("--poses", type=int, default=4000, help="random workspace poses (x3 variants; default 4000)")
-    p.add_argument("--random-triples", type=int, default=4000, help="uniform random step triples (default 4000)")
-    p.add_argument("--seed", type=int, default=0, help="seed of the random inputs (default 0)")
+    p.add_argument("--poses", type=positive_int, default=4000,
+                   help="random workspace poses (x3 variants; default 4000)")
+    p.add_argument("--random-triples", type=positive_int, default=4000,
+                   help="uniform random step triples (default 4000)")
+    p.add_argument("--seed", type=seed_arg, default=0, help="seed of the random inputs (default 0)")
     p.add_argument("--json", action="store_true", help="print one JSON object on the last line")
     add_controller_options(p, backend=False)
     p.set_defaults(func=cmd_bench_arm)
     p = targets.add_parser("episode", help="wall time of whole periodic episodes",
                            description=cmd_bench_episode.__doc__)
-    p.add_argument("--steps", type=int, default=200, help="episode length (default 200)")
-    p.add_argument("--repeats", type=int, default=5, help="episodes (seeds 0..n-1; default 5)")
+    p.add_argument("--steps", type=positive_int, default=200, help="episode length (default 200)")
+    p.add_argument("--repeats", type=positive_int, default=5, help="episodes (seeds 0..n-1; default 5)")
     p.add_argument("--json", action="store_true", help="print one JSON object on the last line")
     add_controller_options(p)
     p.set_defaults(func=cmd_bench_episode)
     p = targets.add_parser("train", help="RL training speed (steps/s, seconds for 50k) and its breakdown",
                            description=cmd_bench_train.__doc__)
     p.add_argument("--algo", default="ppo", help="dqn | a2c | ppo (default ppo)")
-    p.add_argument("--steps", type=int, default=50_000, help="steps of the timed run (default 50000)")
+    p.add_argument("--steps", type=positive_int, default=50_000, help="steps of the timed run (default 50000)")
     p.add_argument("--rho", type=float, default=1.0, help="trigger price of the run (default 1.0)")
-    p.add_argument("--seed", type=int, default=0, help="seed of the run (default 0)")
+    p.add_argument("--seed", type=seed_arg, default=0, help="seed of the run (default 0)")
     p.add_argument("--ablation", type=int, default=0, metavar="STEPS",
                    help="also time STEPS-step runs with SB3's rollout forward and with 2 torch threads")
     p.add_argument("--json", action="store_true", help="print one JSON object on the last line")
@@ -140,6 +142,6 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--json", action="store_true", help="print one JSON object on the last line")
     p.set_defaults(func=cmd_bench_loop)
     p = targets.add_parser("recorder", help="recorder write rate and loss", description=cmd_bench_recorder.__doc__)
-    p.add_argument("--messages", type=int, default=100_000, help="messages to publish (default 100000)")
+    p.add_argument("--messages", type=positive_int, default=100_000, help="messages to publish (default 100000)")
     p.add_argument("--json", action="store_true", help="print one JSON object on the last line")
     p.set_defaults(func=cmd_bench_recorder)

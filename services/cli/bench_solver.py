@@ -2,7 +2,9 @@
 
 Instances come from the real closed loop (periodic DeePC on the circle and the multi-step
 reference), and, for the active-set path, from harsher references (large bending, fast circles,
-direction reversals) keeping only the solves whose optimum has an active input bound.
+direction reversals) keeping only the solves whose optimum has an active input bound. Each
+instance is solved once, in the order the loop met it, as the controller would (the fast
+backend starts from the previous instance's active set).
 """
 
 from __future__ import annotations
@@ -59,14 +61,11 @@ def harsh_references(params: ArmParams, steps: int = 200) -> list[np.ndarray]:
     return [big_circle, fast_circle, reversals]
 
 
-def time_solve(solver, inst: Instance, repeat: int = 1) -> tuple[float, Plan]:
-    """Best-of-``repeat`` wall time (s) of one solve and its plan."""
-    best, plan = math.inf, None
-    for _ in range(repeat):
-        start = time.perf_counter()
-        plan = solver.solve(inst.u_ini, inst.y_ini, inst.ref, want_g=True)
-        best = min(best, time.perf_counter() - start)
-    return best, plan
+def time_solve(solver, inst: Instance) -> tuple[float, Plan]:
+    """Wall time (s) of one solve and its plan."""
+    start = time.perf_counter()
+    plan = solver.solve(inst.u_ini, inst.y_ini, inst.ref, want_g=True)
+    return time.perf_counter() - start, plan
 
 
 def _stats(times_s: list[float]) -> dict[str, float]:
@@ -96,7 +95,7 @@ def bench_solver(controller: Controller, clarabel_max: int = 60, seeds: tuple[in
     gaps, du, feas, kkt = [], [], [], []
     for kind, instances in (("closed", [i for i, _ in closed]), ("active", active)):
         for inst in progress(instances, desc=f"fast ({kind})", unit="solve"):
-            results["fast"][kind].append(time_solve(fast, inst, repeat=3)[0])
+            results["fast"][kind].append(time_solve(fast, inst)[0])
         pick = rng.choice(len(instances), size=min(clarabel_max, len(instances)), replace=False)
         for k in progress(pick, desc=f"clarabel ({kind})", unit="solve"):
             inst = instances[k]

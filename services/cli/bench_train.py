@@ -8,12 +8,14 @@ run with SB3's own rollout forward and with two torch threads, to show what each
 
 from __future__ import annotations
 
+import sys
 import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
 import torch as th
+from tqdm import tqdm
 
 from shared.rl.agents import hyperparameters, make_model
 from shared.rl.callbacks import Timings
@@ -49,12 +51,16 @@ def forward_us(fast_rollout: bool, calls: int = 2000) -> float:
     return float(np.median(times) * 1e6)
 
 
-def timed_run(config: TrainConfig) -> tuple[float, dict]:
-    """(steps per second, time breakdown) of one run in a scratch directory."""
+def timed_run(config: TrainConfig) -> tuple[float, int, dict]:
+    """(steps per second, steps run, time breakdown) of one run in a scratch directory (SB3 runs
+    whole 200-step rollouts, so the steps run can exceed ``config.steps``)."""
     timings = Timings()
-    with tempfile.TemporaryDirectory() as scratch:
-        run_training(config, Path(scratch), timings=timings)
-    return config.steps / timings.total_s, timings.summary()
+    with tempfile.TemporaryDirectory() as scratch, \
+            tqdm(total=config.steps, desc=f"bench {config.algo}", unit="step", disable=not sys.stderr.isatty(),
+                 leave=False, dynamic_ncols=True) as bar:
+        run_training(config, Path(scratch), on_progress=lambda done, _total: bar.update(done - bar.n),
+                     timings=timings)
+    return timings.env_steps / timings.total_s, timings.env_steps, timings.summary()
 
 
 def bench_train(algo: str = "ppo", steps: int = REFERENCE_STEPS, rho: float = 1.0, seed: int = 0,
@@ -64,9 +70,9 @@ def bench_train(algo: str = "ppo", steps: int = REFERENCE_STEPS, rho: float = 1.
     record: dict = {"algo": algo, "steps": steps, "rho": rho, "seed": seed,
                     "env_only_steps_per_s": env_steps_per_s(),
                     "rollout_forward_us": {"lean": forward_us(True), "sb3": forward_us(False)}}
-    rate, breakdown = timed_run(TrainConfig(algo=algo, rho=rho, seed=seed, steps=steps))
-    record |= {"steps_per_s": rate, "seconds_for_50k": REFERENCE_STEPS / rate, "breakdown": breakdown,
-               "seconds_for_50k_is_extrapolated": steps != REFERENCE_STEPS}
+    rate, run, breakdown = timed_run(TrainConfig(algo=algo, rho=rho, seed=seed, steps=steps))
+    record |= {"steps_run": run, "steps_per_s": rate, "seconds_for_50k": REFERENCE_STEPS / rate,
+               "breakdown": breakdown, "seconds_for_50k_is_extrapolated": run != REFERENCE_STEPS}
     if ablation_steps:
         variants = {"as_run": {}, "sb3_rollout_forward": {"hyper": {"fast_rollout": False}},
                     "two_torch_threads": {"torch_threads": 2}}

@@ -7,22 +7,28 @@ from pathlib import Path
 
 import numpy as np
 
-from services.cli.options import emit_json
+from services.cli.options import emit_json, output_file, positive_int, seed_arg
 from services.cli.provenance import provenance
 from shared.arm.params import ArmParams
 from shared.dataset import collect
 from shared.deepc.config import DeePCConfig
 from shared.deepc.hankel import excitation_report
 from shared.deepc.model import build_model
+from shared.errors import InputError
+from shared.references import RAMP_HOLD_DURATION_S, RAMP_HOLD_RATE_HZ
 
 
 def cmd_collect(args: argparse.Namespace) -> int:
     """Collect 1200 samples at 4 Hz through IK and the twin, save them, print the excitation report."""
-    dataset = collect(ArmParams(), seed=args.seed)
-    dataset.meta["provenance"] = provenance(seed=args.seed)
-    path = dataset.save(args.out)
+    out = output_file(args.out, "out", (".npz",))
     config = DeePCConfig()
     order = config.depth + args.state_dim
+    samples = int(RAMP_HOLD_DURATION_S * RAMP_HOLD_RATE_HZ)
+    if order > samples:
+        raise InputError("state_dim", f"L + n = {order} exceeds the {samples} samples of the data set")
+    dataset = collect(ArmParams(), seed=args.seed)
+    dataset.meta["provenance"] = provenance(seed=args.seed)
+    path = dataset.save(out)
     pe = excitation_report(dataset.u_steps, order)
     model = build_model(dataset.u_steps, dataset.y_mm, config)
     sv = model.singular_values
@@ -46,9 +52,9 @@ def cmd_collect(args: argparse.Namespace) -> int:
 def register(sub: argparse._SubParsersAction) -> None:
     """Add the subcommand."""
     p = sub.add_parser("collect", help="record the ramp-and-hold data set", description=cmd_collect.__doc__)
-    p.add_argument("--seed", type=int, default=0, help="measurement-noise seed (default 0)")
+    p.add_argument("--seed", type=seed_arg, default=0, help="measurement-noise seed (default 0)")
     p.add_argument("--out", type=Path, default=Path("runs/dataset_seed0.npz"), help="output .npz file")
-    p.add_argument("--state-dim", type=int, default=20,
+    p.add_argument("--state-dim", type=positive_int, default=20,
                    help="state dimension n assumed in the excitation order L + n (default T_ini = 20)")
     p.add_argument("--json", action="store_true", help="print the report as JSON on the last line")
     p.set_defaults(func=cmd_collect)

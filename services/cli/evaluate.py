@@ -3,12 +3,22 @@
 from __future__ import annotations
 
 import argparse
+import json
 import logging
 from pathlib import Path
 
 import numpy as np
 
-from services.cli.options import add_controller_options, controller_from_args, emit_json, parse_seeds
+from services.cli.options import (
+    PLOT_SUFFIXES,
+    add_controller_options,
+    check_reward_rho,
+    controller_from_args,
+    emit_json,
+    output_file,
+    parse_seeds,
+    seed_arg,
+)
 from services.cli.plots import plot_episodes
 from services.cli.provenance import provenance
 from shared.arm.params import ArmParams
@@ -18,7 +28,7 @@ from shared.metrics import RMSE_WINDOW, rmse_window
 from shared.policy_spec import parse_policy
 from shared.progress import progress
 from shared.references import by_name
-from shared.trigger.tuning import tune_threshold
+from shared.trigger.tuning import check_target_rate, tune_threshold
 
 log = logging.getLogger(__name__)
 
@@ -35,8 +45,7 @@ def add_episode_options(parser: argparse.ArgumentParser) -> None:
 def _reference(args: argparse.Namespace) -> np.ndarray:
     if args.steps < 1:
         raise InputError("steps", f"must be >= 1, got {args.steps}")
-    if args.rho < 0:
-        raise InputError("rho", f"must be >= 0, got {args.rho}")
+    check_reward_rho(args.rho)
     return by_name(args.reference, ArmParams(), args.steps)
 
 
@@ -44,6 +53,8 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     """Run one policy on one reference and report the metrics of reference-facts §5."""
     policy = parse_policy(args.policy)
     reference = _reference(args)
+    plot = args.plot and output_file(args.plot, "plot", PLOT_SUFFIXES)
+    save = args.save and output_file(args.save, "save", (".npz",))
     controller = controller_from_args(args)
     run = twin_episode(controller, policy, reference, args.seed, args.rho, show_progress=True)
     metrics = run.metrics()
@@ -55,17 +66,18 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         "reference": args.reference, "seed": args.seed, "backend": controller.solver.name,
         "rank": controller.model.r, "rho": args.rho, "rmse_window_steps": rmse_window(metrics["steps"]),
     }
-    if args.plot:
-        record["plot"] = str(plot_episodes({policy.name: run}, args.plot,
+    made_by = provenance(seed=args.seed)
+    if plot:
+        record["plot"] = str(plot_episodes({policy.name: run}, plot,
                                            f"{policy.name} on {args.reference} (seed {args.seed})"))
-    if args.save:
-        args.save.parent.mkdir(parents=True, exist_ok=True)
-        np.savez(args.save, **run.arrays())
-        record["log"] = str(args.save)
+    if save:
+        with save.open("wb") as handle:  # exactly the file named (np.savez would add .npz to another name)
+            np.savez(handle, **run.arrays(), record=json.dumps(record | {"provenance": made_by}))
+        record["log"] = str(save)
     for key in REPORTED:
         log.info("%-16s %s", key, f"{record[key]:.6g}" if isinstance(record[key], float) else record[key])
     if args.json:
-        emit_json(record | {"provenance": provenance(seed=args.seed)})
+        emit_json(record | {"provenance": made_by})
     else:
         print(" ".join(f"{k}={record[k]:.4g}" if isinstance(record[k], float) else f"{k}={record[k]}"
                        for k in REPORTED))
@@ -90,6 +102,12 @@ def cmd_compare(args: argparse.Namespace) -> int:
     reference = _reference(args)
     specs = ["periodic", f"threshold:{args.threshold}", *args.policy]
     policies = [parse_policy(spec) for spec in specs]
+    names = [policy.name for policy in policies]
+    for spec, name in zip(specs, names, strict=True):
+        if names.count(name) > 1:
+            raise InputError("policy", f"{spec} is named {name!r} like another policy of the comparison "
+                                       "(copy or rename its file to tell them apart)")
+    plot = args.plot and output_file(args.plot, "plot", PLOT_SUFFIXES)
     controller = controller_from_args(args)
     rows: dict[str, list[dict]] = {}
     shown: dict[str, EpisodeLog] = {}
@@ -100,12 +118,13 @@ def cmd_compare(args: argparse.Namespace) -> int:
             if seed == seeds[0]:
                 shown[policy.name] = run
     print(f"{args.reference}, {len(seeds)} seeds, backend {controller.solver.name}, r = {controller.model.r}, "
-          f"RMSE over the last 144 steps (full: all {len(reference)}), return with rho = {args.rho}")
+          f"RMSE over the last {rmse_window(len(reference))} steps (full: all {len(reference)}), "
+          f"return with rho = {args.rho}")
     print(_table(rows))
     record: dict[str, object] = {"reference": args.reference, "seeds": seeds, "rho": args.rho,
                                  "policies": {name: runs for name, runs in rows.items()}}
-    if args.plot:
-        record["plot"] = str(plot_episodes(shown, args.plot, f"{args.reference}: seed {seeds[0]}"))
+    if plot:
+        record["plot"] = str(plot_episodes(shown, plot, f"{args.reference}: seed {seeds[0]}"))
         print(f"plot: {record['plot']}")
     if args.json:
         emit_json(record | {"provenance": provenance(seeds=seeds)})
@@ -116,6 +135,7 @@ def cmd_tune_threshold(args: argparse.Namespace) -> int:
     """Find the threshold whose mean trigger rate matches --target-rate (the paper's fair baseline)."""
     seeds = parse_seeds(args.seeds)
     reference = _reference(args)
+    check_target_rate(args.target_rate)
     controller = controller_from_args(args)
     result = tune_threshold(controller, args.target_rate, reference, seeds)
     print(f"threshold {result['threshold_mm']:.4f} mm -> trigger rate {result['trigger_rate']:.3f} "
@@ -131,9 +151,10 @@ def register(sub: argparse._SubParsersAction) -> None:
                        description=cmd_evaluate.__doc__)
     p.add_argument("--policy", default="periodic", help="periodic | threshold:<mm> | <policy file .zip>")
     add_episode_options(p)
-    p.add_argument("--seed", type=int, default=0, help="measurement-noise seed of the episode (default 0)")
-    p.add_argument("--plot", type=Path, default=None, help="write a tracking plot (PNG) here")
-    p.add_argument("--save", type=Path, default=None, help="write the per-step log (.npz) here")
+    p.add_argument("--seed", type=seed_arg, default=0, help="measurement-noise seed of the episode (default 0)")
+    p.add_argument("--plot", type=Path, default=None, help="write a tracking plot here (.png, .pdf or .svg)")
+    p.add_argument("--save", type=Path, default=None,
+                   help="write the per-step log here (.npz, with the metrics and provenance as `record`)")
     p.add_argument("--json", action="store_true", help="print the metrics as one JSON object on the last line")
     add_controller_options(p)
     p.set_defaults(func=cmd_evaluate)
@@ -144,7 +165,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--threshold", type=float, default=0.235, help="threshold of the baseline in mm (default 0.235)")
     p.add_argument("--seeds", default="0-4", help="seeds, e.g. 0-4 or 0,2,5 (default 0-4)")
     add_episode_options(p)
-    p.add_argument("--plot", type=Path, default=None, help="write the comparison plot (PNG) here")
+    p.add_argument("--plot", type=Path, default=None, help="write the comparison plot here (.png, .pdf or .svg)")
     p.add_argument("--json", action="store_true", help="print all metrics as JSON on the last line")
     add_controller_options(p)
     p.set_defaults(func=cmd_compare)

@@ -12,9 +12,16 @@ from services.cli import alive, bench, collect, evaluate, figures, mcap_cmd, swe
 from shared.errors import EtdeepcError
 
 
+class _Parser(argparse.ArgumentParser):
+    """Usage errors as one line naming the command (``--help`` shows the usage)."""
+
+    def error(self, message: str):  # noqa: ANN201 - argparse's signature
+        self.exit(2, f"{self.prog}: error: {message}\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The top-level parser with every subcommand."""
-    parser = argparse.ArgumentParser(
+    parser = _Parser(
         prog="etdeepc", description="RL-based event-triggered SVD-DeePC for a cable-driven soft arm.")
     parser.add_argument("-v", "--verbose", action="store_true", help="log debug messages")
     parser.add_argument("-q", "--quiet", action="store_true", help="log warnings and errors only")
@@ -26,13 +33,25 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point; returns the exit status (2 for bad input or a failed solve)."""
-    args = build_parser().parse_args(argv)
+    try:
+        args = build_parser().parse_args(argv)
+    except SystemExit as exc:  # --help (0) or a usage error (2), already printed
+        return int(exc.code or 0)
     level = logging.DEBUG if args.verbose else logging.WARNING if args.quiet else logging.INFO
     logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s", stream=sys.stderr)
     try:
         return args.func(args)
-    except (EtdeepcError, ValidationError) as exc:
+    except EtdeepcError as exc:
         print(f"etdeepc: error: {exc}", file=sys.stderr)
+        return 2
+    except ValidationError as exc:  # a setting out of range: its first problem, on one line
+        first = exc.errors()[0]
+        field = ".".join(str(part) for part in first["loc"]) or exc.title
+        print(f"etdeepc: error: {field}: {first['msg']} (got {first.get('input')!r})", file=sys.stderr)
+        return 2
+    except OSError as exc:  # a file that cannot be read or written
+        where = f"{exc.filename}: " if exc.filename else ""
+        print(f"etdeepc: error: {where}{exc.strerror or exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print("etdeepc: interrupted", file=sys.stderr)

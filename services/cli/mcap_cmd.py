@@ -6,10 +6,12 @@ import argparse
 import logging
 from pathlib import Path
 
-from services.cli.options import emit_json
+from services.cli.options import PLOT_SUFFIXES, check_reward_rho, emit_json, output_file
 from shared.errors import EtdeepcError
+from shared.metrics import rmse_window
 
 log = logging.getLogger(__name__)
+MAGIC = b"\x89MCAP0\r\n"  # the first 8 bytes of every MCAP file
 
 
 def _recording(path: Path):
@@ -17,6 +19,9 @@ def _recording(path: Path):
 
     if not path.is_file():
         raise EtdeepcError(f"{path}: no such recording")
+    with path.open("rb") as handle:
+        if handle.read(len(MAGIC)) != MAGIC:
+            raise EtdeepcError(f"{path}: not an MCAP file")
     recording = read_recording(path)
     if not recording.complete:
         log.warning("%s is unfinished (recorder killed?): showing its %d readable messages", path,
@@ -48,16 +53,18 @@ def cmd_plot(args: argparse.Namespace) -> int:
     from services.cli.plots import plot_episodes
     from shared.recorded_episode import rebuild_episode
 
+    if args.rho is not None:
+        check_reward_rho(args.rho)
+    out = output_file(args.out or args.file.with_suffix(".png"), "out", PLOT_SUFFIXES)
     recording = _recording(args.file)
     log_, summary = rebuild_episode(recording, args.episode, args.rho)
     name = summary.policy if summary is not None else "recorded"
-    out = args.out or args.file.with_suffix(".png")
     plot_episodes({name: log_}, out, f"{args.file.name}: {name}")
     metrics = log_.metrics()
     if args.json:
         emit_json({"plot": str(out), **metrics})
     else:
-        print(f"plot: {out} (RMSE {metrics['rmse_mm']:.4f} mm over the last 144 steps, "
+        print(f"plot: {out} (RMSE {metrics['rmse_mm']:.4f} mm over the last {rmse_window(metrics['steps'])} steps, "
               f"trigger rate {metrics['trigger_rate']:.3f}, {metrics['steps']} steps)")
     return 0
 
@@ -72,7 +79,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=cmd_summary)
     p = actions.add_parser("plot", help="tracking plot from a recording", description=cmd_plot.__doc__)
     p.add_argument("file", type=Path, help="the .mcap recording")
-    p.add_argument("--out", type=Path, default=None, help="PNG to write (default: next to the recording)")
+    p.add_argument("--out", type=Path, default=None,
+                   help="plot to write, .png, .pdf or .svg (default: a PNG next to the recording)")
     p.add_argument("--episode", type=int, default=None, help="episode id (default: the last recorded)")
     p.add_argument("--rho", type=float, default=None, help="rho of the return (default: the episode's)")
     p.add_argument("--json", action="store_true", help="print the plot path and metrics as JSON")

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 from pathlib import Path
 
 import numpy as np
@@ -14,22 +15,66 @@ from shared.deepc.config import DeePCConfig
 from shared.deepc.solvers import BACKENDS
 from shared.errors import InputError
 
+MAX_SEEDS = 10_000
+PLOT_SUFFIXES = (".png", ".pdf", ".svg")
 
-def parse_seeds(text: str) -> list[int]:
-    """``"0-4"`` -> [0, 1, 2, 3, 4]; ``"0,3,7"`` -> [0, 3, 7]."""
+
+def parse_seeds(text: str, field: str = "seeds") -> list[int]:
+    """``"0-4"`` -> [0, 1, 2, 3, 4]; ``"0,3,7"`` -> [0, 3, 7] (seeds are >= 0, at most 10,000)."""
     seeds: list[int] = []
-    try:
-        for part in text.split(","):
-            if "-" in part.strip()[1:]:
-                lo, hi = part.split("-", 1)
-                seeds.extend(range(int(lo), int(hi) + 1))
-            else:
-                seeds.append(int(part))
-    except ValueError:
-        raise InputError("seeds", f"{text!r} is not a list like 0-4 or 0,1,2") from None
+    for part in text.split(","):
+        try:
+            lo, hi = (int(end) for end in part.split("-", 1)) if "-" in part.strip()[1:] else (int(part),) * 2
+        except ValueError:
+            raise InputError(field, f"{text!r} is not a list like 0-4 or 0,1,2") from None
+        if hi < lo:
+            raise InputError(field, f"the range {part.strip()} runs backwards")
+        if hi - lo >= MAX_SEEDS:
+            raise InputError(field, f"the range {part.strip()} holds more than {MAX_SEEDS} seeds")
+        seeds.extend(range(lo, hi + 1))
     if not seeds:
-        raise InputError("seeds", "no seeds given")
+        raise InputError(field, "no seeds given")
+    if min(seeds) < 0:
+        raise InputError(field, f"seeds are >= 0, got {min(seeds)}")
     return seeds
+
+
+def seed_arg(text: str) -> int:
+    """argparse type of a noise or training seed: an integer >= 0."""
+    value = int(text)
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"must be >= 0, got {value}")
+    return value
+
+
+def positive_int(text: str) -> int:
+    """argparse type of a count: an integer >= 1."""
+    value = int(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
+    return value
+
+
+def check_reward_rho(value: float, field: str = "rho") -> float:
+    """rho of a reported return: finite and >= 0 (0: tracking only)."""
+    if not math.isfinite(value) or value < 0:
+        raise InputError(field, f"must be a finite number >= 0, got {value}")
+    return value
+
+
+def output_file(path: Path, field: str, suffixes: tuple[str, ...]) -> Path:
+    """Check, before any work, that ``path`` can be written as a file of one of ``suffixes``
+    (creating its directory); raises :class:`InputError` naming ``field`` otherwise."""
+    path = Path(path)
+    if path.suffix.lower() not in suffixes:
+        raise InputError(field, f"{path}: the file name must end in {' or '.join(suffixes)}")
+    if path.is_dir():
+        raise InputError(field, f"{path} is a directory")
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise InputError(field, f"cannot create the directory {path.parent} ({exc.strerror})") from None
+    return path
 
 
 def add_controller_options(parser: argparse.ArgumentParser, backend: bool = True) -> None:
@@ -37,7 +82,7 @@ def add_controller_options(parser: argparse.ArgumentParser, backend: bool = True
     group = parser.add_argument_group("controller")
     group.add_argument("--dataset", type=Path, default=None,
                        help="data set file from `etdeepc collect` (default: collect the ramp-and-hold data now)")
-    group.add_argument("--data-seed", type=int, default=0, help="noise seed of the collected data set (default 0)")
+    group.add_argument("--data-seed", type=seed_arg, default=0, help="noise seed of the collected data set (default 0)")
     group.add_argument("--rank", default="full", help="SVD truncation r, or 'full' for the numerical rank")
     if backend:
         group.add_argument("--backend", choices=BACKENDS, default="fast", help="QP solver backend (default fast)")
@@ -63,8 +108,21 @@ def controller_from_args(args: argparse.Namespace, backend: str | None = None) -
 
 
 def emit_json(record: dict) -> None:
-    """Print ``record`` as one JSON line (the last stdout line of a --json command)."""
-    print(json.dumps(record, default=_jsonable, sort_keys=False), flush=True)
+    """Print ``record`` as one JSON line (the last stdout line of a --json command); a non-finite
+    number becomes null (JSON has no NaN)."""
+    print(json.dumps(_finite(record), default=_jsonable, sort_keys=False, allow_nan=False), flush=True)
+
+
+def _finite(value: object) -> object:
+    if isinstance(value, float | np.floating):
+        return float(value) if math.isfinite(value) else None
+    if isinstance(value, dict):
+        return {key: _finite(item) for key, item in value.items()}
+    if isinstance(value, list | tuple):
+        return [_finite(item) for item in value]
+    if isinstance(value, np.ndarray):
+        return _finite(value.tolist())
+    return value
 
 
 def _jsonable(value: object) -> object:

@@ -21,11 +21,17 @@ def mean_rate(controller: Controller, threshold: float, reference: np.ndarray, s
     return float(np.mean([r["trigger_rate"] for r in runs])), float(np.mean([r["rmse_mm"] for r in runs]))
 
 
+def check_target_rate(target: float) -> float:
+    """A trigger rate to tune for: in (0, 1]; raises :class:`InputError` otherwise."""
+    if not 0.0 < target <= 1.0:
+        raise InputError("target_rate", f"must lie in (0, 1], got {target}")
+    return target
+
+
 def tune_threshold(controller: Controller, target: float, reference: np.ndarray, seeds: list[int],
                    high_mm: float = 10.0, iterations: int = 40) -> dict[str, float]:
     """Bisection on the threshold (mm) for a mean trigger rate closest to ``target`` (rate falls with it)."""
-    if not 0.0 < target <= 1.0:
-        raise InputError("target_rate", f"must lie in (0, 1], got {target}")
+    check_target_rate(target)
     lo, hi = 0.0, high_mm
     rate_lo, rmse_lo = mean_rate(controller, lo, reference, seeds)
     rate_hi, rmse_hi = mean_rate(controller, hi, reference, seeds)

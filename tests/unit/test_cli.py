@@ -52,11 +52,48 @@ def test_evaluate_file_reference_and_its_errors(capsys, dataset_file, tmp_path, 
     (["--backend", "fast", "--rank", "600"], "rank"),
     (["--rank", "x"], "rank"),
     (["--steps", "0"], "steps"),
+    (["--rho", "nan"], "rho: must be a finite number"),
+    (["--rho", "-1"], "rho: must be a finite number"),
+    (["--plot", "out.txt"], "plot: out.txt: the file name must end in .png or .pdf or .svg"),
+    (["--save", "log.txt"], "save: log.txt: the file name must end in .npz"),
+    (["--seed", "-1"], "--seed: must be >= 0"),
 ])
 def test_bad_input_gives_one_clear_line(capsys, dataset_file, args, needle):
     assert main(["evaluate", "--dataset", dataset_file, *args]) == 2
     err = capsys.readouterr().err
-    assert needle in err and "Traceback" not in err
+    assert needle in err and "Traceback" not in err and len(err.strip().splitlines()) == 1
+
+
+@pytest.mark.parametrize("argv,needle", [
+    (["compare", "--policy", "periodic"], "policy: periodic is named 'periodic' like another policy"),
+    (["compare", "--seeds", "3-1"], "seeds: the range 3-1 runs backwards"),
+    (["compare", "--seeds", "0,-2"], "seeds: seeds are >= 0"),
+    (["tune-threshold", "--target-rate", "nan"], "target_rate: must lie in (0, 1]"),
+    (["collect", "--state-dim", "5000"], "state_dim: L + n = 5045 exceeds the 1200 samples"),
+    (["bench", "episode", "--repeats", "0"], "--repeats: must be >= 1"),
+    (["alive", "solver", "--timeout-s", "inf"], "connect_timeout_s: Input should be a finite number"),
+])
+def test_bad_input_is_refused_before_any_work(capsys, tmp_path, argv, needle):
+    assert main([*argv, *(["--out", str(tmp_path / "d.npz")] if argv[0] == "collect" else [])]) == 2
+    err = capsys.readouterr().err
+    assert needle in err and "Traceback" not in err and len(err.strip().splitlines()) == 1
+    assert not (tmp_path / "d.npz").exists()
+
+
+def test_the_per_step_log_is_the_file_named_with_its_provenance(capsys, dataset_file, tmp_path):
+    log = tmp_path / "logs" / "run.npz"
+    assert main(["evaluate", "--dataset", dataset_file, "--steps", "20", "--save", str(log), "--json"]) == 0
+    assert _json_tail(capsys)["log"] == str(log)
+    with np.load(log) as saved:
+        record = json.loads(str(saved["record"]))
+    assert saved is not None and record["steps"] == 20 and record["provenance"]["command"].startswith("etdeepc")
+
+
+def test_json_never_holds_nan(capsys):
+    from services.cli.options import emit_json
+
+    emit_json({"a": float("nan"), "b": [np.float64("inf"), 1.5], "c": {"d": np.array([np.nan, 2.0])}})
+    assert json.loads(capsys.readouterr().out) == {"a": None, "b": [None, 1.5], "c": {"d": [None, 2.0]}}
 
 
 def test_unreadable_dataset(capsys, tmp_path):
@@ -93,3 +130,10 @@ def test_console_script_help_and_error_path():
     assert subprocess.run([*exe, "bench", "--help"], capture_output=True).returncode == 0
     done = subprocess.run([*exe, "evaluate", "--reference", "file:/nonexistent.csv"], capture_output=True, text=True)
     assert done.returncode == 2 and "cannot read reference file" in done.stderr and "Traceback" not in done.stderr
+
+
+def test_a_file_that_is_not_a_recording_is_named(capsys, tmp_path):
+    fake = tmp_path / "notes.mcap"
+    fake.write_text("x_mm,y_mm\n1,2\n")
+    assert main(["mcap", "summary", str(fake), "--json"]) == 2
+    assert f"{fake}: not an MCAP file" in capsys.readouterr().err

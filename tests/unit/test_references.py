@@ -63,3 +63,14 @@ def test_file_reference(tmp_path, params):
         by_name(f"file:{tmp_path / 'nope.csv'}", params)
     with pytest.raises(InputError, match="unknown reference"):
         by_name("square", params)
+    excel = tmp_path / "excel.csv"  # "CSV UTF-8" as a spreadsheet writes it: a byte-order mark first
+    excel.write_bytes(b"\xef\xbb\xbf" + good.read_bytes())
+    assert np.allclose(by_name(f"file:{excel}", params), rows, atol=1e-8)
+    wide = tmp_path / "wide.csv"
+    wide.write_text("x_mm,y_mm,z_mm\n0,0,-93,5\n")
+    with pytest.raises(InputError, match="row 0.*4 fields"):
+        by_name(f"file:{wide}", params)
+    binary = tmp_path / "binary.csv"
+    binary.write_bytes(b"x_mm,y_mm,z_mm\n\xff\xfe\x00,0,0\n")
+    with pytest.raises(InputError, match="not a UTF-8 CSV"):
+        by_name(f"file:{binary}", params)
