@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+from pydantic import ValidationError
 
 from shared.errors import InputError
 
@@ -28,3 +29,11 @@ def finite_array(value: object, field: str, shape: tuple[int | None, ...] | None
         bad = np.argwhere(~np.isfinite(arr))[0]
         raise InputError(field, f"non-finite value at index {tuple(int(i) for i in bad)}")
     return arr
+
+
+def first_problem(exc: ValidationError) -> InputError:
+    """The first problem of a pydantic validation error as one :class:`InputError` (field: the
+    dotted location, or the model's name)."""
+    first = exc.errors()[0]
+    field = ".".join(str(part) for part in first["loc"]) or exc.title
+    return InputError(field, f"{first['msg']} (got {first.get('input')!r})")

@@ -10,6 +10,7 @@ from pydantic import ValidationError
 
 from services.cli import alive, bench, collect, evaluate, figures, mcap_cmd, sweep, train, up
 from shared.errors import EtdeepcError
+from shared.validate import first_problem
 
 
 class _Parser(argparse.ArgumentParser):
@@ -45,9 +46,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"etdeepc: error: {exc}", file=sys.stderr)
         return 2
     except ValidationError as exc:  # a setting out of range: its first problem, on one line
-        first = exc.errors()[0]
-        field = ".".join(str(part) for part in first["loc"]) or exc.title
-        print(f"etdeepc: error: {field}: {first['msg']} (got {first.get('input')!r})", file=sys.stderr)
+        print(f"etdeepc: error: {first_problem(exc)}", file=sys.stderr)
         return 2
     except OSError as exc:  # a file that cannot be read or written
         where = f"{exc.filename}: " if exc.filename else ""

@@ -50,22 +50,15 @@ def _cached(path: Path, **settings: object) -> dict | None:
     return found if all(found.get(key) == value for key, value in settings.items()) else None
 
 
-def _write(path: Path, record: dict) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    part = path.with_name(path.name + ".part")
-    part.write_text(json.dumps(record, indent=2) + "\n")
-    part.replace(path)
-
-
 def _periodic_task(seed: int, backend: str, data_seed: int, out: Path) -> dict:
-    from shared.rl.sweep import periodic_baseline
+    from shared.rl.sweep import periodic_baseline, write_json
 
     path = out / "baselines" / f"periodic_{backend}_seed{seed}.json"
     if (done := _cached(path, data_seed=data_seed)) is not None:
         return done
     result = periodic_baseline([seed], backend, data_seed) | {"data_seed": data_seed,
                                                              "provenance": provenance(seed=seed)}
-    _write(path, result)
+    write_json(path, result)
     return result
 
 
@@ -120,7 +113,7 @@ def _run_pool(sweep, out: Path, clarabel_seeds: list[int], jobs: int) -> tuple[l
 def _thresholds(results: list[dict], sweep, out: Path) -> dict[float, dict]:
     from shared.arm.params import ArmParams
     from shared.references import circle
-    from shared.rl.sweep import _controller, evaluate_policy
+    from shared.rl.sweep import _controller, evaluate_policy, write_json
     from shared.trigger.policies import ThresholdPolicy
     from shared.trigger.tuning import tune_threshold
 
@@ -139,7 +132,7 @@ def _thresholds(results: list[dict], sweep, out: Path) -> dict[float, dict]:
         found[rho] = tuned | evaluate_policy(ThresholdPolicy(tuned["threshold_mm"]), rho, sweep.eval_seeds,
                                              "fast", data_seed) | {"data_seed": data_seed,
                                                                    "provenance": provenance(seeds=sweep.eval_seeds)}
-        _write(path, found[rho])
+        write_json(path, found[rho])
     return found
 
 

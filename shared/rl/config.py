@@ -12,6 +12,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_valida
 from shared.errors import InputError
 from shared.metrics import REWARD_WEIGHT
 from shared.references import EPISODE_STEPS
+from shared.validate import first_problem
 
 Range = tuple[float, float]
 M = TypeVar("M", bound=BaseModel)
@@ -123,6 +124,4 @@ def validated(model: type[M], data: object) -> M:
     try:
         return model.model_validate(data)
     except ValidationError as exc:
-        first = exc.errors()[0]
-        field = ".".join(str(part) for part in first["loc"]) or model.__name__
-        raise InputError(field, f"{first['msg']} (got {first.get('input')!r})") from None
+        raise first_problem(exc) from None

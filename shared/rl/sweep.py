@@ -92,6 +92,14 @@ def finished(directory: Path, config: TrainConfig) -> dict | None:
     return result
 
 
+def write_json(path: Path, record: dict) -> None:
+    """Write ``record`` to ``path`` atomically (a killed sweep never leaves half a file)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    part = path.with_name(path.name + ".part")
+    part.write_text(json.dumps(record, indent=2) + "\n")
+    part.replace(path)
+
+
 def evaluated_as(result: dict) -> dict[str, list[int]]:
     """Noise seeds per backend that a cell's ``result.json`` was evaluated on (see :meth:`Cell.evaluation`)."""
     return {"fast": result["fast"]["seeds"], "clarabel": result["clarabel"]["seeds"] if "clarabel" in result else []}
@@ -145,9 +153,7 @@ def run_cell(cell: Cell, sweep: SweepConfig, out: Path) -> dict:
     training = json.loads((directory / "config.json").read_text())
     result |= {"selected": training["selected"], "training_s": training["timings"]["total_s"],
                "provenance": training["provenance"], "evaluation_provenance": provenance(seeds=sweep.eval_seeds)}
-    part = directory / "result.json.part"
-    part.write_text(json.dumps(result, indent=2) + "\n")
-    part.replace(directory / "result.json")
+    write_json(directory / "result.json", result)
     log.info("%s: trigger %.1f %%, RMSE %.3f mm", cell.name, 100 * result["fast"]["mean"]["trigger_rate"],
              result["fast"]["mean"]["rmse_mm"])
     return result
