@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from shared.errors import InputError
+
 RMSE_WINDOW = 144  # one period of the circle; excludes the start transient
 REWARD_WEIGHT = 3.33  # W = 3.33 I
 
@@ -18,6 +20,7 @@ def rmse_mm(y_mm: np.ndarray, r_mm: np.ndarray, window: int | None = RMSE_WINDOW
 
     See :func:`rmse_window` for the span actually used.
     """
+    rmse_window(len(y_mm), window)
     err = np.asarray(y_mm) - np.asarray(r_mm)
     if window is not None:
         err = err[-window:]
@@ -26,4 +29,6 @@ def rmse_mm(y_mm: np.ndarray, r_mm: np.ndarray, window: int | None = RMSE_WINDOW
 
 def rmse_window(steps: int, window: int | None = RMSE_WINDOW) -> int:
     """Number of steps :func:`rmse_mm` averages over in an episode of ``steps`` steps."""
+    if window is not None and window < 1:
+        raise InputError("window", f"must be at least 1 step (None: all steps), got {window}")
     return steps if window is None else min(window, steps)

@@ -15,6 +15,7 @@ import numpy as np
 from shared.arm.kinematics import tip_from_pose, workspace_distance
 from shared.arm.params import ArmParams
 from shared.errors import InputError
+from shared.validate import finite_array
 
 CIRCLE_PERIOD = 144
 EPISODE_STEPS = 200
@@ -44,18 +45,27 @@ def tips_from_poses(theta_rad: np.ndarray, direction_rad: np.ndarray, params: Ar
     return np.array([tip_from_pose(t, g, length) for t, g in zip(theta_rad, direction_rad, strict=True)])
 
 
+def _check_length(steps: int) -> None:
+    if steps < 1:
+        raise InputError("steps", f"a reference needs at least one sample, got {steps}")
+
+
 def circle(params: ArmParams, steps: int = EPISODE_STEPS, theta_rad: float = math.pi / 4,
            period: int = CIRCLE_PERIOD) -> np.ndarray:
     """The paper's circle: theta = pi/4, g_i = 2 pi i / 144, tiled to ``steps`` samples.
 
     Radius 34.68 mm at z = -83.73 mm; the arm starts straight, so every episode opens with a transient.
     """
+    _check_length(steps)
+    if period < 1:
+        raise InputError("period", f"must be at least 1 sample, got {period}")
     i = np.arange(steps) % period
     return tips_from_poses(np.full(steps, theta_rad), 2.0 * math.pi * i / period, params)
 
 
 def multistep(params: ArmParams, steps: int = EPISODE_STEPS) -> np.ndarray:
     """The unseen multi-step trajectory of the paper's Fig. 4: five 40-step holds in (theta, g)."""
+    _check_length(steps)
     segment = np.minimum(np.arange(steps) // MULTISTEP_HOLD, len(MULTISTEP_DEG) - 1)
     poses = np.radians(np.asarray(MULTISTEP_DEG))[segment]
     return tips_from_poses(poses[:, 0], poses[:, 1], params)
@@ -74,12 +84,13 @@ def ramp_and_hold_poses() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 
 
 def check_workspace(reference: np.ndarray, params: ArmParams, field: str = "reference") -> np.ndarray:
-    """Raise :class:`InputError` naming the first row that lies off the reachable tip surface."""
-    if reference.ndim != 2 or reference.shape[1] != 3 or len(reference) == 0:
-        raise InputError(field, f"expected shape (steps, 3), got {reference.shape}")
-    if not np.all(np.isfinite(reference)):
-        row = int(np.argwhere(~np.isfinite(reference))[0, 0])
-        raise InputError(f"{field} row {row}", "non-finite coordinate")
+    """Raise :class:`InputError` naming the first row that lies off the reachable tip surface.
+
+    Returns the reference as a float array (steps, 3) mm.
+    """
+    reference = finite_array(reference, field, (None, 3))
+    if len(reference) == 0:
+        raise InputError(field, "no rows")
     for row, point in enumerate(reference):
         distance, theta = workspace_distance(point, params)
         if distance > params.workspace_tol_mm or theta > params.max_bending_rad:
@@ -120,7 +131,8 @@ def from_csv(path: Path, params: ArmParams) -> np.ndarray:
 
 
 def by_name(spec: str, params: ArmParams, steps: int = EPISODE_STEPS) -> np.ndarray:
-    """``circle``, ``multistep`` or ``file:<path.csv>`` -> (steps, 3) reference in mm."""
+    """``circle`` or ``multistep`` -> (steps, 3) reference in mm; ``file:<path.csv>`` -> the file's
+    rows, (rows, 3) mm, whatever ``steps`` is (an episode on a file reference is as long as the file)."""
     if spec == "circle":
         return circle(params, steps)
     if spec == "multistep":

@@ -18,7 +18,7 @@ from pydantic import BaseModel, ConfigDict, Field
 class NonIdealEffects(BaseModel):
     """Parameters of the non-ideal effects; the defaults switch every one of them off."""
 
-    model_config = ConfigDict(frozen=True, extra="forbid")
+    model_config = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False)
 
     sample_period_s: float = Field(0.25, gt=0, description="control period (4 Hz in the paper)")
     lag_time_constant_s: float = Field(0.0, ge=0, description="first-order stepper lag; 0 = none")

@@ -95,9 +95,13 @@ class ForwardKinematics:
         """Pose for tendon lengths ``lengths_mm`` (3,), trying warm Newton, cold Newton, general, linear.
 
         Raises:
-            InputError: a length is not finite or not positive.
+            InputError: not three lengths, or a length is not finite or not positive.
         """
-        lengths = (float(lengths_mm[0]), float(lengths_mm[1]), float(lengths_mm[2]))
+        try:
+            first, second, third = lengths_mm
+            lengths = (float(first), float(second), float(third))
+        except (TypeError, ValueError):
+            raise InputError("lengths_mm", f"expected three tendon lengths, got {lengths_mm!r}") from None
         if not all(math.isfinite(v) and v > 0.0 for v in lengths):
             raise InputError("lengths_mm", f"tendon lengths must be finite and positive, got {list(lengths)}")
         if warm is not None and warm.t0 is not None:

@@ -15,7 +15,7 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 class TendonModel(BaseModel):
     """Geometry and stiffness of one soft module (reference-facts §1)."""
 
-    model_config = ConfigDict(frozen=True, extra="forbid")
+    model_config = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False)
 
     length_mm: float = Field(93.0, gt=0, description="backbone length L")
     tendon_offset_mm: float = Field(12.5, gt=0, description="radial tendon offset d")
@@ -35,7 +35,7 @@ class TendonModel(BaseModel):
 class Actuator(BaseModel):
     """Stepper + pulley transmission that turns absolute step counts into tendon lengths."""
 
-    model_config = ConfigDict(frozen=True, extra="forbid")
+    model_config = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False)
 
     pulley_diameter_mm: float = Field(10.0, gt=0, description="pulley diameter")
     steps_per_rev: int = Field(3200, gt=0, description="micro-steps per pulley revolution")
@@ -60,7 +60,7 @@ class Actuator(BaseModel):
 class ArmParams(BaseModel):
     """Everything the ideal twin needs: module, actuator and measurement noise."""
 
-    model_config = ConfigDict(frozen=True, extra="forbid")
+    model_config = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False)
 
     module: TendonModel = TendonModel()
     actuator: Actuator = Actuator()

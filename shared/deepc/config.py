@@ -10,7 +10,7 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 class DeePCConfig(BaseModel):
     """Horizons, weights, constraints and the SVD truncation of the regularised SVD-DeePC QP."""
 
-    model_config = ConfigDict(frozen=True, extra="forbid")
+    model_config = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False)
 
     t_ini: int = Field(20, ge=1, description="past window T_ini (samples)")
     horizon: int = Field(25, ge=2, description="prediction horizon N (samples)")

@@ -38,7 +38,7 @@ class FastSolver:
             raise SolverError(f"r = {model.r} leaves no freedom beyond the {n_eq} past-input equalities")
         q_e, r_e = np.linalg.qr(model.up.T, mode="complete")
         r_e = r_e[:n_eq]
-        if np.min(np.abs(np.diag(r_e))) < 1e-12 * np.max(np.abs(np.diag(r_e))):
+        if np.min(np.abs(np.diag(r_e))) <= 1e-12 * np.max(np.abs(np.diag(r_e))):
             raise SolverError("U_p is rank deficient: the data do not excite the past inputs")
         range_basis, null_basis = q_e[:, :n_eq], q_e[:, n_eq:]
         particular = sla.solve_triangular(r_e, range_basis.T).T  # E = Y R_e^{-T}, (r, n_eq)

@@ -83,18 +83,27 @@ def choose_rank(singular_values: np.ndarray, rank: int, config: DeePCConfig, n_p
 
 
 def build_model(u_data: np.ndarray, y_data: np.ndarray, config: DeePCConfig) -> HankelModel:
-    """Hankel matrices, SVD and truncation for input data (T, m) in steps and outputs (T, p) in mm."""
+    """Hankel matrices, SVD and truncation for input data (T, m) in steps and outputs (T, p) in mm.
+
+    Raises :class:`InputError` naming ``u_data`` when the inputs do not excite every past-input
+    direction (the equalities U_p g = u_ini of eq. (7) would have no solution for most u_ini).
+    """
     if u_data.ndim != 2 or y_data.ndim != 2 or len(u_data) != len(y_data):
         raise InputError("u_data/y_data", f"expected (T, m) and (T, p) of equal T, got {u_data.shape}, {y_data.shape}")
     depth = config.depth
     if len(u_data) < depth + 1:
         raise InputError("u_data", f"{len(u_data)} samples are too few for Hankel depth {depth}")
+    m, p = u_data.shape[1], y_data.shape[1]
     h_u = block_hankel(u_data, depth)
+    past = h_u[: m * config.t_ini]
+    past_rank = numerical_rank(np.linalg.svd(past, compute_uv=False), past.shape)
+    if past_rank < m * config.t_ini:
+        raise InputError("u_data", f"the inputs excite {past_rank} of the {m * config.t_ini} past-input directions "
+                                   f"(m T_ini): not persistently exciting, so u_ini cannot be matched")
     h_y = block_hankel(y_data, depth)
     stacked = np.vstack((h_u, h_y))
     w, sv, _ = np.linalg.svd(stacked, full_matrices=False)
     rank = numerical_rank(sv, stacked.shape)
-    m, p = u_data.shape[1], y_data.shape[1]
     r = choose_rank(sv, rank, config, m * config.t_ini)
     reduced = w[:, :r] * sv[:r]  # H V_1 = W_1 Sigma_1
     split_u = m * config.t_ini

@@ -26,7 +26,7 @@ __all__ = ["ALGOS", "ALGO_CLASSES", "HYPER", "A2CHyper", "Algo", "DQNHyper", "PP
 
 
 class _Hyper(BaseModel):
-    model_config = ConfigDict(frozen=True, extra="forbid")
+    model_config = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False)
 
     hidden: int = Field(128, ge=1, description="width of the one hidden layer (ReLU)")
     gamma: float = Field(0.98, gt=0, lt=1, description="discount factor")

@@ -20,21 +20,35 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
+from gymnasium.error import ResetNeeded
 
 from shared.arm.effects import NonIdealEffects
 from shared.arm.params import ArmParams
 from shared.arm.twin import SimArm
 from shared.controller import Controller, build_controller, load_dataset
-from shared.metrics import stage_reward
+from shared.errors import InputError
+from shared.metrics import RMSE_WINDOW, stage_reward
+from shared.references import check_workspace
 from shared.rl.config import EnvConfig, validated
 from shared.rl.curriculum import sample_reference
 from shared.rl.normalisation import Scales, calibrate
 from shared.rl.randomisation import sample_effects
 from shared.trigger.loop import EventTriggeredLoop, SolveFn, StepOutcome
 from shared.trigger.supervisor import Reason
+from shared.validate import finite_array
 
 RAW_BOUND_MM = 1000.0  # |e| and |de| cannot exceed the workspace size (~200 mm); a safe box
 FORCED = frozenset({Reason.EMPTY, Reason.HORIZON, Reason.FAILED})
+RESET_OPTIONS = frozenset({"reference", "plant_seed", "effects"})
+
+
+def proposal(action: object) -> bool:
+    """a_t of one step as a bool: 0 or 1 as a Python or NumPy integer or bool, or a one-element
+    integer array (what vectorised envs hand on); anything else is an :class:`InputError`."""
+    value = np.asarray(action)
+    if value.size == 1 and (value.dtype == bool or np.issubdtype(value.dtype, np.integer)) and value.item() in (0, 1):
+        return bool(value.item())
+    raise InputError("action", f"must be 0 or 1 (Discrete(2)), got {action!r}")
 
 
 def default_controller(data_seed: int = 0) -> Controller:
@@ -56,8 +70,10 @@ class SoftArmTriggerEnv(gym.Env[np.ndarray, np.int64]):
         solve: replaces the in-process solver call (same signature as ``Solver.solve``).
         params: arm constants of the twin.
 
-    ``reset(options=...)`` accepts ``reference`` ((steps, 3) mm), ``plant_seed`` (int) and
-    ``effects`` (:class:`NonIdealEffects`) to pin an episode, e.g. for evaluation.
+    ``reset(options=...)`` accepts ``reference`` ((episode_steps, 3) mm, inside the workspace),
+    ``plant_seed`` (int >= 0) and ``effects`` (:class:`NonIdealEffects`) to pin an episode, e.g. for
+    evaluation; other keys, and bad values, are an :class:`InputError` naming the option.
+    Stepping before :meth:`reset` or after truncation raises gymnasium's ``ResetNeeded``.
     """
 
     metadata = {"render_modes": []}
@@ -79,34 +95,47 @@ class SoftArmTriggerEnv(gym.Env[np.ndarray, np.int64]):
         self.reference = np.zeros((self.config.episode_steps, 3))
         self.t = 0
         self.last_outcome: StepOutcome | None = None
+        self._stats: dict[str, float] | None = None  # None until the first reset
+        self._sq_errors: list[float] = []
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[np.ndarray, dict]:
         """Start an episode at the straight pose; draws reference, domain and noise seed from ``np_random``."""
         super().reset(seed=seed)
         options = options or {}
+        if unknown := sorted(set(options) - RESET_OPTIONS):
+            raise InputError(f"options.{unknown[0]}", f"unknown reset option; use {', '.join(sorted(RESET_OPTIONS))}")
         steps = self.config.episode_steps
         reference = options.get("reference")
         if reference is None:
             reference = sample_reference(self.np_random, self.config.reference, self.params, steps)
+        else:
+            reference = check_workspace(finite_array(reference, "options.reference", (steps, 3)), self.params,
+                                        "options.reference")
         self.reference = np.asarray(reference, dtype=float)
         effects = options.get("effects")
         if effects is None:
             effects = sample_effects(self.np_random, self.config.randomisation)
+        elif not isinstance(effects, NonIdealEffects):
+            raise InputError("options.effects", f"must be a NonIdealEffects, got {type(effects).__name__}")
         plant_seed = options.get("plant_seed")
         if plant_seed is None:
             plant_seed = int(self.np_random.integers(2**31 - 1))
+        elif isinstance(plant_seed, bool) or not isinstance(plant_seed, int | np.integer) or plant_seed < 0:
+            raise InputError("options.plant_seed", f"must be an integer >= 0, got {plant_seed!r}")
         self.arm.effects = effects
         start = self.arm.reset(int(plant_seed))
         self.scales = self._scales(effects)
         self.t = 0
-        self._stats = {"return": 0.0, "raw_return": 0.0, "solves": 0, "forced": 0, "proposed": 0,
-                       "failures": 0, "sq_error_tail": 0.0}
+        self._stats = {"return": 0.0, "raw_return": 0.0, "solves": 0, "forced": 0, "proposed": 0, "failures": 0}
+        self._sq_errors = []
         raw = self.loop.reset(start.tip_mm, self.reference[0])
         return self._observation(raw), {"plant_seed": int(plant_seed), "randomised": effects.active}
 
     def step(self, action: int | np.integer) -> tuple[np.ndarray, float, bool, bool, dict]:
         """One sample: decide (policy + override), apply u_t, measure y_t, pay the reward."""
-        proposed = bool(action)
+        if self._stats is None or self.t >= self.config.episode_steps:
+            raise ResetNeeded("the episode is over (or never started): call reset() before step()")
+        proposed = proposal(action)
         outcome = self.loop.step(self.reference, self.t, proposed)
         measurement = self.arm.step(outcome.command)
         raw = self.loop.observe(measurement.tip_mm, self.reference[self.t])
@@ -128,14 +157,17 @@ class SoftArmTriggerEnv(gym.Env[np.ndarray, np.int64]):
         return self._observation(raw), float(reward), False, truncated, info
 
     def episode_stats(self) -> dict[str, float]:
-        """Totals of the episode so far: returns (scaled and raw), trigger rate, RMSE over the last 144 steps."""
+        """Totals of the episode so far: returns (scaled and raw), trigger rate, and the RMSE (mm) over
+        its last 144 steps (all of them while there are fewer), as :func:`shared.metrics.rmse_mm`."""
+        if self._stats is None:
+            raise ResetNeeded("no episode yet: call reset() first")
         stats = self._stats
         steps = max(self.t, 1)
-        tail = min(steps, 144)
+        tail = self._sq_errors[-RMSE_WINDOW:]
         return {"return": stats["return"], "raw_return": stats["raw_return"], "steps": self.t,
                 "trigger_rate": stats["solves"] / steps, "forced_rate": stats["forced"] / steps,
                 "proposed_rate": stats["proposed"] / steps, "solve_failures": stats["failures"],
-                "rmse_mm": float(np.sqrt(stats["sq_error_tail"] / tail))}
+                "rmse_mm": float(np.sqrt(np.mean(tail))) if tail else 0.0}
 
     def _record(self, reward: float, raw_reward: float, solved: bool, forced: bool, proposed: bool,
                 failed: bool, error: np.ndarray) -> None:
@@ -146,8 +178,7 @@ class SoftArmTriggerEnv(gym.Env[np.ndarray, np.int64]):
         stats["forced"] += forced
         stats["proposed"] += proposed
         stats["failures"] += failed
-        if self.t >= self.config.episode_steps - 144:
-            stats["sq_error_tail"] += float(error @ error)
+        self._sq_errors.append(float(error @ error))
 
     def _observation(self, raw: np.ndarray) -> np.ndarray:
         if self.scales is None:

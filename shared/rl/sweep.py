@@ -42,7 +42,7 @@ METRICS = ("return", "trigger_rate", "rmse_mm", "rmse_full_mm", "decision_time_s
 class SweepConfig(BaseModel):
     """The grid and how each cell is evaluated."""
 
-    model_config = ConfigDict(frozen=True, extra="forbid")
+    model_config = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False)
 
     algos: list[Algo] = Field(["dqn", "a2c", "ppo"], min_length=1, description="algorithms")
     rhos: list[float] = Field([0.1, 0.5, 1.0], min_length=1, description="trigger prices (> 0)")

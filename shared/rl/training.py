@@ -44,12 +44,13 @@ log = logging.getLogger(__name__)
 class TrainConfig(BaseModel):
     """Everything that defines a training run (recorded in ``config.json``)."""
 
-    model_config = ConfigDict(frozen=True, extra="forbid")
+    model_config = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False)
 
     algo: Algo = Field(description="dqn | a2c | ppo")
     rho: float = Field(gt=0, description="price of one solve in the reward")
     seed: int = Field(0, ge=0, description="seed of the networks, exploration, references and noise")
-    steps: int = Field(50_000, ge=1, description="environment steps (250 episodes of 200 by default)")
+    steps: int = Field(50_000, ge=1, description="environment steps (250 episodes of 200 by default); PPO and "
+                       "A2C train whole n_steps rollouts, so they round up (config.json: steps_run)")
     episode_steps: int = Field(200, ge=2, description="steps per episode")
     reference: ReferenceConfig = ReferenceConfig()
     randomisation: RandomisationConfig = RandomisationConfig()
@@ -161,6 +162,7 @@ def run_training(config: TrainConfig, out_dir: Path, on_progress: Callable[[int,
               "seed": config.seed, "selected": validator.best or {"checkpoint": "final"},
               "final_validation": final_check, "validation_references": list(validator.references),
               "validation_seeds": validator.seeds, "scales": meta["scales"], "episodes": curve.episodes,
+              "steps_run": model.num_timesteps,
               "timings": timings.summary(), "files": {"policy": policy_path.name, "final": "final.zip",
                                                       "curve": "curve.csv"},
               "provenance": _provenance(config.seed)}

@@ -19,6 +19,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from shared.errors import InputError
+
 
 class Reason(enum.StrEnum):
     """Why a step solved (or did not)."""
@@ -77,7 +79,7 @@ class Supervisor:
 
     def __init__(self, max_reuse: int) -> None:
         if max_reuse < 0:
-            raise ValueError("max_reuse must be >= 0")
+            raise InputError("max_reuse", f"must be >= 0, got {max_reuse}")
         self.max_reuse = max_reuse
         self.last_failed = False
 

@@ -142,3 +142,72 @@ def test_normalisation_scales_reward_to_the_periodic_cost(controller) -> None:
 def test_bad_env_config_names_the_field(controller, config, field) -> None:
     with pytest.raises(InputError, match=field):
         SoftArmTriggerEnv(config, controller=controller)
+
+
+@pytest.mark.parametrize("action", [2, -1, "0", 0.4, None, np.array([0, 1]), 1.0])
+def test_actions_outside_the_action_space_are_refused(controller, action) -> None:
+    env = SoftArmTriggerEnv(controller=controller)
+    env.reset(seed=0)
+    with pytest.raises(InputError, match="action"):
+        env.step(action)
+    assert env.t == 0  # nothing stepped
+
+
+@pytest.mark.parametrize("action, solve", [(True, True), (np.int64(0), False), (np.array(1), True),
+                                           (np.array([1]), True), (np.bool_(False), False)])
+def test_integer_and_bool_actions_are_taken(controller, action, solve) -> None:
+    env = SoftArmTriggerEnv(controller=controller)
+    env.reset(seed=0)
+    env.step(1)  # fills the buffer, so a 0 is not overridden
+    assert env.step(action)[4]["proposed"] is solve
+
+
+def test_stepping_outside_an_episode_needs_a_reset(controller) -> None:
+    env = SoftArmTriggerEnv({"episode_steps": 3}, controller=controller)
+    with pytest.raises(gym.error.ResetNeeded):
+        env.step(1)
+    with pytest.raises(gym.error.ResetNeeded):
+        env.episode_stats()
+    env.reset(seed=0)
+    for _ in range(3):
+        env.step(1)
+    error, stats = env.loop.error.copy(), env.episode_stats()
+    with pytest.raises(gym.error.ResetNeeded):
+        env.step(1)
+    np.testing.assert_array_equal(env.loop.error, error)
+    assert env.episode_stats() == stats
+    env.reset(seed=0)
+    env.step(1)
+
+
+@pytest.mark.parametrize("options, field", [
+    ({"refrence": None}, "options.refrence"),
+    ({"reference": np.zeros((50, 3))}, "options.reference"),
+    ({"reference": np.zeros((200, 2))}, "options.reference"),
+    ({"reference": np.zeros(600)}, "options.reference"),
+    ({"reference": np.tile([500.0, 500.0, 500.0], (200, 1))}, "options.reference row 0"),
+    ({"reference": np.full((200, 3), np.nan)}, "options.reference"),
+    ({"plant_seed": -1}, "options.plant_seed"),
+    ({"plant_seed": 1.5}, "options.plant_seed"),
+    ({"effects": {"dropout_prob": 0.1}}, "options.effects"),
+])
+def test_bad_reset_options_name_the_option(controller, options, field) -> None:
+    with pytest.raises(InputError, match=field):
+        SoftArmTriggerEnv(controller=controller).reset(seed=0, options=options)
+
+
+def test_pinned_reference_is_tracked(controller) -> None:
+    reference = circle(ArmParams())
+    env = SoftArmTriggerEnv(controller=controller)
+    env.reset(seed=0, options={"reference": reference.tolist(), "plant_seed": np.int64(2)})
+    np.testing.assert_array_equal(env.reference, reference)
+
+
+def test_episode_stats_rmse_so_far_is_over_the_steps_taken(controller) -> None:
+    env = SoftArmTriggerEnv(controller=controller)
+    env.reset(seed=0)
+    errors = []
+    for _ in range(100):
+        env.step(1)
+        errors.append(env.loop.error.copy())
+    assert env.episode_stats()["rmse_mm"] == pytest.approx(np.sqrt(np.mean(np.sum(np.square(errors), axis=1))))

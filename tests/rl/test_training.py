@@ -61,15 +61,15 @@ def test_policy_file_round_trip_gives_identical_actions(small_controller, tmp_pa
 
 
 def test_run_training_writes_policy_curve_and_provenance(tmp_path) -> None:
-    config = TrainConfig(algo="ppo", rho=1.0, seed=0, steps=600, validate_every=1)
+    config = TrainConfig(algo="ppo", rho=1.0, seed=0, steps=550, validate_every=1)  # PPO runs whole rollouts
     progress: list[tuple[int, int]] = []
     policy = run_training(config, tmp_path, on_progress=lambda done, total: progress.append((done, total)))
     assert policy == tmp_path / "policy.zip" and (tmp_path / "final.zip").is_file()
-    assert progress[-1] == (600, 600)
+    assert progress[-1] == (550, 550)  # the bar ends full
     rows = list(csv.DictReader((tmp_path / "curve.csv").read_text().splitlines()))
     assert [int(r["episode"]) for r in rows] == [1, 2, 3] and all(r["val_score"] for r in rows)
     record = json.loads((tmp_path / "config.json").read_text())
-    assert record["config"]["algo"] == "ppo" and record["seed"] == 0
+    assert record["config"]["algo"] == "ppo" and record["seed"] == 0 and record["steps_run"] == 600
     assert record["hyperparameters"]["critic_lr"] == 1e-2
     assert record["provenance"]["git_revision"] and "stable-baselines3" in record["provenance"]["versions"]
     assert "circle" not in json.dumps(record["validation_references"]).replace("circle_", "")

@@ -108,7 +108,8 @@ def test_inputs_without_a_static_solution_take_the_flagged_linear_fallback(fk, p
         assert math.degrees(solution.theta_rad) == pytest.approx(36.0, abs=0.5)  # reference: 36 deg
 
 
-@pytest.mark.parametrize("bad", [[np.nan, 93.0, 93.0], [93.0, np.inf, 93.0], [93.0, 93.0, -1.0]])
+@pytest.mark.parametrize("bad", [[np.nan, 93.0, 93.0], [93.0, np.inf, 93.0], [93.0, 93.0, -1.0], [93.0, 93.0],
+                                 [93.0, 93.0, 93.0, 93.0], 93.0, ["a", 93.0, 93.0]])
 def test_non_finite_lengths_raise(fk, bad):
     with pytest.raises(InputError, match="lengths_mm"):
         fk.solve(np.array(bad))

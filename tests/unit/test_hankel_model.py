@@ -82,3 +82,12 @@ def test_bad_instances_name_the_field(controller, field, args):
     with pytest.raises(InputError) as info:
         problem.instance(*args)
     assert info.value.field == field
+
+
+@pytest.mark.parametrize("dead", [[0, 1, 2], [1]])
+def test_inputs_that_do_not_excite_the_past_window_are_refused(dataset, dead):
+    u = dataset.u_steps.copy()
+    u[:, dead] = 0.0
+    with pytest.raises(InputError, match="past-input directions") as info:
+        build_model(u, dataset.y_mm, DeePCConfig())
+    assert info.value.field == "u_data"

@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 
 from shared.errors import InputError
-from shared.references import by_name, circle, multistep, preview, ramp_and_hold_poses
+from shared.metrics import rmse_mm
+from shared.references import by_name, check_workspace, circle, multistep, preview, ramp_and_hold_poses
 
 
 def test_circle(params):
@@ -74,3 +75,24 @@ def test_file_reference(tmp_path, params):
     binary.write_bytes(b"x_mm,y_mm,z_mm\n\xff\xfe\x00,0,0\n")
     with pytest.raises(InputError, match="not a UTF-8 CSV"):
         by_name(f"file:{binary}", params)
+
+
+@pytest.mark.parametrize("build, field", [(lambda p: circle(p, 0), "steps"), (lambda p: circle(p, -3), "steps"),
+                                          (lambda p: circle(p, 10, period=0), "period"),
+                                          (lambda p: multistep(p, 0), "steps")])
+def test_empty_references_and_zero_periods_are_refused(params, build, field):
+    with pytest.raises(InputError, match=field):
+        build(params)
+
+
+def test_workspace_check_takes_lists_and_refuses_other_shapes(params):
+    assert check_workspace(circle(params, 3).tolist(), params).shape == (3, 3)
+    for bad in ([], [[1.0, 2.0]], "circle"):
+        with pytest.raises(InputError, match="reference"):
+            check_workspace(bad, params)
+
+
+@pytest.mark.parametrize("window", [0, -5])
+def test_rmse_window_must_hold_a_step(window):
+    with pytest.raises(InputError, match="window"):
+        rmse_mm(np.zeros((10, 3)), np.ones((10, 3)), window)

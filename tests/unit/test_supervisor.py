@@ -1,7 +1,9 @@
 """Plan buffer and the supervisory override of eq. (8)."""
 
 import numpy as np
+import pytest
 
+from shared.errors import InputError
 from shared.trigger.supervisor import PlanBuffer, Reason, Supervisor
 
 
@@ -41,3 +43,8 @@ def test_shorter_reuse_limit():
         assert not supervisor.decide(False, buffer).solve
         buffer.pop()
     assert supervisor.decide(False, buffer).reason is Reason.HORIZON
+
+
+def test_negative_reuse_limit_is_refused():
+    with pytest.raises(InputError, match="max_reuse"):
+        Supervisor(-1)

@@ -1,0 +1,47 @@
+"""Every settings model refuses NaN and infinity, naming the field."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+from pydantic import ValidationError
+
+from services.solver.service import SolverSettings
+from shared.arm.effects import NonIdealEffects
+from shared.arm.params import ArmParams, TendonModel
+from shared.deepc.config import DeePCConfig
+from shared.errors import InputError
+from shared.rl.agents import hyperparameters
+from shared.rl.config import EnvConfig, validated
+from shared.rl.sweep import SweepConfig
+from shared.rl.training import TrainConfig
+
+
+@pytest.mark.parametrize("value", [math.nan, math.inf, -math.inf])
+@pytest.mark.parametrize("build, field", [
+    (lambda v: DeePCConfig(u_min_steps=v), "u_min_steps"),
+    (lambda v: DeePCConfig(q_weight=v), "q_weight"),
+    (lambda v: ArmParams(noise_std_mm=v), "noise_std_mm"),
+    (lambda v: TendonModel(length_mm=v), "length_mm"),
+    (lambda v: NonIdealEffects(max_rate_steps_per_s=v), "max_rate_steps_per_s"),
+    (lambda v: TrainConfig(algo="ppo", rho=v), "rho"),
+    (lambda v: SweepConfig(rhos=[0.5, v]), "rhos"),
+    (lambda v: SolverSettings(connect_timeout_s=v), "connect_timeout_s"),
+])
+def test_models_refuse_non_finite_numbers(build, field, value) -> None:
+    with pytest.raises(ValidationError, match=field):
+        build(value)
+
+
+@pytest.mark.parametrize("value", [math.nan, math.inf])
+@pytest.mark.parametrize("build, field", [
+    (lambda v: validated(EnvConfig, {"rho": v}), "rho"),
+    (lambda v: validated(EnvConfig, {"weight": v}), "weight"),
+    (lambda v: validated(EnvConfig, {"randomisation": {"backlash_steps": (1.0, v)}}), "randomisation.backlash_steps"),
+    (lambda v: hyperparameters("ppo", {"actor_lr": v}), "hyper.actor_lr"),
+    (lambda v: hyperparameters("dqn", {"learning_rate": v}), "hyper.learning_rate"),
+])
+def test_rl_settings_refuse_non_finite_numbers_as_input_errors(build, field, value) -> None:
+    with pytest.raises(InputError, match=field):
+        build(value)
