@@ -112,7 +112,8 @@ def declare_ready(bus: Bus, settings: ServiceSettings) -> None:
 
 
 def answer_requests(server: Server, handle: Callable[[Request], None], stop: threading.Event) -> None:
-    """Serve ``server`` until ``stop``: each request goes to ``handle``; its errors become typed error replies."""
+    """Serve ``server`` until ``stop``: each request goes to ``handle``; its errors become typed error
+    replies, and are logged and published on the service's ``error`` key as a rejected input is."""
     while not stop.is_set():
         request = server.next(POLL_S)
         if request is None:
@@ -120,10 +121,13 @@ def answer_requests(server: Server, handle: Callable[[Request], None], stop: thr
         try:
             handle(request)
         except InputError as exc:
+            server.bus.report(exc, server.key, "input")
             request.fail("input", str(exc), exc.field)
         except SolverError as exc:
+            server.bus.report(exc, server.key, "solver")
             request.fail("solver", str(exc))
         except EtdeepcError as exc:
+            server.bus.report(exc, server.key, "internal")
             request.fail("internal", str(exc))
         except Exception as exc:  # a bug must not take the service down; it is logged with its trace
             log.exception("request on %s failed", server.key)

@@ -37,7 +37,15 @@ Raw = tuple[str, bytes, str, int]  # key, payload, encoding, receive time (ns si
 
 
 class BusError(EtdeepcError):
-    """The session could not be opened (no router at the endpoints, unreadable Zenoh config)."""
+    """The session could not be opened (no router at the endpoints, unreadable Zenoh config).
+
+    Attributes:
+        reason: the message without the service's name in front.
+    """
+
+    def __init__(self, service: str, reason: str) -> None:
+        super().__init__(f"{service}: {reason}")
+        self.reason = reason
 
 
 def zenoh_config(config: BusConfig) -> zenoh.Config:
@@ -46,6 +54,15 @@ def zenoh_config(config: BusConfig) -> zenoh.Config:
     for path, value in config.zenoh_entries().items():
         zconf.insert_json5(path, value)
     return zconf
+
+
+def _where(config: BusConfig) -> str:
+    """Which endpoints a session was opened with, in words (the file's, when the options left them to it)."""
+    option = "listen" if config.mode == "router" else "connect"
+    endpoints = config.listen if option == "listen" else config.connect
+    if config.zenoh_config is not None and option not in config.model_fields_set:
+        return f"with the {option} endpoints of {config.zenoh_config}"
+    return f"{'listening on' if option == 'listen' else 'connecting to'} {endpoints}"
 
 
 def _raw(sample: zenoh.Sample) -> Raw:
@@ -155,8 +172,7 @@ class Bus:
         try:
             self.session = _open_session(zenoh_config(config), config.runtime_spec())
         except zenoh.ZError as exc:
-            where = f"listening on {config.listen}" if config.mode == "router" else f"connecting to {config.connect}"
-            raise BusError(f"{service}: cannot open a {config.mode} session {where}: {exc}") from None
+            raise BusError(service, f"cannot open a {config.mode} session {_where(config)}: {exc}") from None
         self._error_key = ERRORS[service].key(self.arm_id)
         self._errors = Publisher(self.session, ERRORS[service], self._error_key, express=False, block=False)
         self._tokens: list[zenoh.LivelinessToken] = []

@@ -111,7 +111,9 @@ class Client(Generic[Q, R]):
 
     Every queryable on the key gets the query and :meth:`call` takes the first reply (no
     consolidation): with several replicas the fastest answers, and a slow or hung one costs
-    nothing.
+    nothing. Queries are sent with congestion control DROP: the router drops a query a frozen
+    replica's full link cannot take, instead of holding back everything behind it (a query lost
+    so is a timeout to the caller, which the loop handles by keeping its plan).
 
     :meth:`call` returns the reply model or raises :class:`TimeoutError` (no queryable, or none
     answered within the deadline), :class:`RemoteError` (typed error reply) or
@@ -123,11 +125,11 @@ class Client(Generic[Q, R]):
         if every_replica:  # all queryables, and no consolidation: replicas answer on the same key
             self._querier = bus.session.declare_querier(self.key, timeout=timeout_s, target=zenoh.QueryTarget.ALL,
                                                         consolidation=zenoh.ConsolidationMode.NONE,
-                                                        congestion_control=zenoh.CongestionControl.BLOCK)
+                                                        congestion_control=zenoh.CongestionControl.DROP)
         else:
             self._querier = bus.session.declare_querier(self.key, timeout=timeout_s, express=True,
                                                         consolidation=zenoh.ConsolidationMode.NONE,
-                                                        congestion_control=zenoh.CongestionControl.BLOCK)
+                                                        congestion_control=zenoh.CongestionControl.DROP)
 
     def wait_for_server(self, timeout_s: float) -> bool:
         """Until a queryable on the key is known to this session (a service's liveliness token can

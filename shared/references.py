@@ -142,6 +142,17 @@ def by_name(spec: str, params: ArmParams, steps: int = EPISODE_STEPS) -> np.ndar
     raise InputError("reference", f"unknown reference {spec!r}; use circle, multistep or file:<path.csv>")
 
 
+def check_spec(spec: str, params: ArmParams, steps: int = EPISODE_STEPS) -> np.ndarray:
+    """:func:`by_name`, with any problem (an unknown name, an unreadable or bad file) as one
+    :class:`InputError` naming ``reference``."""
+    try:
+        return by_name(spec, params, steps)
+    except InputError as exc:
+        if exc.field == "reference":
+            raise
+        raise InputError("reference", str(exc)) from None
+
+
 def preview(reference: np.ndarray, t: int, horizon: int) -> np.ndarray:
     """Reference window r_t .. r_{t+N-1} (horizon, 3), padded with the last sample at the end."""
     idx = np.minimum(np.arange(t, t + horizon), len(reference) - 1)

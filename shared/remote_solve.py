@@ -18,12 +18,20 @@ from shared.errors import InputError, SolverError
 from shared.messages import SolveReply, SolveRequest
 from shared.wire import reply_plan, request_arrays, solve_reply, solve_request
 
+WIRE_FIELDS = {"u_ini": "u_ini_steps", "y_ini": "y_ini_mm", "ref": "ref_mm"}  # solver argument -> request field
+
 
 def answer(solver: Solver, request: SolveRequest, solver_id: str) -> SolveReply:
-    """Solve one request; raises :class:`InputError` (bad shapes, names the field) or :class:`SolverError`."""
+    """Solve one request; raises :class:`InputError` (bad shapes, names the request's field) or
+    :class:`SolverError`."""
     u_ini, y_ini, ref = request_arrays(request)
     start = time.perf_counter()
-    plan = solver.solve(u_ini, y_ini, ref)
+    try:
+        plan = solver.solve(u_ini, y_ini, ref)
+    except InputError as exc:
+        if exc.field not in WIRE_FIELDS:
+            raise
+        raise InputError(WIRE_FIELDS[exc.field], str(exc).split(": ", 1)[1]) from None
     return solve_reply(plan, request.request_id, time.perf_counter() - start, solver_id)
 
 

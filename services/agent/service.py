@@ -20,12 +20,15 @@ from pydantic_settings import SettingsConfigDict
 
 from services.shell import POLL_S, SingleWorkerSettings, answer_requests, declare_ready, settle_heap
 from shared.agent_episode import AgentPorts, EpisodePlan, run_remote_episode
+from shared.arm.params import ArmParams
 from shared.bus import Bus, Request, Subscription, open_bus
 from shared.codec import RemoteError
 from shared.deepc.config import DeePCConfig
+from shared.errors import EtdeepcError
 from shared.messages import EpisodeRequest, EpisodeSummary, PolicyAnnouncement, PolicyStatus
 from shared.policy_spec import parse_policy
 from shared.policy_swap import SwitchablePolicy
+from shared.references import check_spec
 from shared.remote_plant import EpisodeCancelledError, PlantPorts, PlantTimeoutError
 from shared.topics import COMMAND, DECISION, EPISODE, POLICY, POLICY_STATUS, RESET, RUN, SOLVE, TIP
 
@@ -62,6 +65,7 @@ class Agent:
     def __init__(self, settings: AgentSettings, bus: Bus, stop: threading.Event | None = None) -> None:
         self.settings, self.bus, self.stop = settings, bus, stop
         self.policy = SwitchablePolicy(parse_policy(settings.policy))
+        check_spec(settings.reference, ArmParams(), settings.steps)
         tips: Subscription = bus.latest(TIP)
         commands, decisions = bus.publisher(COMMAND), bus.publisher(DECISION)
         reset = bus.client(RESET, settings.pose_timeout_s)
@@ -75,14 +79,17 @@ class Agent:
         self.next_episode = time.time_ns() // 1000  # unique across restarts, so stale poses never match
 
     def run_episode(self, request: EpisodeRequest) -> EpisodeSummary:
-        """One episode; unset request fields take the settings."""
+        """One episode; unset request fields take the settings. A request with a bad policy or
+        reference (:class:`InputError` naming it) changes nothing."""
         s = self.settings
-        if request.policy is not None:
-            self.policy.set(parse_policy(request.policy))
         plan = EpisodePlan(reference=request.reference or s.reference, steps=request.steps or s.steps,
                            seed=s.seed if request.seed is None else request.seed,
                            rho=s.rho if request.rho is None else request.rho, clock=s.clock, rate_hz=s.rate_hz,
                            settle_s=s.settle_s, pose_timeout_s=s.pose_timeout_s)
+        policy = parse_policy(request.policy) if request.policy is not None else None
+        check_spec(plan.reference, ArmParams(), plan.steps)
+        if policy is not None:
+            self.policy.set(policy)
         episode, self.next_episode = self.next_episode, self.next_episode + 1
         if not self.solver.wait_for_server(s.solve_deadline_s):
             log.warning("episode %d: no solver on %s; every step without a plan holds the last command",
@@ -103,6 +110,7 @@ class Agent:
         try:
             summary = self.run_episode(request.message)
         except (PlantTimeoutError, TimeoutError, RemoteError) as exc:  # the reset's reply is late or an error
+            log.error("episode failed: %s", exc)
             request.fail("plant", str(exc))
             return
         except EpisodeCancelledError as exc:
@@ -110,6 +118,18 @@ class Agent:
             request.fail("cancelled", str(exc))
             return
         request.reply(summary)
+
+    def autostart(self, episodes: int) -> None:
+        """Run ``episodes`` start-up episodes; a failed one is logged and the agent goes on serving."""
+        for _ in range(episodes):
+            if self.stop is not None and self.stop.is_set():
+                return
+            try:
+                self.run_episode(EpisodeRequest())
+            except EpisodeCancelledError as exc:
+                log.info("%s", exc)
+            except (EtdeepcError, TimeoutError) as exc:
+                log.error("start-up episode failed: %s", exc)
 
     def watch_policies(self, stop: threading.Event) -> None:
         """Validate every announced policy (blocking loads happen here, not in the loop)."""
@@ -138,13 +158,7 @@ def run(settings: AgentSettings, stop: threading.Event) -> int:
         log.info("agent ready (%s, %s)", agent.policy.name, settings.clock)
         try:
             if settings.autostart and bus.wait_alive(settings.require, settings.peer_timeout_s, stop):
-                for _ in range(settings.autostart):
-                    if stop.is_set():
-                        break
-                    try:
-                        agent.run_episode(EpisodeRequest())
-                    except EpisodeCancelledError as exc:
-                        log.info("%s", exc)
+                agent.autostart(settings.autostart)
             if not (settings.autostart and settings.exit_when_done):
                 answer_requests(runs, agent.handle, stop)
         finally:

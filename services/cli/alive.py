@@ -5,8 +5,9 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from shared.bus import Bus
+from shared.bus import Bus, BusError
 from shared.bus_config import DEFAULT_ENDPOINT, BusConfig
+from shared.errors import EtdeepcError
 from shared.topics import SERVICES
 
 
@@ -17,7 +18,11 @@ def cmd_alive(args: argparse.Namespace) -> int:
         fields["zenoh_config"] = args.zenoh_config
     if args.connect or args.zenoh_config is None:
         fields["connect"] = args.connect or [DEFAULT_ENDPOINT]
-    with Bus(BusConfig(**fields), "router") as bus:
+    try:
+        bus = Bus(BusConfig(**fields), "router")  # a session needs a service name; alive declares no token
+    except BusError as exc:
+        raise EtdeepcError(f"alive: {exc.reason}") from None
+    with bus:
         try:
             bus.wait_alive(args.services, args.timeout_s)
         except TimeoutError as exc:

@@ -1,9 +1,15 @@
 """The plant: the digital twin behind the bus.
 
-Lockstep (deterministic, as fast as the agent goes): every command on ``plant/command`` is applied
-once, in order, and answered by one ``plant/state`` holding the twin's measurement. Wall clock:
-the twin is sampled at ``rate_hz`` with the newest command, like the motors holding their last
-target. ``plant/reset`` returns the arm to its start pose with the episode's noise seed.
+Every command on ``plant/command`` is applied on arrival, once, and answered by one ``plant/state``
+holding the twin's measurement, as the Arduino starts its steppers when a target arrives.
+Lockstep (deterministic, as fast as the agent goes) takes every command in order; on a wall clock
+only the newest counts, and when none has come for a period of ``rate_hz`` the held state is
+published again (the arm holds its target; a mocap keeps streaming). ``plant/reset`` returns the
+arm to its start pose with the episode's noise seed.
+
+Only commands of the episode of the last reset move the arm, each step once, in order: commands
+of another episode (a replayed recording, an agent that restarted) are ignored, and logged.
+Before the first reset the plant follows the first command's episode.
 """
 
 from __future__ import annotations
@@ -40,8 +46,10 @@ class PlantSettings(SingleWorkerSettings):
     arm: Literal["twin", "serial"] = Field("twin", description="the digital twin, or the Arduino serial bridge")
     serial_port: str = Field("/dev/ttyACM0", description="serial device of the Arduino (arm = serial)")
     baud_rate: int = Field(1_000_000, gt=0, description="serial speed of the Arduino firmware (arm = serial)")
-    clock: Literal["lockstep", "wallclock"] = Field("lockstep", description="answer each command, or sample on a clock")
-    rate_hz: float = Field(4.0, gt=0, description="sample rate of the wall clock, Hz")
+    clock: Literal["lockstep", "wallclock"] = Field(
+        "lockstep", description="answer every command in order, or the newest one and stream the state on a clock")
+    rate_hz: float = Field(4.0, gt=0, description="wall clock: republish the held state after this long without "
+                                                  "a command, Hz")
     seed: int = Field(0, description="measurement-noise seed until the first reset")
     effects: NonIdealEffects = Field(NonIdealEffects(), description="opt-in non-ideal effects of the twin")
 
@@ -54,40 +62,54 @@ class TwinPlant:
         self.clock = settings.clock
         self.states = states
         self.lock = threading.Lock()
-        self.episode = 0
+        self.episode: int | None = None  # of the last reset; None until the first
         self.applied = np.zeros(3)
         self.last_step = -1
+        self.last_state: ArmState | None = None
+        self.ignored = 0
+        self._warned = False
 
     def reset(self, request: Request[ResetRequest, ArmState]) -> None:
         """Start pose with the requested seed; reply and publish it (step -1)."""
         with self.lock:
             start = self.arm.reset(request.message.seed)
             self.episode, self.applied, self.last_step = request.message.episode, np.zeros(3), -1
-            state = self._state(-1, start)
+            state = self.last_state = self._state(-1, start)
+            self._warned = False
         request.reply(state)
         self.states.put(state)
 
-    def accept(self, command: ArmCommand, bus: Bus) -> bool:
-        """Take ``command`` as the one to apply; a command out of the actuator range is reported and ignored."""
+    def apply(self, command: ArmCommand, bus: Bus) -> bool:
+        """Apply ``command`` and publish the measurement that answers it; False when it is ignored:
+        out of the actuator range (reported), of another episode, or not after the last step applied."""
         try:
             steps = check_steps(np.asarray(command.motor_steps), self.arm.params.actuator, "motor_steps")
         except InputError as exc:
             bus.report(exc, bus.key(COMMAND), "invalid_command")
             return False
         with self.lock:
-            self.episode, self.applied, self.last_step = command.episode, steps, command.step
+            if self.episode is None:
+                self.episode = command.episode
+            if command.episode != self.episode or command.step <= self.last_step:
+                self._ignore(command)
+                return False
+            self.applied, self.last_step = steps, command.step
+            state = self.last_state = self._state(command.step, self.arm.step(steps))
+        self.states.put(state)
         return True
 
-    def apply(self, command: ArmCommand, bus: Bus) -> None:
-        """Lockstep: apply one command and publish the measurement that answers it."""
-        if self.accept(command, bus):
-            self.sample()
+    def hold(self) -> None:
+        """Publish the held state again (nothing to publish before the first command or reset)."""
+        if self.last_state is not None:
+            self.states.put(self.last_state)
 
-    def sample(self) -> None:
-        """Measure the twin with the command taken last and publish the state."""
-        with self.lock:
-            state = self._state(self.last_step, self.arm.step(self.applied))
-        self.states.put(state)
+    def _ignore(self, command: ArmCommand) -> None:
+        self.ignored += 1
+        level = logging.DEBUG if self._warned else logging.WARNING
+        self._warned = True
+        log.log(level, "ignored the command of episode %d step %d: the plant is at episode %d step %d "
+                "(%d ignored so far; further ones are logged at DEBUG until the next reset)",
+                command.episode, command.step, self.episode, self.last_step, self.ignored)
 
     def _state(self, step: int, measured: TipMeasurement) -> ArmState:
         return ArmState(episode=self.episode, step=step, motor_steps=vec3(self.applied),
@@ -107,27 +129,25 @@ def run(settings: PlantSettings, stop: threading.Event) -> int:
         declare_ready(bus, settings)
         log.info("plant (%s, %s) ready on %s", settings.arm, settings.clock, bus.key(COMMAND))
         try:
-            if settings.clock == "lockstep":
-                while not stop.is_set():
-                    command = commands.recv(POLL_S)
-                    if command is not None:
-                        plant.apply(command, bus)
-            else:
-                _wall_clock(plant, commands, bus, settings.rate_hz, stop)
+            hold_after_s = None if settings.clock == "lockstep" else 1.0 / settings.rate_hz
+            _serve_commands(plant, commands, bus, hold_after_s, stop)
         finally:
             stop.set()
             reset_thread.join()  # no thread of ours outlives the session
     return 0
 
 
-def _wall_clock(plant: TwinPlant, commands: Subscription[ArmCommand], bus: Bus, rate_hz: float,
-                stop: threading.Event) -> None:
-    """Sample at ``rate_hz``: take the newest command until the tick, then measure."""
-    period, tick = 1.0 / rate_hz, time.monotonic()
+def _serve_commands(plant: TwinPlant, commands: Subscription[ArmCommand], bus: Bus, hold_after_s: float | None,
+                    stop: threading.Event) -> None:
+    """Apply commands as they come; with ``hold_after_s``, republish the held state whenever no
+    command has come for that long."""
+    last = time.monotonic()
     while not stop.is_set():
-        tick += period
-        while (remaining := tick - time.monotonic()) > 0 and not stop.is_set():
-            command = commands.recv(min(remaining, POLL_S))
-            if command is not None:
-                plant.accept(command, bus)
-        plant.sample()
+        wait = POLL_S if hold_after_s is None else min(POLL_S, max(0.0, last + hold_after_s - time.monotonic()))
+        command = commands.recv(wait)
+        if command is not None:
+            if plant.apply(command, bus):
+                last = time.monotonic()
+        elif hold_after_s is not None and time.monotonic() - last >= hold_after_s:
+            plant.hold()
+            last = time.monotonic()

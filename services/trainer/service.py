@@ -86,7 +86,11 @@ class Trainer:
         from shared.remote_solve import RemoteSolve
         from shared.rl.training import run_training
 
+        reached = 0  # steps done at the last progress report
+
         def on_progress(done: int, total: int) -> None:
+            nonlocal reached
+            reached = done
             if self.cancel.is_set():
                 raise JobCancelledError(f"job {job_id} cancelled at step {done}: the trainer is stopping")
             self.progress.put(TrainProgress(job_id=job_id, step=done, total_steps=total))
@@ -106,9 +110,13 @@ class Trainer:
                                                  steps=config.steps))
             self.progress.put(TrainProgress(job_id=job_id, step=config.steps, total_steps=config.steps, done=True))
             log.info("job %s: policy %s announced", job_id, path)
+        except JobCancelledError as exc:
+            log.info("%s", exc)
+            self.progress.put(TrainProgress(job_id=job_id, step=reached, total_steps=config.steps, done=True,
+                                            error=f"cancelled: {exc}"))
         except Exception as exc:  # a failed job is reported, the trainer keeps serving
             log.exception("job %s failed", job_id)
-            self.progress.put(TrainProgress(job_id=job_id, step=0, total_steps=config.steps, done=True,
+            self.progress.put(TrainProgress(job_id=job_id, step=reached, total_steps=config.steps, done=True,
                                             error=f"{type(exc).__name__}: {exc}"))
         finally:
             with self.lock:

@@ -15,6 +15,7 @@ from services.plant.service import PlantSettings
 from services.plant.service import run as run_plant
 from shared.bus import Bus
 from shared.codec import RemoteError
+from shared.errors import InputError
 from shared.messages import ArmCommand, EpisodeRequest, PolicyAnnouncement, TipPose
 from shared.remote_solve import answer
 from shared.topics import COMMAND, DECISION, ERRORS, POLICY, POLICY_STATUS, RUN, SOLVE, STATE, TIP
@@ -91,6 +92,11 @@ def test_bad_episode_request_and_bad_commands_leave_services_running(services, b
     with pytest.raises(RemoteError) as info:
         run.call(EpisodeRequest(reference="square"))
     assert info.value.reply.field == "reference"
+    with pytest.raises(RemoteError) as info:
+        run.call(EpisodeRequest(reference="file:does-not-exist.csv"))
+    assert info.value.reply.field == "reference" and "does-not-exist.csv" in info.value.reply.message
+    with pytest.raises(RemoteError) as info:  # a good policy in a bad request is not taken up
+        run.call(EpisodeRequest(policy="threshold:5", reference="square"))
 
     plant_errors, states = bus.fifo(ERRORS["plant"]), bus.fifo(STATE)
     with Bus(bus_config, "replay") as other:
@@ -102,7 +108,33 @@ def test_bad_episode_request_and_bad_commands_leave_services_running(services, b
         assert report.kind == "invalid_command" and "motor_steps" in report.message
         assert plant_errors.recv(5).kind == "invalid_message"
     assert states.recv(0.3) is None  # neither produced a measurement
-    assert run.call(EpisodeRequest(steps=3)).steps == 3  # everything still serves
+    summary = run.call(EpisodeRequest(steps=3))  # everything still serves
+    assert summary.steps == 3 and summary.policy == "periodic"
+    with Bus(bus_config, "replay") as other:  # a command of another episode, e.g. from a recording
+        stale = other.publisher(COMMAND)
+        assert stale.wait_for_subscribers(5)
+        while states.recv(0.2) is not None:  # the episode's own states
+            pass
+        stale.put(ArmCommand(episode=summary.episode - 1, step=3, motor_steps=(300.0, 0.0, 0.0)))
+        assert states.recv(0.5) is None  # the plant stays where the episode left it
+
+
+def test_a_bad_reference_setting_stops_the_agent_at_start(bus: Bus, bus_config):
+    from services.agent.service import Agent
+
+    with pytest.raises(InputError, match="reference"):
+        Agent(settings_for(AgentSettings, bus_config, reference="zigzag"), bus)
+
+
+def test_a_failed_start_up_episode_leaves_the_agent_serving(services, bus: Bus, bus_config):
+    agent = services(run_agent, settings_for(AgentSettings, bus_config, autostart=1, require=[], pose_timeout_s=0.3),
+                     "agent")
+    run = bus.client(RUN, 10)
+    assert run.wait_for_server(10)
+    with pytest.raises(RemoteError) as info:  # still no plant: the request fails, it is not lost
+        run.call(EpisodeRequest(steps=2))
+    assert info.value.reply.kind == "plant"
+    assert agent.thread.is_alive()
 
 
 def test_bad_policy_files_are_rejected_and_the_old_policy_stays(loop_without_solver, bus: Bus, tmp_path):

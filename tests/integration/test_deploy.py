@@ -133,3 +133,18 @@ def test_alive_command_for_healthchecks(endpoint):
                                   endpoint, "--timeout-s", "0.5"], cwd=ROOT, capture_output=True, text=True, timeout=60)
     assert ok.returncode == 0, ok.stderr
     assert missing.returncode == 1 and "plant" in missing.stdout
+
+
+def test_no_router_is_one_line_naming_the_endpoints_tried(tmp_path):
+    dead = free_endpoint()  # nothing listens there
+    alive = subprocess.run([sys.executable, "-m", "services.cli.main", "alive", "solver", "--connect", dead,
+                            "--timeout-s", "0.5"], cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert alive.returncode == 2 and "alive: cannot open a client session connecting to" in alive.stderr
+    assert "router" not in alive.stderr
+    config = tmp_path / "client.json5"
+    config.write_text(json.dumps({"mode": "client", "connect": {"endpoints": [dead], "timeout_ms": 300},
+                                  "scouting": {"multicast": {"enabled": False}}}))
+    mocap = subprocess.run([sys.executable, "-m", "services.mocap", "--zenoh-config", str(config)], cwd=ROOT,
+                           capture_output=True, text=True, timeout=60)
+    assert mocap.returncode == 2 and f"with the connect endpoints of {config}" in mocap.stderr
+    assert "Traceback" not in mocap.stderr + alive.stderr

@@ -38,7 +38,7 @@ def test_distributed_episode_equals_in_process(services, bus, bus_config, datase
     assert np.array_equal([(p.x_mm, p.y_mm, p.z_mm) for p in measured], np.array(local.y_mm))
 
 
-def test_wall_clock_episode_runs_on_the_clock(services, bus, bus_config, dataset_file):
+def test_wall_clock_episode_runs_on_the_clock(services, bus, bus_config, dataset_file, controller):
     from services.agent.service import AgentSettings
     from services.agent.service import run as run_agent
     from services.mocap.service import MocapSettings
@@ -48,7 +48,9 @@ def test_wall_clock_episode_runs_on_the_clock(services, bus, bus_config, dataset
     from services.solver.service import SolverSettings
     from services.solver.service import run as run_solver
 
-    services(run_plant, settings_for(PlantSettings, bus_config, clock="wallclock", rate_hz=100.0), "plant")
+    # The plant's clock (2 Hz) is slower than the agent's (10 Hz) and out of phase with it: each
+    # command is still answered on arrival, so every pose read 50 ms later answers its own command.
+    services(run_plant, settings_for(PlantSettings, bus_config, clock="wallclock", rate_hz=2.0), "plant")
     services(run_mocap, settings_for(MocapSettings, bus_config), "mocap")
     services(run_solver, settings_for(SolverSettings, bus_config, dataset=dataset_file), "solver")
     services(run_agent, settings_for(AgentSettings, bus_config, clock="wallclock", rate_hz=10.0), "agent")
@@ -57,10 +59,13 @@ def test_wall_clock_episode_runs_on_the_clock(services, bus, bus_config, dataset
     summary = bus.client(RUN, 60).call(EpisodeRequest(steps=20, seed=1))
     assert (summary.steps, summary.solve_failures, summary.clock) == (20, 0, "wallclock")
     assert summary.wall_time_s == pytest.approx(20 / 10.0, rel=0.3)
-    # It tracks (1.3 mm in lockstep); how well depends on whether each pose read 50 ms after its
-    # command already reflects it, which a loaded test machine does not promise: only divergence fails.
-    assert summary.rmse_full_mm < 30.0
-    frames = []
-    while (pose := tips.recv(0)) is not None:  # what has queued up (the plant keeps sampling)
-        frames.append(pose)
-    assert len(frames) >= 20 * 100 / 10 * 0.7  # the plant samples at its own 100 Hz, commands or not
+    local = run_episode(SimArm(ArmParams(), seed=1), controller.loop(), parse_policy("periodic"),
+                        circle(ArmParams(), 20), rho=0.5, seed=1).metrics()
+    # As in lockstep when every pose is read after its answer came; a pose late by 50 ms on a
+    # loaded machine shifts y_ini by one sample, which costs millimetres (a plant sampling on its
+    # own clock did that at most steps).
+    assert summary.rmse_full_mm < local["rmse_full_mm"] + 0.5
+    frames = [tips.recv(5) for _ in range(21)]  # the start pose, then one answer per command
+    assert [f.step for f in frames] == list(range(-1, 20))
+    held = tips.recv(2.0)  # no more commands: the plant streams the held state
+    assert held is not None and held.step == 19 and (held.x_mm, held.y_mm) == (frames[-1].x_mm, frames[-1].y_mm)

@@ -2,6 +2,10 @@
 
 from __future__ import annotations
 
+import os
+import signal
+import subprocess
+import sys
 import threading
 import time
 
@@ -13,7 +17,7 @@ from services.solver.service import run as run_solver
 from shared.codec import RemoteError
 from shared.messages import SolveReply, SolveRequest
 from shared.references import circle, preview
-from shared.topics import SOLVE
+from shared.topics import ERRORS, SOLVE
 from shared.wire import solve_request
 from tests.integration.conftest import settings_for
 
@@ -38,11 +42,21 @@ def test_reply_is_the_in_process_plan(solver, controller, params):
     assert 0 < reply.solve_time_s < 0.5
 
 
-def test_wrong_shapes_get_an_input_error_naming_the_field_and_the_solver_keeps_serving(solver, params):
+def test_wrong_shapes_get_an_input_error_naming_the_field_and_the_solver_keeps_serving(solver, bus, params):
     u_ini, y_ini, ref = instance(params)
+    reports = bus.fifo(ERRORS["solver"])
     with pytest.raises(RemoteError) as info:
         solver.call(solve_request(u_ini[:5], y_ini, ref, request_id=1))
-    assert info.value.reply.kind == "input" and info.value.reply.field == "u_ini"
+    assert info.value.reply.kind == "input" and info.value.reply.field == "u_ini_steps"
+    with pytest.raises(RemoteError) as info:
+        solver.call(solve_request(u_ini, y_ini, ref[:3], request_id=1))
+    assert info.value.reply.field == "ref_mm"
+    for _ in range(5):  # logged and published as well as answered (once the solver knows the subscriber)
+        with pytest.raises(RemoteError):
+            solver.call(solve_request(u_ini[:5], y_ini, ref, request_id=2))
+        if (report := reports.recv_where(lambda r: "u_ini_steps" in r.message, 1.0)) is not None:
+            break
+    assert report is not None and (report.kind, report.key) == ("input", bus.key(SOLVE))
     with pytest.raises(RemoteError) as info:
         solver.call(SolveRequest(u_ini_steps=[], y_ini_mm=[], ref_mm=[]))
     assert info.value.reply.kind == "input"
@@ -67,26 +81,69 @@ def test_two_replicas_serve_one_key(services, solver, bus, bus_config, dataset_f
     assert solver.call(request).solver_id == "solver-a"  # the other replica keeps the key served
 
 
+def stub_replica(bus, name: str, delay_s: float, stop: threading.Event, ref: np.ndarray) -> threading.Thread:
+    """A replica in a thread of the test that answers every request with ``ref`` after ``delay_s``."""
+    server = bus.serve(SOLVE)
+
+    def answer() -> None:
+        while not stop.is_set():
+            if (request := server.next(0.05)) is not None:
+                time.sleep(delay_s)
+                request.reply(SolveReply(request_id=request.message.request_id, u_steps=ref.tolist(),
+                                         y_mm=ref.tolist(), active_bounds=0, backend="stub", iterations=0,
+                                         solve_time_s=delay_s, solver_id=name))
+    thread = threading.Thread(target=answer, daemon=True)
+    thread.start()
+    return thread
+
+
+FROZEN_REPLICA = """
+import sys, time
+from shared.bus import Bus
+from shared.bus_config import BusConfig
+from shared.topics import ERRORS, SOLVE
+with Bus(BusConfig(mode="client", connect=[sys.argv[1]], multicast_scouting=False), "solver") as bus:
+    server = bus.serve(SOLVE)
+    bus.declare_alive()
+    print("ready", flush=True)
+    time.sleep(600)
+"""
+
+
+def test_a_frozen_replica_does_not_stall_the_others(bus, bus_config, params):
+    """A replica whose process is stopped (SIGSTOP) takes no queries off the live one, however many
+    pile up for it (the querier lets the router drop what the frozen link cannot take)."""
+    u_ini, y_ini, ref = instance(params)
+    stop = threading.Event()
+    frozen = subprocess.Popen([sys.executable, "-c", FROZEN_REPLICA, bus_config.connect[0]], stdout=subprocess.PIPE,
+                              text=True, cwd=os.getcwd())
+    try:
+        assert frozen.stdout.readline().strip() == "ready"
+        live = stub_replica(bus, "live", 0.0, stop, ref)
+        client = bus.client(SOLVE, 0.5)
+        assert client.wait_for_server(5)
+        request = solve_request(u_ini, y_ini, ref, request_id=0)
+        os.kill(frozen.pid, signal.SIGSTOP)
+        timeouts = 0
+        for _ in range(6000):  # ~25 MB of queries: far more than the frozen link's buffers hold
+            try:
+                client.call(request)
+            except TimeoutError:
+                timeouts += 1
+        assert timeouts == 0
+    finally:
+        stop.set()
+        os.kill(frozen.pid, signal.SIGCONT)
+        frozen.kill()
+        frozen.wait(10)
+    live.join(5)
+
+
 def test_the_first_replica_to_answer_wins(bus, params):
     """A slow replica on the key does not hold back the fast one's reply."""
     u_ini, y_ini, ref = instance(params)
     stop = threading.Event()
-
-    def replica(name: str, delay_s: float) -> threading.Thread:
-        server = bus.serve(SOLVE)
-
-        def answer() -> None:
-            while not stop.is_set():
-                if (request := server.next(0.05)) is not None:
-                    time.sleep(delay_s)
-                    request.reply(SolveReply(request_id=request.message.request_id, u_steps=ref.tolist(),
-                                             y_mm=ref.tolist(), active_bounds=0, backend="stub", iterations=0,
-                                             solve_time_s=delay_s, solver_id=name))
-        thread = threading.Thread(target=answer, daemon=True)
-        thread.start()
-        return thread
-
-    threads = [replica("slow", 1.5), replica("fast", 0.0)]
+    threads = [stub_replica(bus, "slow", 1.5, stop, ref), stub_replica(bus, "fast", 0.0, stop, ref)]
     client = bus.client(SOLVE, 3)
     assert client.wait_for_server(5)
     try:

@@ -44,3 +44,19 @@ def test_training_job_announces_a_policy_the_running_agent_switches_to(services,
     verdict = statuses.recv(60)
     assert verdict.accepted, verdict.reason
     assert run.call(EpisodeRequest(steps=5)).policy.startswith("ppo:")  # switched without a restart
+
+
+def test_stopping_the_trainer_cancels_a_job_and_reports_how_far_it_got(services, bus, bus_config, tmp_path, caplog):
+    trainer = services(run_trainer, settings_for(TrainerSettings, bus_config, out_dir=tmp_path / "jobs"), "trainer")
+    progress = bus.fifo(PROGRESS)
+    bus.wait_alive(["trainer"], 60)
+    accepted = bus.client(TRAIN, 30).call(TrainRequest(algorithm="ppo", rho=0.5, seed=0, steps=50_000))
+    first = progress.recv(120)
+    assert first is not None and first.job_id == accepted.job_id and first.step > 0
+    trainer.stop(60)
+    reports = [first]
+    while (report := progress.recv(5)) is not None:
+        reports.append(report)
+    last = reports[-1]
+    assert last.done and last.error.startswith("cancelled: ") and last.step >= first.step > 0
+    assert not [r for r in caplog.records if r.levelname == "ERROR"]  # a cancel is not a failure

@@ -1,0 +1,52 @@
+"""The plant service's bookkeeping: which commands move the arm."""
+
+from __future__ import annotations
+
+from services.plant.service import PlantSettings, TwinPlant
+from shared.messages import ArmCommand, ArmState, ResetRequest
+
+
+class Outbox:
+    def __init__(self) -> None:
+        self.sent: list[ArmState] = []
+
+    def put(self, state: ArmState) -> None:
+        self.sent.append(state)
+
+
+class Reset:
+    def __init__(self, episode: int, seed: int) -> None:
+        self.message = ResetRequest(episode=episode, seed=seed)
+        self.replies: list[ArmState] = []
+
+    def reply(self, state: ArmState) -> None:
+        self.replies.append(state)
+
+
+def command(episode: int, step: int, steps: float = 100.0) -> ArmCommand:
+    return ArmCommand(episode=episode, step=step, motor_steps=(steps, 0.0, 0.0))
+
+
+def test_only_the_reset_episode_moves_the_arm_each_step_once_in_order() -> None:
+    out = Outbox()
+    plant = TwinPlant(PlantSettings(), out)
+    plant.reset(Reset(episode=2, seed=0))
+    assert plant.apply(command(2, 0), bus=None)
+    assert not plant.apply(command(1, 1, steps=900.0), bus=None)  # a replayed or stale episode
+    assert not plant.apply(command(2, 0, steps=900.0), bus=None)  # step 0 again
+    assert plant.apply(command(2, 1), bus=None)
+    assert [(s.episode, s.step) for s in out.sent] == [(2, -1), (2, 0), (2, 1)]
+    assert all(s.motor_steps[0] == (0.0 if s.step < 0 else 100.0) for s in out.sent)
+    assert plant.ignored == 2
+    plant.reset(Reset(episode=3, seed=0))
+    assert plant.apply(command(3, 0), bus=None), "a reset starts the step count again"
+
+
+def test_before_any_reset_the_plant_follows_the_first_command() -> None:
+    out = Outbox()
+    plant = TwinPlant(PlantSettings(), out)
+    assert plant.apply(command(7, 4), bus=None)
+    assert not plant.apply(command(8, 5), bus=None)
+    assert [(s.episode, s.step) for s in out.sent] == [(7, 4)]
+    plant.hold()
+    assert out.sent[-1] is out.sent[-2]
