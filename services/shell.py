@@ -23,6 +23,7 @@ from services.cpu_latency import CPU_LATENCY_HELP, cpu_latency_request
 from shared.bus import Bus, Request, Server
 from shared.bus_config import IO_THREADS_HELP, BusConfig
 from shared.errors import EtdeepcError, InputError, SolverError
+from shared.validate import first_problem
 
 log = logging.getLogger(__name__)
 
@@ -69,7 +70,10 @@ def main(cls: type[S], run: Callable[[S, threading.Event], int], argv: list[str]
     """Entry point of ``python -m services.<name>``: parse, configure logging, run until stopped."""
     try:
         settings = parse_settings(cls, argv)
-    except (ValidationError, SettingsError) as exc:
+    except ValidationError as exc:
+        print(f"invalid settings: {first_problem(exc)}", file=sys.stderr)
+        return 2
+    except SettingsError as exc:
         print(f"invalid settings: {exc}", file=sys.stderr)
         return 2
     logging.basicConfig(level=settings.log_level, stream=sys.stderr,

@@ -113,14 +113,18 @@ def from_csv(path: Path, params: ArmParams) -> np.ndarray:
             if missing:
                 raise InputError(str(path), f"missing column(s) {sorted(missing)}; need x_mm,y_mm,z_mm")
             rows = []
-            for number, row in enumerate(reader):
+            for row in reader:
+                where = f"{path} line {reader.line_num}"
+                named = len(reader.fieldnames)
                 if None in row:  # more fields than the header names
-                    raise InputError(f"{path} row {number}", f"{len(reader.fieldnames) + len(row[None])} fields, "
-                                                             f"the header names {len(reader.fieldnames)}")
+                    raise InputError(where, f"{named + len(row[None])} fields, the header names {named}")
+                if None in row.values():  # fewer
+                    given = sum(value is not None for value in row.values())
+                    raise InputError(where, f"{given} fields, the header names {named}")
                 try:
                     rows.append([float(row["x_mm"]), float(row["y_mm"]), float(row["z_mm"])])
-                except (TypeError, ValueError):
-                    raise InputError(f"{path} row {number}", f"not a number in {row}") from None
+                except ValueError:
+                    raise InputError(where, f"not a number in {row}") from None
     except OSError as exc:
         raise InputError(str(path), f"cannot read reference file ({exc.strerror})") from None
     except (UnicodeDecodeError, csv.Error) as exc:

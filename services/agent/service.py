@@ -31,6 +31,7 @@ from shared.policy_swap import SwitchablePolicy
 from shared.references import check_spec
 from shared.remote_plant import EpisodeCancelledError, PlantPorts, PlantTimeoutError
 from shared.topics import COMMAND, DECISION, EPISODE, POLICY, POLICY_STATUS, RESET, RUN, SOLVE, TIP
+from shared.trigger.policies import TriggerPolicy
 
 log = logging.getLogger(__name__)
 
@@ -62,9 +63,10 @@ class AgentSettings(SingleWorkerSettings):
 class Agent:
     """Episode runner and policy holder of one agent process."""
 
-    def __init__(self, settings: AgentSettings, bus: Bus, stop: threading.Event | None = None) -> None:
+    def __init__(self, settings: AgentSettings, bus: Bus, stop: threading.Event | None = None,
+                 policy: TriggerPolicy | None = None) -> None:
         self.settings, self.bus, self.stop = settings, bus, stop
-        self.policy = SwitchablePolicy(parse_policy(settings.policy))
+        self.policy = SwitchablePolicy(policy or parse_policy(settings.policy))
         check_spec(settings.reference, ArmParams(), settings.steps)
         tips: Subscription = bus.latest(TIP)
         commands, decisions = bus.publisher(COMMAND), bus.publisher(DECISION)
@@ -149,8 +151,10 @@ class Agent:
 
 def run(settings: AgentSettings, stop: threading.Event) -> int:
     """Serve episode requests (and run ``autostart`` episodes) until ``stop``."""
+    policy = parse_policy(settings.policy)  # bad settings are named before the session is tried
+    check_spec(settings.reference, ArmParams(), settings.steps)
     with open_bus(settings, "agent") as bus:
-        agent = Agent(settings, bus, stop)
+        agent = Agent(settings, bus, stop, policy)
         runs = bus.serve(RUN)
         watcher = threading.Thread(target=agent.watch_policies, args=(stop,), name="policies")
         watcher.start()

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from services.cli.options import positive_float
 from shared.bus import Bus, BusError
 from shared.bus_config import DEFAULT_ENDPOINT, BusConfig
 from shared.errors import EtdeepcError
@@ -40,5 +41,5 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--connect", action="append", default=[], help=f"router endpoint (default {DEFAULT_ENDPOINT})")
     p.add_argument("--zenoh-config", type=Path, default=None, help="Zenoh JSON5 file (e.g. deploy/zenoh/client.json5)")
     p.add_argument("--arm-id", default="arm0", help="arm of the keys (default arm0)")
-    p.add_argument("--timeout-s", type=float, default=2.0, help="how long to wait for answers, s (default 2)")
+    p.add_argument("--timeout-s", type=positive_float, default=2.0, help="how long to wait for answers, s (default 2)")
     p.set_defaults(func=cmd_alive)

@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from services.cli.processes import ProcessGroup
-from services.cli.up import free_endpoint
+from services.cli.up import free_endpoint, wait_ready
 from services.shell import serve_in_thread, settle_heap
 from shared.arm.params import ArmParams
 from shared.arm.twin import SimArm
@@ -31,6 +31,7 @@ from shared.bus import Bus, Request, open_router
 from shared.bus_config import BusConfig
 from shared.errors import EtdeepcError, InputError
 from shared.messages import ArmState, EpisodeRequest, EpisodeSummary, ResetRequest, TipPose
+from shared.policy_spec import parse_policy
 from shared.topics import COMMAND, DECISION, RESET, RUN, TIP
 from shared.wire import vec3
 
@@ -111,8 +112,7 @@ def run_once(steps: int, policy: str, backend: str, mode: str) -> tuple[np.ndarr
             resets = serve_in_thread(bus.serve(RESET), twin.reset, stop)
             settle_heap()
             bus.declare_alive()
-            router.wait_alive(["agent", "solver"], 120)
-            group.check()
+            wait_ready(router, group, ["agent", "solver"], 120)
             result: dict[str, object] = {}
 
             def run() -> None:
@@ -151,6 +151,7 @@ def bench_loop(steps: int = 1000, policy: str = "periodic", backend: str = "fast
     """
     if repeats < 1:
         raise InputError("repeats", f"must be at least 1, got {repeats}")
+    parse_policy(policy)  # a bad policy is named here, not by an agent that never comes up
     if steps <= warmup:
         raise InputError("steps", f"must exceed the {warmup} warm-up steps, got {steps}")
     timed, kinds, summaries, runs = [], [], [], []

@@ -37,9 +37,13 @@ REPORTED = ("rmse_mm", "rmse_full_mm", "trigger_rate", "decision_time_s", "retur
 
 def add_episode_options(parser: argparse.ArgumentParser) -> None:
     """--reference, --steps, --rho."""
-    parser.add_argument("--reference", default="circle", help="circle | multistep | file:<path.csv> (default circle)")
+    parser.add_argument("--reference", default="circle",
+                        help="circle | multistep | file:<path.csv> with header x_mm,y_mm,z_mm, one row per step "
+                             "(default circle)")
     parser.add_argument("--steps", type=int, default=200, help="episode length for circle/multistep (default 200)")
-    parser.add_argument("--rho", type=float, default=0.5, help="trigger penalty of the reported return (default 0.5)")
+    parser.add_argument("--rho", type=float, default=0.5,
+                        help="trigger penalty of the reported return (default 0.5, whatever rho a policy was "
+                             "trained for)")
 
 
 def _reference(args: argparse.Namespace) -> np.ndarray:
@@ -65,6 +69,8 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         "solves": metrics["solves"], "solve_failures": metrics["solve_failures"], "policy": policy.name,
         "reference": args.reference, "seed": args.seed, "backend": controller.solver.name,
         "rank": controller.model.r, "rho": args.rho, "rmse_window_steps": rmse_window(metrics["steps"]),
+        "dataset": None if args.dataset is None else str(args.dataset),
+        "data_seed": controller.dataset.meta.get("seed"),
     }
     made_by = provenance(seed=args.seed)
     if plot:
@@ -138,6 +144,10 @@ def cmd_tune_threshold(args: argparse.Namespace) -> int:
     check_target_rate(args.target_rate)
     controller = controller_from_args(args)
     result = tune_threshold(controller, args.target_rate, reference, seeds)
+    if abs(result["trigger_rate"] - args.target_rate) > 0.02:
+        log.warning("trigger rate %.3f is as close to the target %.3f as a threshold gets: the supervisor forces "
+                    "a solve when a plan runs out, which bounds the rate from below", result["trigger_rate"],
+                    args.target_rate)
     print(f"threshold {result['threshold_mm']:.4f} mm -> trigger rate {result['trigger_rate']:.3f} "
           f"(target {args.target_rate}), RMSE {result['rmse_mm']:.4f} mm over seeds {seeds}")
     if args.json:

@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from services.cli import rl_plots
-from services.cli.options import parse_seeds
+from services.cli.options import parse_seeds, seed_arg
 from services.cli.provenance import provenance
 from shared.arm.params import ArmParams
 from shared.episode import twin_episode
@@ -53,15 +53,18 @@ def cmd_figures(args: argparse.Namespace) -> int:
     from shared.rl.env import default_controller
     from shared.rl.policy_io import load_policy
 
+    out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise InputError("out", f"{out} is a file, not a directory")
     runs = _source(args)
-    seeds = parse_seeds(args.eval_seeds)
+    seeds = parse_seeds(args.eval_seeds, "eval_seeds")
+    rhos = sorted(rho for algo, rho, seed in runs if algo == "ppo" and seed == args.seed)
+    if args.compare_rho is not None and args.compare_rho not in rhos:  # before any work
+        raise InputError("compare_rho", f"no PPO run with rho={args.compare_rho:g} (have {rhos})")
     controller = default_controller(args.data_seed)
     params = ArmParams()
     ppo = {rho: load_policy(d / "policy.zip") for (algo, rho, seed), d in sorted(runs.items())
            if algo == "ppo" and seed == args.seed}
-    if args.compare_rho is not None and args.compare_rho not in ppo:  # before any figure is made
-        raise InputError("compare_rho", f"no PPO run with rho={args.compare_rho:g} (have {sorted(ppo)})")
-    out = Path(args.out)
     written = []
     for name, reference, plot in (("fig3_rho_effect.png", circle(params), rl_plots.rho_effect),
                                   ("fig4_multistep.png", multistep(params), rl_plots.multistep_poses)):
@@ -113,9 +116,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", type=Path, default=Path("results"), help="output directory (default results)")
     p.add_argument("--runs", type=Path, default=None,
                    help="directory of <algo>_rho<R>_seed<S> runs (default <out>/runs, else models)")
-    p.add_argument("--seed", type=int, default=0,
+    p.add_argument("--seed", type=seed_arg, default=0,
                    help="training seed of the PPO runs shown, and their noise seed (default 0)")
     p.add_argument("--compare-rho", type=float, default=None, help="rho of the equal-rate comparison (default largest)")
     p.add_argument("--eval-seeds", default="0-4", help="noise seeds of the equal-rate comparison (default 0-4)")
-    p.add_argument("--data-seed", type=int, default=0, help="noise seed of the data set (default 0)")
+    p.add_argument("--data-seed", type=seed_arg, default=0, help="noise seed of the data set (default 0)")
     p.set_defaults(func=cmd_figures)

@@ -36,6 +36,9 @@ def parse_seeds(text: str, field: str = "seeds") -> list[int]:
         raise InputError(field, "no seeds given")
     if min(seeds) < 0:
         raise InputError(field, f"seeds are >= 0, got {min(seeds)}")
+    if len(set(seeds)) < len(seeds):
+        twice = sorted({s for s in seeds if seeds.count(s) > 1})
+        raise InputError(field, f"seed(s) {', '.join(map(str, twice))} given twice: each would count twice in the mean")
     return seeds
 
 
@@ -52,6 +55,14 @@ def positive_int(text: str) -> int:
     value = int(text)
     if value < 1:
         raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
+    return value
+
+
+def positive_float(text: str) -> float:
+    """argparse type of a rate, duration or timeout: a finite number > 0."""
+    value = float(text)
+    if not (math.isfinite(value) and value > 0):
+        raise argparse.ArgumentTypeError(f"must be a finite number > 0, got {text}")
     return value
 
 
@@ -82,7 +93,8 @@ def add_controller_options(parser: argparse.ArgumentParser, backend: bool = True
     group = parser.add_argument_group("controller")
     group.add_argument("--dataset", type=Path, default=None,
                        help="data set file from `etdeepc collect` (default: collect the ramp-and-hold data now)")
-    group.add_argument("--data-seed", type=seed_arg, default=0, help="noise seed of the collected data set (default 0)")
+    group.add_argument("--data-seed", type=seed_arg, default=None,
+                       help="noise seed of the collected data set (default 0; not with --dataset)")
     group.add_argument("--rank", default="full", help="SVD truncation r, or 'full' for the numerical rank")
     if backend:
         group.add_argument("--backend", choices=BACKENDS, default="fast", help="QP solver backend (default fast)")
@@ -102,8 +114,11 @@ def deepc_config(args: argparse.Namespace) -> DeePCConfig:
 
 
 def controller_from_args(args: argparse.Namespace, backend: str | None = None) -> Controller:
-    """Load or collect the data set and build the controller the options describe."""
-    dataset = load_dataset(args.dataset, args.data_seed, ArmParams())
+    """Load or collect the data set and build the controller the options describe (a data set
+    file brings its own noise seed: --data-seed with --dataset is refused, not ignored)."""
+    if args.dataset is not None and args.data_seed is not None:
+        raise InputError("data_seed", f"{args.dataset} was collected with its own noise seed; drop --data-seed")
+    dataset = load_dataset(args.dataset, args.data_seed or 0, ArmParams())
     return build_controller(dataset, deepc_config(args), backend or getattr(args, "backend", "fast"))
 
 

@@ -72,13 +72,16 @@ def sweep_config(args: argparse.Namespace):
     except ValueError:
         raise InputError("rhos", f"{args.rhos!r} is not a comma-separated list of numbers") from None
     rhos = [check_rho(r) for r in rhos]
+    for field, values in (("algos", algos), ("rhos", rhos)):
+        if len(set(values)) < len(values):
+            raise InputError(field, f"{getattr(args, field)!r} names a value twice: its cells would count twice")
     train = {"reference": {"kind": args.reference}, "randomisation": {"enabled": args.randomise},
              "normalisation": {"enabled": args.normalise}, "selection": args.selection,
              "data_seed": args.data_seed}
     if args.hyper:
         raise InputError("hyper", "per-algorithm overrides are not supported in a sweep; use `etdeepc train`")
     return validated(SweepConfig, {"algos": algos, "rhos": rhos, "seeds": parse_seeds(args.seeds), "steps": args.steps,
-                                   "eval_seeds": parse_seeds(args.eval_seeds), "train": train,
+                                   "eval_seeds": parse_seeds(args.eval_seeds, "eval_seeds"), "train": train,
                                    "clarabel_algos": ["ppo"] if args.clarabel_seeds != "none" else []})
 
 
@@ -144,7 +147,7 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     sweep = sweep_config(args)
     if args.jobs < 1:
         raise InputError("jobs", f"must be >= 1, got {args.jobs}")
-    clarabel_seeds = [] if args.clarabel_seeds == "none" else parse_seeds(args.clarabel_seeds)
+    clarabel_seeds = [] if args.clarabel_seeds == "none" else parse_seeds(args.clarabel_seeds, "clarabel_seeds")
     out = Path(args.out)
     if out.exists() and not out.is_dir():
         raise InputError("out", f"{out} is a file, not a directory")

@@ -9,6 +9,7 @@ from pathlib import Path
 
 from tqdm import tqdm
 
+from services.cli.options import seed_arg
 from shared.errors import InputError
 from shared.rl.config import check_algo, validated
 
@@ -41,9 +42,20 @@ def config_from_args(args: argparse.Namespace):
     return config
 
 
+def check_out_dir(out: Path) -> Path:
+    """``out`` when it can take a new run: not a file, and holding no run already (which a new run
+    would overwrite file by file, leaving a mix)."""
+    if out.exists() and not out.is_dir():
+        raise InputError("out", f"{out} is a file, not a directory")
+    if (out / "config.json").exists() or (out / "policy.zip").exists():
+        raise InputError("out", f"{out} already holds a run; choose a new directory or remove it")
+    return out
+
+
 def cmd_train(args: argparse.Namespace) -> int:
     """Train a trigger policy; writes policy.zip, final.zip, curve.csv and config.json into --out."""
     config = config_from_args(args)
+    check_out_dir(args.out)
     from shared.rl.training import run_training
 
     with tqdm(total=config.steps, desc=f"{config.algo} rho={config.rho:g} seed={config.seed}", unit="step",
@@ -69,7 +81,7 @@ def add_train_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--selection", default="validation",
                    help="checkpoint: validation (best on the validation circles, not the test circle) | last")
     p.add_argument("--hyper", default=None, help='JSON overrides of the algorithm settings, e.g. \'{"gamma": 0.99}\'')
-    p.add_argument("--data-seed", type=int, default=0, help="noise seed of the ramp-and-hold data set (default 0)")
+    p.add_argument("--data-seed", type=seed_arg, default=0, help="noise seed of the ramp-and-hold data set (default 0)")
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -77,7 +89,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("train", help="train an RL trigger policy (DQN, A2C or PPO)", description=cmd_train.__doc__)
     p.add_argument("--algo", required=True, help="dqn | a2c | ppo")
     p.add_argument("--rho", type=float, required=True, help="price of one solve in the reward (> 0)")
-    p.add_argument("--seed", type=int, default=0, help="seed of the run (default 0)")
+    p.add_argument("--seed", type=seed_arg, default=0, help="seed of the run (default 0)")
     p.add_argument("--out", type=Path, required=True, help="output directory")
     add_train_options(p)
     p.set_defaults(func=cmd_train)

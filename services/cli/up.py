@@ -22,11 +22,19 @@ from datetime import UTC, datetime
 from pathlib import Path
 
 from services.cli.evaluate import REPORTED
-from services.cli.options import emit_json
+from services.cli.options import (
+    PLOT_SUFFIXES,
+    check_reward_rho,
+    emit_json,
+    output_file,
+    positive_float,
+    positive_int,
+    seed_arg,
+)
 from services.cli.processes import ProcessGroup
 from services.cli.provenance import provenance
 from shared.bus import Bus, open_router
-from shared.errors import EtdeepcError
+from shared.errors import EtdeepcError, InputError
 from shared.messages import EpisodeRequest, EpisodeSummary
 from shared.topics import RUN
 
@@ -61,7 +69,8 @@ def service_args(args: argparse.Namespace, endpoint: str, run_dir: Path) -> dict
     return children
 
 
-def _wait_ready(router: Bus, group: ProcessGroup, names: list[str], timeout_s: float) -> None:
+def wait_ready(router: Bus, group: ProcessGroup, names: list[str], timeout_s: float) -> None:
+    """Until every named service is alive; a child that exits meanwhile is reported at once (its log tail)."""
     deadline = time.monotonic() + timeout_s
     while True:
         group.check()
@@ -95,8 +104,26 @@ def _episode(router: Bus, group: ProcessGroup, request: EpisodeRequest, timeout_
     return result["summary"]  # type: ignore[return-value]
 
 
+def check_args(args: argparse.Namespace) -> None:
+    """What can be checked before a service starts: the policy, the reference, rho and the outputs."""
+    from shared.arm.params import ArmParams
+    from shared.policy_spec import parse_policy
+    from shared.references import check_spec
+
+    parse_policy(args.policy)
+    check_spec(args.reference, ArmParams(), args.steps)
+    check_reward_rho(args.rho)
+    if args.plot is not None:
+        output_file(args.plot, "plot", PLOT_SUFFIXES)
+    if args.out_dir is not None and args.out_dir.exists() and not args.out_dir.is_dir():
+        raise InputError("out_dir", f"{args.out_dir} is a file, not a directory")
+    if args.dataset is not None and not args.dataset.is_file():
+        raise InputError("dataset", f"{args.dataset}: no such file")
+
+
 def run_up(args: argparse.Namespace) -> dict:
     """Start, run one episode, stop; returns the result record."""
+    check_args(args)
     start = time.perf_counter()
     run_dir = args.out_dir or Path("runs") / f"up-{datetime.now(UTC).strftime('%Y%m%dT%H%M%SZ')}"
     run_dir.mkdir(parents=True, exist_ok=True)
@@ -110,7 +137,7 @@ def run_up(args: argparse.Namespace) -> dict:
         (run_dir / "services.json").write_text(json.dumps(
             {"endpoint": endpoint, "pids": {name: child.pid for name, child in group.children.items()}}, indent=2))
         try:
-            _wait_ready(router, group, list(children), args.start_timeout_s)
+            wait_ready(router, group, list(children), args.start_timeout_s)
         except TimeoutError as exc:
             raise EtdeepcError(f"services did not start: {exc} (logs in {run_dir / 'logs'})") from None
         ready_s = time.perf_counter() - start
@@ -176,21 +203,21 @@ def register(sub: argparse._SubParsersAction) -> None:
                        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--policy", default="periodic", help="periodic | threshold:<mm> | <policy file .zip>")
     p.add_argument("--reference", default="circle", help="circle | multistep | file:<path.csv> (default circle)")
-    p.add_argument("--steps", type=int, default=200, help="episode length (default 200)")
-    p.add_argument("--seed", type=int, default=0, help="measurement-noise seed (default 0)")
+    p.add_argument("--steps", type=positive_int, default=200, help="episode length (default 200)")
+    p.add_argument("--seed", type=seed_arg, default=0, help="measurement-noise seed (default 0)")
     p.add_argument("--rho", type=float, default=0.5, help="trigger penalty of the reported return (default 0.5)")
     p.add_argument("--clock", choices=("lockstep", "wallclock"), default="lockstep",
                    help="lockstep (deterministic, as fast as possible) or wall clock at --rate-hz")
-    p.add_argument("--rate-hz", type=float, default=4.0, help="rate of the wall clock (default 4)")
+    p.add_argument("--rate-hz", type=positive_float, default=4.0, help="rate of the wall clock (default 4)")
     p.add_argument("--backend", choices=("fast", "clarabel"), default="fast", help="solver backend (default fast)")
     p.add_argument("--dataset", type=Path, default=None, help="data set file (default: the solver collects one)")
-    p.add_argument("--data-seed", type=int, default=0, help="noise seed of a collected data set (default 0)")
-    p.add_argument("--solve-deadline-s", type=float, default=2.0,
+    p.add_argument("--data-seed", type=seed_arg, default=0, help="noise seed of a collected data set (default 0)")
+    p.add_argument("--solve-deadline-s", type=positive_float, default=2.0,
                    help="the agent's deadline per solve, s (default 2; generous so lockstep stays exact)")
     p.add_argument("--no-trainer", dest="trainer", action="store_false", help="do not start the trainer")
     p.add_argument("--out-dir", type=Path, default=None, help="run directory (default runs/up-<UTC time>)")
     p.add_argument("--plot", type=Path, default=None, help="tracking plot (default <run dir>/up.png)")
-    p.add_argument("--start-timeout-s", type=float, default=120.0, help="how long services may take to start")
-    p.add_argument("--episode-timeout-s", type=float, default=600.0, help="how long the episode may take")
+    p.add_argument("--start-timeout-s", type=positive_float, default=120.0, help="how long services may take to start")
+    p.add_argument("--episode-timeout-s", type=positive_float, default=600.0, help="how long the episode may take")
     p.add_argument("--json", action="store_true", help="print the result as one JSON object on the last line")
     p.set_defaults(func=cmd_up)

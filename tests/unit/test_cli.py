@@ -57,6 +57,7 @@ def test_evaluate_file_reference_and_its_errors(capsys, dataset_file, tmp_path, 
     (["--plot", "out.txt"], "plot: out.txt: the file name must end in .png or .pdf or .svg"),
     (["--save", "log.txt"], "save: log.txt: the file name must end in .npz"),
     (["--seed", "-1"], "--seed: must be >= 0"),
+    (["--data-seed", "1"], "data_seed: "),
 ])
 def test_bad_input_gives_one_clear_line(capsys, dataset_file, args, needle):
     assert main(["evaluate", "--dataset", dataset_file, *args]) == 2
@@ -71,13 +72,43 @@ def test_bad_input_gives_one_clear_line(capsys, dataset_file, args, needle):
     (["tune-threshold", "--target-rate", "nan"], "target_rate: must lie in (0, 1]"),
     (["collect", "--state-dim", "5000"], "state_dim: L + n = 5045 exceeds the 1200 samples"),
     (["bench", "episode", "--repeats", "0"], "--repeats: must be >= 1"),
-    (["alive", "solver", "--timeout-s", "inf"], "connect_timeout_s: Input should be a finite number"),
+    (["alive", "solver", "--timeout-s", "inf"], "--timeout-s: must be a finite number > 0"),
+    (["alive", "solver", "--timeout-s", "-1"], "--timeout-s: must be a finite number > 0"),
+    (["compare", "--seeds", "0,1,0"], "seeds: seed(s) 0 given twice"),
+    (["sweep", "--algos", "ppo,ppo"], "algos: 'ppo,ppo' names a value twice"),
+    (["sweep", "--rhos", "1,1.0"], "rhos: '1,1.0' names a value twice"),
+    (["sweep", "--eval-seeds", "3-1"], "eval_seeds: the range 3-1 runs backwards"),
+    (["sweep", "--clarabel-seeds", "x"], "clarabel_seeds: 'x' is not a list"),
+    (["figures", "--data-seed", "-1"], "--data-seed: must be >= 0"),
+    (["figures", "--runs", "models", "--compare-rho", "7"], "compare_rho: no PPO run with rho=7"),
+    (["train", "--algo", "ppo", "--rho", "1", "--seed", "-1"], "--seed: must be >= 0"),
+    (["up", "--plot", "x.txt"], "plot: x.txt: the file name must end in"),
+    (["up", "--policy", "foo"], "policy: 'foo' is neither"),
+    (["up", "--reference", "file:no-such.csv"], "reference: no-such.csv: cannot read"),
+    (["up", "--rate-hz", "0"], "--rate-hz: must be a finite number > 0"),
+    (["up", "--seed", "-1"], "--seed: must be >= 0"),
+    (["bench", "loop", "--policy", "foo"], "policy: 'foo' is neither"),
 ])
 def test_bad_input_is_refused_before_any_work(capsys, tmp_path, argv, needle):
-    assert main([*argv, *(["--out", str(tmp_path / "d.npz")] if argv[0] == "collect" else [])]) == 2
+    out = {"collect": ["--out", str(tmp_path / "d.npz")], "sweep": ["--out", str(tmp_path / "sweep")],
+           "figures": ["--out", str(tmp_path / "figures")], "train": ["--out", str(tmp_path / "train")],
+           "up": ["--out-dir", str(tmp_path / "up")]}.get(argv[0], [])
+    assert main([*argv, *out]) == 2
     err = capsys.readouterr().err
     assert needle in err and "Traceback" not in err and len(err.strip().splitlines()) == 1
-    assert not (tmp_path / "d.npz").exists()
+    assert not (tmp_path / "d.npz").exists() and not list(tmp_path.glob("*/*"))
+
+
+def test_train_does_not_mix_a_new_run_into_an_old_one(capsys, tmp_path):
+    (tmp_path / "config.json").write_text("{}")
+    assert main(["train", "--algo", "ppo", "--rho", "1", "--steps", "200", "--out", str(tmp_path)]) == 2
+    assert "out: " in capsys.readouterr().err and not (tmp_path / "curve.csv").exists()
+
+
+def test_an_unreachable_target_rate_is_said_so(caplog, dataset_file):
+    assert main(["tune-threshold", "--target-rate", "0.01", "--seeds", "0", "--steps", "60",
+                 "--dataset", dataset_file]) == 0
+    assert any("as close to the target" in r.message for r in caplog.records)
 
 
 def test_the_per_step_log_is_the_file_named_with_its_provenance(capsys, dataset_file, tmp_path):

@@ -69,8 +69,12 @@ def test_file_reference(tmp_path, params):
     assert np.allclose(by_name(f"file:{excel}", params), rows, atol=1e-8)
     wide = tmp_path / "wide.csv"
     wide.write_text("x_mm,y_mm,z_mm\n0,0,-93,5\n")
-    with pytest.raises(InputError, match="row 0.*4 fields"):
+    with pytest.raises(InputError, match="line 2.*4 fields"):
         by_name(f"file:{wide}", params)
+    short = tmp_path / "short.csv"
+    short.write_text("x_mm,y_mm,z_mm\n0,0,-93\n0,0\n")
+    with pytest.raises(InputError, match="line 3: 2 fields, the header names 3"):
+        by_name(f"file:{short}", params)
     binary = tmp_path / "binary.csv"
     binary.write_bytes(b"x_mm,y_mm,z_mm\n\xff\xfe\x00,0,0\n")
     with pytest.raises(InputError, match="not a UTF-8 CSV"):
