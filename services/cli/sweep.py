@@ -170,10 +170,11 @@ def cmd_sweep(args: argparse.Namespace) -> int:
               "-(3.33 ||e||² + ρ δ) over 200 steps. Time = summed solve time per episode, fast backend, and "
               f"Clarabel (noise seed {sweep.eval_seeds[0]} for RL rows). Checkpoints selected on validation "
               "circles, never on the test circle.")
+    made_by = provenance(seeds=sweep.seeds)  # before the tables are rewritten, which would make the tree dirty
     (out / "table1.md").write_text(table.markdown(rows, found, header))
     (out / "table1.csv").write_text(table.csv_text(rows))
     record = {"rows": rows, "checks": found, "sweep": sweep.model_dump(mode="json"),
-              "clarabel_seeds": clarabel_seeds, "provenance": provenance(seeds=sweep.seeds)}
+              "clarabel_seeds": clarabel_seeds, "provenance": made_by}
     (out / "table1.json").write_text(json.dumps(record, indent=2) + "\n")
     print((out / "table1.md").read_text())
     return 0
