@@ -13,6 +13,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import math
 import multiprocessing
 import sys
 from concurrent.futures import Future, ProcessPoolExecutor, as_completed
@@ -47,7 +48,13 @@ def _cached(path: Path, **settings: object) -> dict | None:
     if not path.is_file():
         return None
     found = json.loads(path.read_text())
-    return found if all(found.get(key) == value for key, value in settings.items()) else None
+
+    def same(key: str, value: object) -> bool:
+        got = found.get(key)
+        if isinstance(value, float) and isinstance(got, float):
+            return math.isclose(got, value, rel_tol=1e-9)
+        return got == value
+    return found if all(same(key, value) for key, value in settings.items()) else None
 
 
 def _periodic_task(seed: int, backend: str, data_seed: int, out: Path) -> dict:
@@ -126,7 +133,7 @@ def _thresholds(results: list[dict], sweep, out: Path) -> dict[float, dict]:
         rates = [r["fast"]["mean"]["trigger_rate"] for r in results if r["algo"] == "ppo" and r["rho"] == rho]
         if not rates:
             continue
-        target = sum(rates) / len(rates)
+        target = math.fsum(rates) / len(rates)  # whatever order the cells finished in
         path = out / "baselines" / f"threshold_rho{rho:g}.json"
         if (done := _cached(path, target_rate=target, seeds=sweep.eval_seeds, data_seed=data_seed)) is not None:
             found[rho] = done
