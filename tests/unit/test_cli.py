@@ -168,3 +168,13 @@ def test_a_file_that_is_not_a_recording_is_named(capsys, tmp_path):
     fake.write_text("x_mm,y_mm\n1,2\n")
     assert main(["mcap", "summary", str(fake), "--json"]) == 2
     assert f"{fake}: not an MCAP file" in capsys.readouterr().err
+
+
+def test_a_cached_baseline_matches_its_target_to_rounding(tmp_path):
+    from services.cli.sweep import _cached
+
+    path = tmp_path / "threshold_rho1.json"
+    path.write_text(json.dumps({"target_rate": 0.39980000000000004, "seeds": [0, 1], "data_seed": 0}))
+    assert _cached(path, target_rate=0.3998, seeds=[0, 1], data_seed=0) is not None  # another summation order
+    assert _cached(path, target_rate=0.40, seeds=[0, 1], data_seed=0) is None
+    assert _cached(path, target_rate=0.3998, seeds=[0, 2], data_seed=0) is None
