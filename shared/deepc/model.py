@@ -16,6 +16,7 @@ import numpy as np
 from shared.deepc.config import DeePCConfig
 from shared.deepc.hankel import block_hankel, numerical_rank
 from shared.errors import InputError
+from shared.validate import finite_array
 
 
 @dataclass(frozen=True)
@@ -88,6 +89,7 @@ def build_model(u_data: np.ndarray, y_data: np.ndarray, config: DeePCConfig) -> 
     Raises :class:`InputError` naming ``u_data`` when the inputs do not excite every past-input
     direction (the equalities U_p g = u_ini of eq. (7) would have no solution for most u_ini).
     """
+    u_data, y_data = finite_array(u_data, "u_data"), finite_array(y_data, "y_data")
     if u_data.ndim != 2 or y_data.ndim != 2 or len(u_data) != len(y_data):
         raise InputError("u_data/y_data", f"expected (T, m) and (T, p) of equal T, got {u_data.shape}, {y_data.shape}")
     depth = config.depth

@@ -88,10 +88,11 @@ def test_up_stops_every_child_on_ctrl_c(tmp_path, dataset_file):
     assert not gone(pids), f"left running after Ctrl-C: {gone(pids)}"
 
 
-def test_up_reports_a_service_that_fails_to_start(tmp_path, dataset_file):
-    run_dir = tmp_path / "run"
-    done = subprocess.run([*ETDEEPC, "up", "--policy", "sometimes", "--no-trainer", "--dataset", str(dataset_file),
-                           "--out-dir", str(run_dir)], cwd=ROOT, capture_output=True, text=True, timeout=120)
+def test_up_reports_a_service_that_fails_to_start(tmp_path):
+    run_dir, junk = tmp_path / "run", tmp_path / "junk.npz"
+    junk.write_bytes(b"not a data set")  # a file, so up starts the services; the solver cannot read it
+    done = subprocess.run([*ETDEEPC, "up", "--no-trainer", "--dataset", str(junk), "--out-dir", str(run_dir)],
+                          cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert done.returncode == 2
-    assert "agent exited with status 2" in done.stderr and "policy" in done.stderr
+    assert "solver exited with status 2" in done.stderr and "junk.npz" in done.stderr
     assert not gone(json.loads((run_dir / "services.json").read_text())["pids"])

@@ -91,3 +91,12 @@ def test_inputs_that_do_not_excite_the_past_window_are_refused(dataset, dead):
     with pytest.raises(InputError, match="past-input directions") as info:
         build_model(u, dataset.y_mm, DeePCConfig())
     assert info.value.field == "u_data"
+
+
+def test_data_must_be_finite_numbers(dataset):
+    y = dataset.y_mm.copy()
+    y[7, 1] = np.nan
+    with pytest.raises(InputError, match="y_data"):
+        build_model(dataset.u_steps, y, DeePCConfig())
+    model = build_model(dataset.u_steps.tolist(), dataset.y_mm.tolist(), DeePCConfig(rank=100))  # lists are arrays
+    assert model.r == 100
