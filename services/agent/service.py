@@ -121,8 +121,9 @@ class Agent:
             return
         request.reply(summary)
 
-    def autostart(self, episodes: int) -> None:
-        """Run ``episodes`` start-up episodes; a failed one is logged and the agent goes on serving."""
+    def autostart(self, episodes: int, then_serve: bool) -> None:
+        """Run ``episodes`` start-up episodes. A failed one is logged and, when the agent goes on
+        serving (``then_serve``), passed over; otherwise it is raised, for the exit status."""
         for _ in range(episodes):
             if self.stop is not None and self.stop.is_set():
                 return
@@ -131,6 +132,8 @@ class Agent:
             except EpisodeCancelledError as exc:
                 log.info("%s", exc)
             except (EtdeepcError, TimeoutError) as exc:
+                if not then_serve:
+                    raise
                 log.error("start-up episode failed: %s", exc)
 
     def watch_policies(self, stop: threading.Event) -> None:
@@ -161,9 +164,10 @@ def run(settings: AgentSettings, stop: threading.Event) -> int:
         declare_ready(bus, settings)
         log.info("agent ready (%s, %s)", agent.policy.name, settings.clock)
         try:
+            serve = not (settings.autostart and settings.exit_when_done)
             if settings.autostart and bus.wait_alive(settings.require, settings.peer_timeout_s, stop):
-                agent.autostart(settings.autostart)
-            if not (settings.autostart and settings.exit_when_done):
+                agent.autostart(settings.autostart, then_serve=serve)
+            if serve:
                 answer_requests(runs, agent.handle, stop)
         finally:
             stop.set()

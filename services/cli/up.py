@@ -55,7 +55,7 @@ def free_endpoint() -> str:
 def service_args(args: argparse.Namespace, endpoint: str, run_dir: Path) -> dict[str, list[str]]:
     """Command line of every service."""
     bus = ["--connect", endpoint, "--mode", "client", "--log-level", "INFO"]
-    data = ["--dataset", str(args.dataset)] if args.dataset else ["--data-seed", str(args.data_seed)]
+    data = ["--dataset", str(args.dataset)] if args.dataset else ["--data-seed", str(args.data_seed or 0)]
     clock = ["--clock", args.clock, "--rate-hz", str(args.rate_hz)]
     children = {
         "recorder": [*bus, "--out", str(run_dir / "recording.mcap")],
@@ -119,6 +119,8 @@ def check_args(args: argparse.Namespace) -> None:
         raise InputError("out_dir", f"{args.out_dir} is a file, not a directory")
     if args.dataset is not None and not args.dataset.is_file():
         raise InputError("dataset", f"{args.dataset}: no such file")
+    if args.dataset is not None and args.data_seed is not None:
+        raise InputError("data_seed", f"{args.dataset} was collected with its own noise seed; drop --data-seed")
 
 
 def run_up(args: argparse.Namespace) -> dict:
@@ -211,7 +213,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--rate-hz", type=positive_float, default=4.0, help="rate of the wall clock (default 4)")
     p.add_argument("--backend", choices=("fast", "clarabel"), default="fast", help="solver backend (default fast)")
     p.add_argument("--dataset", type=Path, default=None, help="data set file (default: the solver collects one)")
-    p.add_argument("--data-seed", type=seed_arg, default=0, help="noise seed of a collected data set (default 0)")
+    p.add_argument("--data-seed", type=seed_arg, default=None,
+                   help="noise seed of a collected data set (default 0; not with --dataset)")
     p.add_argument("--solve-deadline-s", type=positive_float, default=2.0,
                    help="the agent's deadline per solve, s (default 2; generous so lockstep stays exact)")
     p.add_argument("--no-trainer", dest="trainer", action="store_false", help="do not start the trainer")

@@ -3,9 +3,10 @@
 Every command on ``plant/command`` is applied on arrival, once, and answered by one ``plant/state``
 holding the twin's measurement, as the Arduino starts its steppers when a target arrives.
 Lockstep (deterministic, as fast as the agent goes) takes every command in order; on a wall clock
-only the newest counts, and when none has come for a period of ``rate_hz`` the held state is
-published again (the arm holds its target; a mocap keeps streaming). ``plant/reset`` returns the
-arm to its start pose with the episode's noise seed.
+only the newest counts, and when nothing has been published for a period of ``rate_hz`` the twin
+is sampled again with the command it holds (a mocap keeps streaming, and with lag or slew on the
+arm is still moving). ``plant/reset`` returns the arm to its start pose with the episode's noise
+seed.
 
 Only commands of the episode of the last reset move the arm, each step once, in order: commands
 of another episode (a replayed recording, an agent that restarted) are ignored, and logged.
@@ -65,7 +66,7 @@ class TwinPlant:
         self.episode: int | None = None  # of the last reset; None until the first
         self.applied = np.zeros(3)
         self.last_step = -1
-        self.last_state: ArmState | None = None
+        self.published_at: float | None = None  # time.monotonic() of the last state; None before any
         self.ignored = 0
         self._warned = False
 
@@ -74,10 +75,10 @@ class TwinPlant:
         with self.lock:
             start = self.arm.reset(request.message.seed)
             self.episode, self.applied, self.last_step = request.message.episode, np.zeros(3), -1
-            state = self.last_state = self._state(-1, start)
+            state = self._state(-1, start)
             self._warned = False
         request.reply(state)
-        self.states.put(state)
+        self._publish(state)
 
     def apply(self, command: ArmCommand, bus: Bus) -> bool:
         """Apply ``command`` and publish the measurement that answers it; False when it is ignored:
@@ -94,14 +95,22 @@ class TwinPlant:
                 self._ignore(command)
                 return False
             self.applied, self.last_step = steps, command.step
-            state = self.last_state = self._state(command.step, self.arm.step(steps))
-        self.states.put(state)
+            state = self._state(command.step, self.arm.step(steps))
+        self._publish(state)
         return True
 
     def hold(self) -> None:
-        """Publish the held state again (nothing to publish before the first command or reset)."""
-        if self.last_state is not None:
-            self.states.put(self.last_state)
+        """Sample the twin again with the command it holds and publish that (labelled with the last
+        step applied); nothing before the first command or reset."""
+        if self.published_at is None:
+            return
+        with self.lock:
+            state = self._state(self.last_step, self.arm.step(self.applied))
+        self._publish(state)
+
+    def _publish(self, state: ArmState) -> None:
+        self.published_at = time.monotonic()
+        self.states.put(state)
 
     def _ignore(self, command: ArmCommand) -> None:
         self.ignored += 1
@@ -139,15 +148,13 @@ def run(settings: PlantSettings, stop: threading.Event) -> int:
 
 def _serve_commands(plant: TwinPlant, commands: Subscription[ArmCommand], bus: Bus, hold_after_s: float | None,
                     stop: threading.Event) -> None:
-    """Apply commands as they come; with ``hold_after_s``, republish the held state whenever no
-    command has come for that long."""
-    last = time.monotonic()
+    """Apply commands as they come; with ``hold_after_s``, sample the held command again whenever
+    nothing (no answer, no reset) has been published for that long."""
     while not stop.is_set():
-        wait = POLL_S if hold_after_s is None else min(POLL_S, max(0.0, last + hold_after_s - time.monotonic()))
+        due = None if hold_after_s is None or plant.published_at is None else plant.published_at + hold_after_s
+        wait = POLL_S if due is None else min(POLL_S, max(0.0, due - time.monotonic()))
         command = commands.recv(wait)
         if command is not None:
-            if plant.apply(command, bus):
-                last = time.monotonic()
-        elif hold_after_s is not None and time.monotonic() - last >= hold_after_s:
+            plant.apply(command, bus)
+        elif due is not None and time.monotonic() >= due:
             plant.hold()
-            last = time.monotonic()

@@ -101,6 +101,7 @@ class SoftArmTriggerEnv(gym.Env[np.ndarray, np.int64]):
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[np.ndarray, dict]:
         """Start an episode at the straight pose; draws reference, domain and noise seed from ``np_random``."""
         super().reset(seed=seed)
+        self._stats = None  # no episode until this reset has passed its checks
         options = options or {}
         if unknown := sorted(set(options) - RESET_OPTIONS):
             raise InputError(f"options.{unknown[0]}", f"unknown reset option; use {', '.join(sorted(RESET_OPTIONS))}")
@@ -111,7 +112,6 @@ class SoftArmTriggerEnv(gym.Env[np.ndarray, np.int64]):
         else:
             reference = check_workspace(finite_array(reference, "options.reference", (steps, 3)), self.params,
                                         "options.reference")
-        self.reference = np.asarray(reference, dtype=float)
         effects = options.get("effects")
         if effects is None:
             effects = sample_effects(self.np_random, self.config.randomisation)
@@ -122,6 +122,7 @@ class SoftArmTriggerEnv(gym.Env[np.ndarray, np.int64]):
             plant_seed = int(self.np_random.integers(2**31 - 1))
         elif isinstance(plant_seed, bool) or not isinstance(plant_seed, int | np.integer) or plant_seed < 0:
             raise InputError("options.plant_seed", f"must be an integer >= 0, got {plant_seed!r}")
+        self.reference = np.asarray(reference, dtype=float)
         self.arm.effects = effects
         start = self.arm.reset(int(plant_seed))
         self.scales = self._scales(effects)

@@ -137,6 +137,15 @@ def test_a_failed_start_up_episode_leaves_the_agent_serving(services, bus: Bus, 
     assert agent.thread.is_alive()
 
 
+def test_a_one_shot_agent_whose_episode_fails_says_so(services, bus_config):
+    agent = services(run_agent, settings_for(AgentSettings, bus_config, autostart=1, exit_when_done=True, require=[],
+                                             pose_timeout_s=0.3), "agent")
+    agent.thread.join(30)
+    with pytest.raises(TimeoutError, match="plant/reset"):  # the exit status of `python -m services.agent`: 3
+        agent.stop()
+    agent.result.clear()  # seen: the fixture need not raise it again
+
+
 def test_bad_policy_files_are_rejected_and_the_old_policy_stays(loop_without_solver, bus: Bus, tmp_path):
     statuses = bus.fifo(POLICY_STATUS)
     announce = bus.publisher(POLICY)

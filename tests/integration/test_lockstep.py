@@ -65,7 +65,10 @@ def test_wall_clock_episode_runs_on_the_clock(services, bus, bus_config, dataset
     # loaded machine shifts y_ini by one sample, which costs millimetres (a plant sampling on its
     # own clock did that at most steps).
     assert summary.rmse_full_mm < local["rmse_full_mm"] + 0.5
-    frames = [tips.recv(5) for _ in range(21)]  # the start pose, then one answer per command
-    assert [f.step for f in frames] == list(range(-1, 20))
-    held = tips.recv(2.0)  # no more commands: the plant streams the held state
-    assert held is not None and held.step == 19 and (held.x_mm, held.y_mm) == (frames[-1].x_mm, frames[-1].y_mm)
+    frames = [tips.recv(5)]
+    while frames[-1] is not None and frames[-1].step < 19:
+        frames.append(tips.recv(5))
+    steps = [f.step for f in frames if f is not None]
+    assert sorted(set(steps)) == list(range(-1, 20)) and steps == sorted(steps)  # each command answered, in order
+    held = tips.recv(2.0)  # no more commands: the plant keeps sampling the held command
+    assert held is not None and held.step == 19 and abs(held.x_mm - frames[-1].x_mm) < 0.2

@@ -196,6 +196,18 @@ def test_bad_reset_options_name_the_option(controller, options, field) -> None:
         SoftArmTriggerEnv(controller=controller).reset(seed=0, options=options)
 
 
+def test_a_reset_refused_leaves_no_episode_to_step(controller) -> None:
+    env = SoftArmTriggerEnv(controller=controller)
+    env.reset(seed=0)
+    env.step(1)
+    before = env.reference.copy()
+    with pytest.raises(InputError, match="plant_seed"):
+        env.reset(options={"reference": circle(ArmParams(), 200)[::-1].copy(), "plant_seed": -1})
+    np.testing.assert_array_equal(env.reference, before)
+    with pytest.raises(gym.error.ResetNeeded):
+        env.step(1)
+
+
 def test_pinned_reference_is_tracked(controller) -> None:
     reference = circle(ArmParams())
     env = SoftArmTriggerEnv(controller=controller)

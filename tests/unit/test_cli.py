@@ -87,6 +87,7 @@ def test_bad_input_gives_one_clear_line(capsys, dataset_file, args, needle):
     (["up", "--reference", "file:no-such.csv"], "reference: no-such.csv: cannot read"),
     (["up", "--rate-hz", "0"], "--rate-hz: must be a finite number > 0"),
     (["up", "--seed", "-1"], "--seed: must be >= 0"),
+    (["up", "--dataset", "pyproject.toml", "--data-seed", "5"], "data_seed: pyproject.toml was collected"),
     (["bench", "loop", "--policy", "foo"], "policy: 'foo' is neither"),
 ])
 def test_bad_input_is_refused_before_any_work(capsys, tmp_path, argv, needle):
