@@ -66,8 +66,7 @@ class Agent:
     def __init__(self, settings: AgentSettings, bus: Bus, stop: threading.Event | None = None,
                  policy: TriggerPolicy | None = None) -> None:
         self.settings, self.bus, self.stop = settings, bus, stop
-        self.policy = SwitchablePolicy(policy or parse_policy(settings.policy))
-        check_spec(settings.reference, ArmParams(), settings.steps)
+        self.policy = SwitchablePolicy(policy or checked_start(settings))
         tips: Subscription = bus.latest(TIP)
         commands, decisions = bus.publisher(COMMAND), bus.publisher(DECISION)
         reset = bus.client(RESET, settings.pose_timeout_s)
@@ -152,10 +151,17 @@ class Agent:
                                            active_policy=self.policy.next_name, reason=offer.reason))
 
 
+def checked_start(settings: AgentSettings) -> TriggerPolicy:
+    """The start-up policy, once it and the default reference are known to be good (else an
+    :class:`InputError` naming ``policy`` or ``reference``)."""
+    policy = parse_policy(settings.policy)
+    check_spec(settings.reference, ArmParams(), settings.steps)
+    return policy
+
+
 def run(settings: AgentSettings, stop: threading.Event) -> int:
     """Serve episode requests (and run ``autostart`` episodes) until ``stop``."""
-    policy = parse_policy(settings.policy)  # bad settings are named before the session is tried
-    check_spec(settings.reference, ArmParams(), settings.steps)
+    policy = checked_start(settings)  # bad settings are named before the session is tried
     with open_bus(settings, "agent") as bus:
         agent = Agent(settings, bus, stop, policy)
         runs = bus.serve(RUN)
