@@ -37,7 +37,9 @@ def rebuild_episode(recording: Recording, episode: int | None = None,
                     rho: float | None = None) -> tuple[EpisodeLog, EpisodeSummary | None]:
     """The log of ``episode`` (default: the last one) and its summary message if recorded.
 
-    ``rho`` defaults to the summary's, else 0.5. Steps without a recorded pose end the log there.
+    ``rho`` defaults to the summary's, else 0.5. Each step takes its first recorded pose, the
+    answer to its command (a wall-clock plant samples a held command again later, with the same
+    step). Steps without a recorded pose end the log there; a log without step 0 is an error.
     """
     ids = episodes_in(recording)
     if not ids:
@@ -46,13 +48,20 @@ def rebuild_episode(recording: Recording, episode: int | None = None,
     if episode not in ids:
         raise EtdeepcError(f"{recording.path}: no episode {episode}; recorded: {ids}")
     decisions = {d.step: d for d in _decoded(recording, DECISION.path, TriggerDecision) if d.episode == episode}
-    poses = {p.step: p for p in _decoded(recording, TIP.path, TipPose) if p.episode == episode}
+    poses: dict[int, TipPose] = {}
+    for pose in _decoded(recording, TIP.path, TipPose):
+        if pose.episode == episode:
+            poses.setdefault(pose.step, pose)
     summaries = [s for s in _decoded(recording, EPISODE.path, EpisodeSummary) if s.episode == episode]
     summary = summaries[-1] if summaries else None
     rho = rho if rho is not None else summary.rho if summary is not None else 0.5
     steps = 0
     while steps in decisions and steps in poses:
         steps += 1
+    if steps == 0:
+        missing = "decision" if 0 not in decisions else "tip pose"
+        raise EtdeepcError(f"{recording.path}: episode {episode} has no {missing} of step 0 "
+                           "(was the recording started during the episode?)")
     reference = np.array([decisions[t].ref_mm for t in range(steps)]).reshape(-1, 3)
     log = EpisodeLog(reference=reference)
     for t in range(steps):

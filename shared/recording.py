@@ -8,6 +8,7 @@ Foxglove opens the files directly (``json`` messages with ``jsonschema`` schemas
 from __future__ import annotations
 
 import collections
+import os
 import struct
 from collections.abc import Iterator
 from dataclasses import dataclass, field
@@ -20,10 +21,13 @@ from mcap.writer import CompressionType, Writer
 
 import shared
 from shared.codec import encoding_of, json_schema
+from shared.errors import EtdeepcError
 from shared.topics import model_for_key
 
 PROFILE = ""  # plain JSON channels (no ROS profile)
 LIBRARY = f"etdeepc {shared.__version__}"
+
+MAGIC = b"\x89MCAP0\r\n"  # the first 8 bytes of every MCAP file
 
 
 class RecordingWriter:
@@ -71,6 +75,14 @@ class RecordingWriter:
         """Close the open chunk and push it to the file."""
         self._writer.flush()
 
+    def on_disk(self) -> bool:
+        """Whether ``path`` still names the file being written (not removed, not replaced)."""
+        try:
+            named, written = os.stat(self.path), os.fstat(self._file.fileno())
+        except (FileNotFoundError, ValueError):  # removed, or already closed
+            return False
+        return (named.st_dev, named.st_ino) == (written.st_dev, written.st_ino)
+
     def close(self) -> None:
         """Write the summary and footer, close the file (idempotent)."""
         if not self.closed:
@@ -111,7 +123,15 @@ def _records(path: Path) -> Iterator[object]:
 
 
 def read_recording(path: Path) -> Recording:
-    """Read ``path``; a truncated tail (killed recorder) ends the read without an error."""
+    """Read ``path``; a truncated tail (killed recorder) ends the read without an error.
+
+    Raises :class:`EtdeepcError` when ``path`` is missing or is not an MCAP file.
+    """
+    if not Path(path).is_file():
+        raise EtdeepcError(f"{path}: no such recording")
+    with open(path, "rb") as handle:
+        if handle.read(len(MAGIC)) != MAGIC:
+            raise EtdeepcError(f"{path}: not an MCAP file")
     recording = Recording(Path(path))
     schemas: dict[int, str] = {}
     channels: dict[int, tuple[str, str | None, str | None]] = {}

@@ -124,7 +124,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--steps", type=positive_int, default=50_000, help="steps of the timed run (default 50000)")
     p.add_argument("--rho", type=float, default=1.0, help="trigger price of the run (default 1.0)")
     p.add_argument("--seed", type=seed_arg, default=0, help="seed of the run (default 0)")
-    p.add_argument("--ablation", type=int, default=0, metavar="STEPS",
+    p.add_argument("--ablation", type=seed_arg, default=0, metavar="STEPS",
                    help="also time STEPS-step runs with SB3's rollout forward and with 2 torch threads")
     p.add_argument("--json", action="store_true", help="print one JSON object on the last line")
     p.set_defaults(func=cmd_bench_train)

@@ -62,9 +62,9 @@ def harsh_references(params: ArmParams, steps: int = 200) -> list[np.ndarray]:
 
 
 def time_solve(solver, inst: Instance) -> tuple[float, Plan]:
-    """Wall time (s) of one solve and its plan."""
+    """Wall time (s) of one solve as the loop calls it (no g), and its plan."""
     start = time.perf_counter()
-    plan = solver.solve(inst.u_ini, inst.y_ini, inst.ref, want_g=True)
+    plan = solver.solve(inst.u_ini, inst.y_ini, inst.ref)
     return time.perf_counter() - start, plan
 
 

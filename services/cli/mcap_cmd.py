@@ -7,21 +7,14 @@ import logging
 from pathlib import Path
 
 from services.cli.options import PLOT_SUFFIXES, check_reward_rho, emit_json, output_file
-from shared.errors import EtdeepcError
 from shared.metrics import rmse_window
 
 log = logging.getLogger(__name__)
-MAGIC = b"\x89MCAP0\r\n"  # the first 8 bytes of every MCAP file
 
 
 def _recording(path: Path):
     from shared.recording import read_recording
 
-    if not path.is_file():
-        raise EtdeepcError(f"{path}: no such recording")
-    with path.open("rb") as handle:
-        if handle.read(len(MAGIC)) != MAGIC:
-            raise EtdeepcError(f"{path}: not an MCAP file")
     recording = read_recording(path)
     if not recording.complete:
         log.warning("%s is unfinished (recorder killed?): showing its %d readable messages", path,

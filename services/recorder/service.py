@@ -90,7 +90,7 @@ def run(settings: RecorderSettings, stop: threading.Event) -> int:
         status_thread = serve_in_thread(bus.serve(RECORDER_STATUS), recorder.status, stop)
         declare_ready(bus, settings)
         log.info("recording %s to %s", settings.key_expr, settings.out)
-        last_flush = time.monotonic()
+        last_flush, lost = time.monotonic(), False
         try:
             while not stop.is_set():
                 item = inbox.get(settings.flush_interval_s)
@@ -99,6 +99,9 @@ def run(settings: RecorderSettings, stop: threading.Event) -> int:
                 if time.monotonic() - last_flush >= settings.flush_interval_s:
                     with recorder.lock:
                         recorder.writer.flush()
+                        if not lost and (lost := not recorder.writer.on_disk()):
+                            log.error("%s was removed or replaced while recording: what is written from here "
+                                      "on is lost", settings.out)
                     last_flush = time.monotonic()
         finally:
             stop.set()
@@ -107,7 +110,13 @@ def run(settings: RecorderSettings, stop: threading.Event) -> int:
             while (item := inbox.get(0)) is not None:
                 recorder.write(item)
             with recorder.lock:
+                lost = lost or not recorder.writer.on_disk()
                 recorder.writer.close()
-            log.info("recorded %d messages on %d keys to %s (%d on unknown keys)",
-                     sum(recorder.writer.counts.values()), len(recorder.writer.counts), settings.out, recorder.unknown)
-    return 0
+            counted = sum(recorder.writer.counts.values())
+            if lost:
+                log.error("%s is not the file written: %d messages were recorded into a removed or replaced file",
+                          settings.out, counted)
+            else:
+                log.info("recorded %d messages on %d keys to %s (%d on unknown keys)", counted,
+                         len(recorder.writer.counts), settings.out, recorder.unknown)
+    return 2 if lost else 0

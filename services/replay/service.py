@@ -56,10 +56,11 @@ def selected(messages: list[RecordedMessage], patterns: list[str]) -> tuple[list
 
 def run(settings: ReplaySettings, stop: threading.Event) -> int:
     """Publish the recording once, paced, then exit."""
-    if not settings.file.is_file():
-        raise EtdeepcError(f"{settings.file}: no such recording")
     recording = read_recording(settings.file)
     messages, unknown = selected(recording.messages, settings.keys)
+    if not messages:
+        raise EtdeepcError(f"{settings.file}: none of its {len(recording.messages)} messages is on a key that "
+                           f"matches {settings.keys} and has a model")
     for key in sorted(unknown):
         log.warning("%s: no model is bound to this key; its messages are not replayed", key)
     if not recording.complete:

@@ -78,13 +78,14 @@ class Timings:
     env_s: float = 0.0
     rollout_s: float = 0.0
     validation_s: float = 0.0
+    final_validation_s: float = 0.0  # the part of validation_s after learn(), outside every rollout
     env_steps: int = 0
     extra: dict[str, float] = field(default_factory=dict)
 
     def summary(self) -> dict[str, float]:
         """Seconds and shares; ``policy_and_sb3_s`` is rollout time outside the env (predict, buffers)."""
-        rollout = self.rollout_s - self.validation_s
-        update = self.total_s - self.rollout_s
+        rollout = self.rollout_s - (self.validation_s - self.final_validation_s)
+        update = self.total_s - self.rollout_s - self.final_validation_s
         parts = {"env_s": self.env_s, "policy_and_sb3_s": rollout - self.env_s, "update_s": update,
                  "validation_s": self.validation_s}
         total = self.total_s or math.inf

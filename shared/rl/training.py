@@ -148,7 +148,9 @@ def run_training(config: TrainConfig, out_dir: Path, on_progress: Callable[[int,
         callbacks.append(ProgressReporter(on_progress, config.steps))
     start = time.perf_counter()
     model.learn(total_timesteps=config.steps, callback=CallbackList(callbacks))
+    before = timings.validation_s
     final_check = validator.check(curve.episodes, model.num_timesteps) if config.selection == "validation" else None
+    timings.final_validation_s = timings.validation_s - before
     timings.total_s = time.perf_counter() - start
     save_policy(model, out_dir / "final.zip", meta | {"checkpoint": "final", "timesteps": model.num_timesteps})
     policy_path = out_dir / "policy.zip"

@@ -7,6 +7,7 @@ import os
 import signal
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -17,6 +18,7 @@ from services.recorder.service import run as run_recorder
 from services.replay.service import ReplaySettings
 from services.replay.service import run as run_replay
 from shared.bus import Bus
+from shared.errors import EtdeepcError
 from shared.messages import EpisodeRequest, StatusRequest, TipPose
 from shared.recorded_episode import rebuild_episode
 from shared.recording import read_recording, summarize
@@ -159,3 +161,63 @@ def test_unknown_keys_are_reported_and_not_recorded(services, bus: Bus, bus_conf
     assert bus.client(RECORDER_STATUS, 2).call(StatusRequest()).unknown_keys == 2
     recorder.stop()
     assert sorted(read_recording(out).keys()) == ["softarm/arm0/mocap/tip", "softarm/arm0/recorder/error"]
+
+
+def test_a_recording_removed_under_the_recorder_is_reported_lost(services, bus: Bus, bus_config, tmp_path):
+    out = tmp_path / "removed.mcap"
+    recorder = services(run_recorder, settings_for(RecorderSettings, bus_config, out=out, flush_interval_s=0.05),
+                        "recorder")
+    bus.wait_alive(["recorder"], 30)
+    with Bus(bus_config, "mocap") as other:
+        tips = other.publisher(TIP)
+        assert tips.wait_for_subscribers(5)
+        tips.put(TipPose(x_mm=0.0, y_mm=0.0, z_mm=-93.0))
+        wait_recorded(bus, 1)
+        out.unlink()
+        tips.put(TipPose(x_mm=0.0, y_mm=0.0, z_mm=-93.0))
+        wait_recorded(bus, 2)
+    time.sleep(0.2)  # a flush or two with the file gone
+    assert recorder.stop() == 2 and not out.exists()
+
+
+def test_replay_refuses_what_it_cannot_replay(recorded_episode, tmp_path):
+    path, _ = recorded_episode
+    with pytest.raises(EtdeepcError, match="none of its"):
+        run_replay(ReplaySettings(file=path, keys=["softarm/*/nothing/**"]), threading.Event())
+    text = tmp_path / "notes.mcap"
+    text.write_text("not a recording")
+    with pytest.raises(EtdeepcError, match="not an MCAP file"):
+        run_replay(ReplaySettings(file=text), threading.Event())
+
+
+def test_a_recording_that_starts_mid_episode_is_named_not_plotted(recorded_episode, tmp_path):
+    from shared.recording import RecordingWriter
+
+    path, summary = recorded_episode
+    late = tmp_path / "late.mcap"
+    writer = RecordingWriter(late)
+    for message in read_recording(path).messages[40:]:  # the recorder came up during the episode
+        writer.write(message.key, message.data, message.log_time_ns)
+    writer.close()
+    with pytest.raises(EtdeepcError, match="no .* of step 0"):
+        rebuild_episode(read_recording(late), summary.episode)
+
+
+def test_a_step_is_rebuilt_from_its_first_pose(recorded_episode, tmp_path):
+    """A wall-clock plant samples a held command again under the same step; the agent read the first."""
+    from shared.codec import encode
+    from shared.recording import RecordingWriter
+
+    path, summary = recorded_episode
+    recording = read_recording(path)
+    tips = [m for m in recording.messages if m.key.endswith("/mocap/tip")]
+    last = TipPose.model_validate_json(tips[-1].data)
+    again = last.model_copy(update={"x_mm": last.x_mm + 5.0})
+    resampled = tmp_path / "resampled.mcap"
+    writer = RecordingWriter(resampled)
+    for message in recording.messages:
+        writer.write(message.key, message.data, message.log_time_ns)
+    writer.write(tips[-1].key, encode(again), tips[-1].log_time_ns + 1)
+    writer.close()
+    log, _ = rebuild_episode(read_recording(resampled), summary.episode)
+    assert log.metrics()["rmse_mm"] == summary.rmse_mm

@@ -167,3 +167,13 @@ def test_committed_models_load_and_trigger_sparsely(controller, folder, rho, max
     policy = load_policy(Path(__file__).parents[2] / "models" / folder / "policy.zip")
     metrics = episode(controller, policy, circle(ArmParams()), 0, rho).metrics()
     assert 0.2 < metrics["trigger_rate"] < max_rate and metrics["rmse_mm"] < 0.35
+
+
+def test_time_breakdown_books_the_final_validation_outside_the_rollouts() -> None:
+    from shared.rl.callbacks import Timings
+
+    # 10 s: rollouts 6 s (env 3 s, one in-rollout validation 1 s), updates 3 s, final validation 1 s
+    parts = Timings(total_s=10.0, env_s=3.0, rollout_s=6.0, validation_s=2.0, final_validation_s=1.0).summary()
+    assert parts["env_s"] == 3.0 and parts["policy_and_sb3_s"] == pytest.approx(2.0)
+    assert parts["update_s"] == pytest.approx(3.0) and parts["validation_s"] == 2.0
+    assert sum(parts[k] for k in ("env_s", "policy_and_sb3_s", "update_s", "validation_s")) == pytest.approx(10.0)
