@@ -33,7 +33,7 @@ def bench_recorder(messages: int = 100_000, timeout_s: float = 120.0) -> dict:
             status = router.client(RECORDER_STATUS, 5)
             publisher = router.publisher(TIP, express=False, block=True)
             publisher.wait_for_subscribers(10)
-            payloads = [TipPose(frame=k, x_mm=1e-3 * k, y_mm=0.0, z_mm=-93.0) for k in range(messages)]
+            payloads = [TipPose(frame=k, x_mm=1e-3 * k, y_mm=0.0, z_mm=0.0) for k in range(messages)]
             start = time.perf_counter()
             for pose in payloads:
                 publisher.put(pose)

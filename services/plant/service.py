@@ -49,8 +49,8 @@ class PlantSettings(SingleWorkerSettings):
     baud_rate: int = Field(1_000_000, gt=0, description="serial speed of the Arduino firmware (arm = serial)")
     clock: Literal["lockstep", "wallclock"] = Field(
         "lockstep", description="answer every command in order, or the newest one and stream the state on a clock")
-    rate_hz: float = Field(4.0, gt=0, description="wall clock: republish the held state after this long without "
-                                                  "a command, Hz")
+    rate_hz: float = Field(4.0, gt=0, description="wall clock: sample the held command again after a period "
+                                                  "of this rate without a published state, Hz")
     seed: int = Field(0, description="measurement-noise seed until the first reset")
     effects: NonIdealEffects = Field(NonIdealEffects(), description="opt-in non-ideal effects of the twin")
 

@@ -15,6 +15,7 @@ The environment composes the core's pieces and copies none of their logic: the t
 from __future__ import annotations
 
 import functools
+import math
 from typing import Any
 
 import gymnasium as gym
@@ -168,7 +169,7 @@ class SoftArmTriggerEnv(gym.Env[np.ndarray, np.int64]):
         return {"return": stats["return"], "raw_return": stats["raw_return"], "steps": self.t,
                 "trigger_rate": stats["solves"] / steps, "forced_rate": stats["forced"] / steps,
                 "proposed_rate": stats["proposed"] / steps, "solve_failures": stats["failures"],
-                "rmse_mm": float(np.sqrt(np.mean(tail))) if tail else 0.0}
+                "rmse_mm": math.sqrt(sum(tail) / len(tail)) if tail else 0.0}  # summed in step order
 
     def _record(self, reward: float, raw_reward: float, solved: bool, forced: bool, proposed: bool,
                 failed: bool, error: np.ndarray) -> None:

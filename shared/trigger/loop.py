@@ -64,7 +64,7 @@ class EventTriggeredLoop:
         self.buffer = PlanBuffer()
         self.supervisor = Supervisor(config.horizon - 1 if max_reuse is None else max_reuse)
         self.clock = clock
-        self.reset(np.array([0.0, 0.0, -93.0]), np.zeros(3))
+        self.reset(np.zeros(3), np.zeros(3))  # a placeholder episode; every user resets first
 
     def reset(self, y0_mm: np.ndarray, r0_mm: np.ndarray, u0_steps: np.ndarray | None = None) -> np.ndarray:
         """Start an episode at rest: u_ini = u0 (zeros), y_ini = y0 repeated; returns s_0."""
