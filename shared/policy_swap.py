@@ -54,6 +54,7 @@ class SwitchablePolicy:
         self._lock = threading.Lock()
         self._load = load
         self._seed: int | None = None
+        self._sets = 0  # calls of set(): an offer begun before one is superseded by it
 
     @property
     def name(self) -> str:
@@ -72,9 +73,10 @@ class SwitchablePolicy:
         return self._pending
 
     def set(self, policy: TriggerPolicy) -> None:
-        """Use ``policy`` from now on (between episodes)."""
+        """Use ``policy`` from now on (between episodes); an offer pending or under way is dropped."""
         with self._lock:
             self._active, self._pending = policy, None
+            self._sets += 1
 
     def reset(self, seed: int | None) -> None:
         """Start an episode with the active policy."""
@@ -92,7 +94,9 @@ class SwitchablePolicy:
         return self._active.propose(observation)
 
     def offer(self, path: str, sha256: str | None = None) -> Offer:
-        """Validate the file at ``path``; queue it when it is good. Never raises."""
+        """Validate the file at ``path``; queue it when it is good and no :meth:`set` came meanwhile.
+        Never raises."""
+        sets = self._sets
         file = Path(path)
         if not file.is_file():
             return Offer(path, False, "no such file")
@@ -106,5 +110,7 @@ class SwitchablePolicy:
         except Exception as exc:  # any failure to load means: keep the old policy
             return Offer(path, False, f"{type(exc).__name__}: {exc}")
         with self._lock:
+            if self._sets != sets:
+                return Offer(path, False, f"superseded: {self._active.name} was set while the file was checked")
             self._pending = policy
         return Offer(path, True, None)

@@ -23,6 +23,7 @@ from shared.errors import EtdeepcError, InputError
 from shared.messages import ArmCommand, ArmState, ResetRequest, TipPose
 from shared.wire import measurement, vec3
 
+STOP_POLL_S = 0.1  # how often a link waiting for a pose looks at its stop flag
 PoseWait = Callable[[Callable[[TipPose], bool] | None, float], TipPose | None]
 
 
@@ -77,11 +78,18 @@ class LockstepLink:
         return pose
 
     def _pose(self, step: int) -> TipMeasurement:
-        pose = self.ports.wait_pose(lambda p: p.episode == self.episode and p.step == step, self.pose_timeout_s)
-        if pose is None:
-            raise PlantTimeoutError(
-                f"no tip pose for episode {self.episode} step {step} within {self.pose_timeout_s:g} s")
-        return measurement(pose)
+        """The pose of ``step``; a stop request ends the wait within ``STOP_POLL_S``."""
+        deadline = time.monotonic() + self.pose_timeout_s
+        while True:
+            left = deadline - time.monotonic()
+            pose = self.ports.wait_pose(lambda p: p.episode == self.episode and p.step == step,
+                                        max(0.0, left if self.stop is None else min(left, STOP_POLL_S)))
+            if pose is not None:
+                return measurement(pose)
+            _check(self.stop, self.episode, step)
+            if time.monotonic() >= deadline:
+                raise PlantTimeoutError(
+                    f"no tip pose for episode {self.episode} step {step} within {self.pose_timeout_s:g} s")
 
     def close(self) -> None:
         """Nothing to release."""

@@ -167,9 +167,9 @@ def run(settings: AgentSettings, stop: threading.Event) -> int:
         runs = bus.serve(RUN)
         watcher = threading.Thread(target=agent.watch_policies, args=(stop,), name="policies")
         watcher.start()
-        declare_ready(bus, settings)
-        log.info("agent ready (%s, %s)", agent.policy.name, settings.clock)
         try:
+            declare_ready(bus, settings)
+            log.info("agent ready (%s, %s)", agent.policy.name, settings.clock)
             serve = not (settings.autostart and settings.exit_when_done)
             if settings.autostart and bus.wait_alive(settings.require, settings.peer_timeout_s, stop):
                 agent.autostart(settings.autostart, then_serve=serve)

@@ -100,7 +100,7 @@ def run_once(steps: int, policy: str, backend: str, mode: str) -> tuple[np.ndarr
     """
     endpoint = free_endpoint()
     with tempfile.TemporaryDirectory(prefix="etdeepc-bench-") as tmp, open_router([endpoint], io_threads=1) as router, \
-            ProcessGroup(Path(tmp)) as group:
+            ProcessGroup(Path(tmp), stop_order=["agent", "solver"]) as group:
         links = ["--mode", "peer", "--listen", "tcp/127.0.0.1:0"] if mode == "peer" else ["--mode", "client"]
         bus_args = ["--connect", endpoint, "--log-level", "WARNING", *links]
         group.start("solver", "services.solver", [*bus_args, "--backend", backend, "--replica", "bench"])
@@ -133,7 +133,7 @@ def run_once(steps: int, policy: str, backend: str, mode: str) -> tuple[np.ndarr
             stop.set()
             resets.join()
             solved = twin.solved(steps) if "error" not in result else None
-        group.stop_all(["agent", "solver"])
+        group.stop_all()
         if "error" in result:
             logs = "".join(f"\n--- {name} log (end) ---\n{group.log_tail(name)}" for name in ("agent", "solver"))
             raise EtdeepcError(f"bench episode failed: {result['error']}{logs}")

@@ -26,7 +26,7 @@ def bench_recorder(messages: int = 100_000, timeout_s: float = 120.0) -> dict:
     endpoint = free_endpoint()
     with tempfile.TemporaryDirectory(prefix="etdeepc-bench-") as tmp:
         out = Path(tmp) / "bench.mcap"
-        with open_router([endpoint]) as router, ProcessGroup(Path(tmp) / "logs") as group:
+        with open_router([endpoint]) as router, ProcessGroup(Path(tmp) / "logs", stop_order=["recorder"]) as group:
             group.start("recorder", "services.recorder", ["--connect", endpoint, "--out", str(out),
                                                           "--log-level", "WARNING"])
             router.wait_alive(["recorder"], 60)
@@ -44,7 +44,7 @@ def bench_recorder(messages: int = 100_000, timeout_s: float = 120.0) -> dict:
                 if written < messages:
                     time.sleep(0.005)
             elapsed_s = time.perf_counter() - start
-            group.stop_all(["recorder"])
+            group.stop_all()
         recording = read_recording(out)
         frames = {TipPose.model_validate_json(m.data).frame for m in recording.messages}
         size = out.stat().st_size

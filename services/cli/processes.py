@@ -20,6 +20,7 @@ from shared.errors import EtdeepcError
 log = logging.getLogger(__name__)
 
 _PR_SET_PDEATHSIG = 1
+_stopping = 0  # groups stopping their children right now (signal handlers read it)
 
 
 def _libc_prctl():
@@ -37,6 +38,14 @@ def _die_with_parent() -> None:  # runs in the child between fork and exec
     _PRCTL(_PR_SET_PDEATHSIG, int(signal.SIGTERM))
 
 
+def sigterm_as_interrupt(_signum: int, _frame: object) -> None:
+    """SIGTERM handler for the parent of a group: a KeyboardInterrupt, which stops the children, except
+    while a group is stopping them already (it would only cut their grace short, e.g. the
+    recorder's finishing of its file)."""
+    if not _stopping:
+        raise KeyboardInterrupt
+
+
 class ChildExitedError(EtdeepcError):
     """A child process ended while it should be running."""
 
@@ -47,12 +56,15 @@ class ProcessGroup:
     Args:
         log_dir: where ``<name>.log`` files go.
         grace_s: how long a child may take after SIGTERM before it is killed.
+        stop_order: the children stopped first, in this order, whenever the group stops (on
+            success, error or interruption alike); the rest follow.
     """
 
-    def __init__(self, log_dir: Path, grace_s: float = 10.0) -> None:
+    def __init__(self, log_dir: Path, grace_s: float = 10.0, stop_order: list[str] | None = None) -> None:
         self.log_dir = Path(log_dir)
         self.log_dir.mkdir(parents=True, exist_ok=True)
         self.grace_s = grace_s
+        self.stop_order = list(stop_order or [])
         self.children: dict[str, subprocess.Popen] = {}
         self.exit_codes: dict[str, int] = {}
 
@@ -110,9 +122,22 @@ class ProcessGroup:
         self.exit_codes[name] = child.returncode
         return child.returncode
 
-    def stop_all(self, order: list[str] | None = None) -> dict[str, int]:
-        """Stop the children named in ``order`` first, in that order, then the rest."""
-        for name in [*(order or []), *list(self.children)]:
-            if name in self.children:
-                self.stop(name)
+    def stop_all(self) -> dict[str, int]:
+        """Stop the children of ``stop_order`` first, in that order, then the rest; interrupted (a
+        second Ctrl-C), kill every child still running, then re-raise."""
+        global _stopping
+        _stopping += 1
+        try:
+            for name in [*self.stop_order, *list(self.children)]:
+                if name in self.children:
+                    self.stop(name)
+        except BaseException:
+            for name, child in list(self.children.items()):
+                child.kill()
+                child.wait()
+                self.exit_codes[name] = child.returncode
+                del self.children[name]
+            raise
+        finally:
+            _stopping -= 1
         return dict(self.exit_codes)

@@ -31,7 +31,7 @@ from services.cli.options import (
     positive_int,
     seed_arg,
 )
-from services.cli.processes import ProcessGroup
+from services.cli.processes import ProcessGroup, sigterm_as_interrupt
 from services.cli.provenance import provenance
 from shared.bus import Bus, open_router
 from shared.errors import EtdeepcError, InputError
@@ -133,7 +133,7 @@ def run_up(args: argparse.Namespace) -> dict:
     request = EpisodeRequest(policy=args.policy, reference=args.reference, steps=args.steps, seed=args.seed,
                              rho=args.rho)
     children = service_args(args, endpoint, run_dir)
-    with open_router([endpoint]) as router, ProcessGroup(run_dir / "logs") as group:
+    with open_router([endpoint]) as router, ProcessGroup(run_dir / "logs", stop_order=STOP_ORDER) as group:
         for name, argv in children.items():
             group.start(name, f"services.{name}", argv)
         (run_dir / "services.json").write_text(json.dumps(
@@ -145,7 +145,7 @@ def run_up(args: argparse.Namespace) -> dict:
         ready_s = time.perf_counter() - start
         log.info("all %d services alive after %.1f s; running the episode", len(children), ready_s)
         summary = _episode(router, group, request, args.episode_timeout_s)
-        exit_codes = group.stop_all(STOP_ORDER)
+        exit_codes = group.stop_all()
     bad = {name: code for name, code in exit_codes.items() if code != 0}
     if bad:
         log.warning("services ended with non-zero status: %s (logs in %s)", bad, run_dir / "logs")
@@ -181,10 +181,7 @@ def _report(args: argparse.Namespace, summary: EpisodeSummary, run_dir: Path, ex
 
 def cmd_up(args: argparse.Namespace) -> int:
     """Run the distributed system once (see the module docstring)."""
-    def terminate(_signum: int, _frame: object) -> None:
-        raise KeyboardInterrupt  # unwinds through the process group, which stops every child
-
-    previous = signal.signal(signal.SIGTERM, terminate)
+    previous = signal.signal(signal.SIGTERM, sigterm_as_interrupt)  # unwinds through the group, which stops all
     try:
         record = run_up(args)
     finally:

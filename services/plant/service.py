@@ -77,8 +77,8 @@ class TwinPlant:
             self.episode, self.applied, self.last_step = request.message.episode, np.zeros(3), -1
             state = self._state(-1, start)
             self._warned = False
+            self._publish(state)
         request.reply(state)
-        self._publish(state)
 
     def apply(self, command: ArmCommand, bus: Bus) -> bool:
         """Apply ``command`` and publish the measurement that answers it; False when it is ignored:
@@ -95,20 +95,18 @@ class TwinPlant:
                 self._ignore(command)
                 return False
             self.applied, self.last_step = steps, command.step
-            state = self._state(command.step, self.arm.step(steps))
-        self._publish(state)
+            self._publish(self._state(command.step, self.arm.step(steps)))
         return True
 
-    def hold(self) -> None:
+    def hold(self, after_s: float) -> None:
         """Sample the twin again with the command it holds and publish that (labelled with the last
-        step applied); nothing before the first command or reset."""
-        if self.published_at is None:
-            return
+        step applied), if nothing was published for ``after_s``; nothing before the first command or reset."""
         with self.lock:
-            state = self._state(self.last_step, self.arm.step(self.applied))
-        self._publish(state)
+            if self.published_at is not None and time.monotonic() - self.published_at >= after_s:
+                self._publish(self._state(self.last_step, self.arm.step(self.applied)))
 
     def _publish(self, state: ArmState) -> None:
+        """Send ``state`` (under the lock: states leave in the order they were measured)."""
         self.published_at = time.monotonic()
         self.states.put(state)
 
@@ -157,4 +155,4 @@ def _serve_commands(plant: TwinPlant, commands: Subscription[ArmCommand], bus: B
         if command is not None:
             plant.apply(command, bus)
         elif due is not None and time.monotonic() >= due:
-            plant.hold()
+            plant.hold(hold_after_s)  # checks the time again: a reset may have published meanwhile

@@ -48,7 +48,7 @@ def test_before_any_reset_the_plant_follows_the_first_command() -> None:
     assert plant.apply(command(7, 4), bus=None)
     assert not plant.apply(command(8, 5), bus=None)
     assert [(s.episode, s.step) for s in out.sent] == [(7, 4)]
-    plant.hold()  # sampled again with the held command: same step and command, a new measurement
+    plant.hold(0.0)  # sampled again with the held command: same step and command, a new measurement
     held, answer = out.sent[-1], out.sent[-2]
     assert (held.episode, held.step, held.motor_steps) == (answer.episode, answer.step, answer.motor_steps)
     assert held.sim_tip_mm != answer.sim_tip_mm and abs(held.sim_tip_mm[0] - answer.sim_tip_mm[0]) < 0.2

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import threading
+import time
 
 import numpy as np
 import pytest
@@ -89,6 +90,17 @@ def test_lockstep_link_pairs_each_command_with_its_pose():
     assert link.step(np.array([1.0, 2.0, 3.0])).tip_mm[0] == 0.0
     assert link.step(np.array([1.0, 2.0, 3.0])).tip_mm[0] == 1.0
     assert [(c.episode, c.step, c.motor_steps) for c in wire.sent] == [(5, 0, (1.0, 2.0, 3.0)), (5, 1, (1.0, 2.0, 3.0))]
+
+
+def test_a_stop_ends_the_wait_for_a_pose_that_does_not_come():
+    stop = threading.Event()
+    link = LockstepLink(Wire(answer_steps=set()).ports(), episode=5, pose_timeout_s=30.0, stop=stop)
+    link.reset(0)
+    threading.Timer(0.2, stop.set).start()
+    start = time.monotonic()
+    with pytest.raises(EpisodeCancelledError):
+        link.step(np.zeros(3))  # the plant never answers; the agent is asked to stop meanwhile
+    assert time.monotonic() - start < 1.0
 
 
 def test_each_decision_goes_out_right_after_its_command(controller):
@@ -218,3 +230,19 @@ def test_fifo_channel_keeps_order():
     for value in range(3):
         channel.put(value)
     assert [channel.get(0), channel.get(0), channel.get(0), channel.get(0)] == [0, 1, 2, None]
+
+
+def test_a_policy_set_while_an_offer_is_checked_wins(tmp_path):
+    file = tmp_path / "trained.zip"
+    file.write_bytes(b"weights")
+    holder: list[SwitchablePolicy] = []
+
+    def slow_load(path: str):  # an episode request sets its own policy while the file is loaded
+        holder[0].set(ThresholdPolicy(1.0))
+        return ThresholdPolicy(1e9)
+
+    policy = SwitchablePolicy(PeriodicPolicy(), slow_load)
+    holder.append(policy)
+    offer = policy.offer(str(file))
+    assert not offer.accepted and "superseded" in offer.reason
+    assert policy.next_name == "threshold:1" and policy.propose(np.zeros(6)) is False
