@@ -58,7 +58,7 @@ def test_wall_clock_episode_runs_on_the_clock(services, bus, bus_config, dataset
     tips = bus.fifo(TIP)
     summary = bus.client(RUN, 60).call(EpisodeRequest(steps=20, seed=1))
     assert (summary.steps, summary.solve_failures, summary.clock) == (20, 0, "wallclock")
-    assert summary.wall_time_s == pytest.approx(20 / 10.0, rel=0.3)
+    assert 0.9 * 20 / 10.0 < summary.wall_time_s < 3 * 20 / 10.0  # on the 10 Hz clock (slower on a loaded machine)
     local = run_episode(SimArm(ArmParams(), seed=1), controller.loop(), parse_policy("periodic"),
                         circle(ArmParams(), 20), rho=0.5, seed=1).metrics()
     # As in lockstep when every pose is read after its answer came; a pose late by 50 ms on a

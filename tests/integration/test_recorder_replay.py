@@ -34,8 +34,9 @@ def wait_recorded(bus: Bus, count: int, timeout_s: float = 20.0) -> dict[str, in
     deadline = time.monotonic() + timeout_s
     while True:
         reply = status.call(StatusRequest())
-        if reply.messages >= count or time.monotonic() > deadline:
+        if reply.messages >= count:
             return reply.per_key
+        assert time.monotonic() < deadline, f"the recorder wrote {reply.messages} of {count} messages in {timeout_s} s"
         time.sleep(0.02)
 
 

@@ -8,6 +8,7 @@ import subprocess
 import sys
 import threading
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -30,7 +31,9 @@ def instance(params, t: int = 10) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 def solver(services, bus, bus_config, dataset_file):
     services(run_solver, settings_for(SolverSettings, bus_config, dataset=dataset_file, replica="solver-a"))
     bus.wait_alive(["solver"], 30)
-    return bus.client(SOLVE, 5)
+    client = bus.client(SOLVE, 5)
+    assert client.wait_for_server(5)
+    return client
 
 
 def test_reply_is_the_in_process_plan(solver, controller, params):
@@ -116,7 +119,7 @@ def test_a_frozen_replica_does_not_stall_the_others(bus, bus_config, params):
     u_ini, y_ini, ref = instance(params)
     stop = threading.Event()
     frozen = subprocess.Popen([sys.executable, "-c", FROZEN_REPLICA, bus_config.connect[0]], stdout=subprocess.PIPE,
-                              text=True, cwd=os.getcwd())
+                              text=True, cwd=Path(__file__).resolve().parents[2])
     try:
         assert frozen.stdout.readline().strip() == "ready"
         live = stub_replica(bus, "live", 0.0, stop, ref)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -222,4 +224,5 @@ def test_episode_stats_rmse_so_far_is_over_the_steps_taken(controller) -> None:
     for _ in range(100):
         env.step(1)
         errors.append(env.loop.error.copy())
-    assert env.episode_stats()["rmse_mm"] == pytest.approx(np.sqrt(np.mean(np.sum(np.square(errors), axis=1))))
+    squares = [float(e @ e) for e in errors]
+    assert env.episode_stats()["rmse_mm"] == math.sqrt(sum(squares) / len(squares))  # summed in step order, exactly
