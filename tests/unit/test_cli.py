@@ -89,6 +89,7 @@ def test_bad_input_gives_one_clear_line(capsys, dataset_file, args, needle):
     (["up", "--seed", "-1"], "--seed: must be >= 0"),
     (["up", "--dataset", "pyproject.toml", "--data-seed", "5"], "data_seed: pyproject.toml was collected"),
     (["bench", "loop", "--policy", "foo"], "policy: 'foo' is neither"),
+    (["bench", "train", "--ablation", "-5"], "--ablation: must be >= 0"),
 ])
 def test_bad_input_is_refused_before_any_work(capsys, tmp_path, argv, needle):
     out = {"collect": ["--out", str(tmp_path / "d.npz")], "sweep": ["--out", str(tmp_path / "sweep")],
@@ -149,12 +150,13 @@ def test_compare_prints_a_table(capsys, dataset_file):
     assert all(len(v) == 2 for v in record["policies"].values())
 
 
-def test_collect_writes_a_dataset(capsys, tmp_path):
-    out = tmp_path / "d.npz"
-    assert main(["collect", "--seed", "2", "--out", str(out), "--json"]) == 0
+def test_collect_writes_a_dataset(capsys, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    assert main(["collect", "--seed", "2", "--json"]) == 0  # the default file is named by its seed
     record = _json_tail(capsys)
     assert record["persistently_exciting"] and record["hankel_rank"] == 270
-    assert np.load(out)["u_steps"].shape == (1200, 3)
+    with np.load(tmp_path / "runs" / "dataset_seed2.npz") as saved:
+        assert saved["u_steps"].shape == (1200, 3) and json.loads(str(saved["meta"]))["seed"] == 2
 
 
 def test_console_script_help_and_error_path():
