@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from services.cli import rl_plots
-from services.cli.options import parse_seeds, seed_arg
+from services.cli.options import output_dir, parse_seeds, seed_arg
 from services.cli.provenance import provenance
 from shared.arm.params import ArmParams
 from shared.episode import twin_episode
@@ -53,9 +53,7 @@ def cmd_figures(args: argparse.Namespace) -> int:
     from shared.rl.env import default_controller
     from shared.rl.policy_io import load_policy
 
-    out = Path(args.out)
-    if out.exists() and not out.is_dir():
-        raise InputError("out", f"{out} is a file, not a directory")
+    out = output_dir(args.out, "out")
     runs = _source(args)
     seeds = parse_seeds(args.eval_seeds, "eval_seeds")
     rhos = sorted(rho for algo, rho, seed in runs if algo == "ppo" and seed == args.seed)

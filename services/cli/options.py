@@ -88,6 +88,21 @@ def output_file(path: Path, field: str, suffixes: tuple[str, ...]) -> Path:
     return path
 
 
+def output_dir(path: Path | str, field: str) -> Path:
+    """``path`` as a directory to write into: absent or a directory; a file there is an
+    :class:`InputError` naming ``field``."""
+    path = Path(path)
+    if path.exists() and not path.is_dir():
+        raise InputError(field, f"{path} is a file, not a directory")
+    return path
+
+
+def check_data_source(dataset: Path | None, data_seed: int | None) -> None:
+    """A data set file brings its own noise seed: ``--data-seed`` beside ``--dataset`` is refused, not ignored."""
+    if dataset is not None and data_seed is not None:
+        raise InputError("data_seed", f"{dataset} was collected with its own noise seed; drop --data-seed")
+
+
 def add_controller_options(parser: argparse.ArgumentParser, backend: bool = True) -> None:
     """--dataset, --data-seed, --rank and (optionally) --backend."""
     group = parser.add_argument_group("controller")
@@ -114,10 +129,9 @@ def deepc_config(args: argparse.Namespace) -> DeePCConfig:
 
 
 def controller_from_args(args: argparse.Namespace, backend: str | None = None) -> Controller:
-    """Load or collect the data set and build the controller the options describe (a data set
-    file brings its own noise seed: --data-seed with --dataset is refused, not ignored)."""
-    if args.dataset is not None and args.data_seed is not None:
-        raise InputError("data_seed", f"{args.dataset} was collected with its own noise seed; drop --data-seed")
+    """Load or collect the data set and build the controller the options describe (see
+    :func:`check_data_source`)."""
+    check_data_source(args.dataset, args.data_seed)
     dataset = load_dataset(args.dataset, args.data_seed or 0, ArmParams())
     return build_controller(dataset, deepc_config(args), backend or getattr(args, "backend", "fast"))
 

@@ -21,7 +21,7 @@ from pathlib import Path
 
 from tqdm import tqdm
 
-from services.cli.options import parse_seeds
+from services.cli.options import output_dir, parse_seeds
 from services.cli.provenance import provenance
 from services.cli.train import add_train_options, check_rho
 from shared.errors import EtdeepcError, InputError
@@ -155,9 +155,7 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     if args.jobs < 1:
         raise InputError("jobs", f"must be >= 1, got {args.jobs}")
     clarabel_seeds = [] if args.clarabel_seeds == "none" else parse_seeds(args.clarabel_seeds, "clarabel_seeds")
-    out = Path(args.out)
-    if out.exists() and not out.is_dir():
-        raise InputError("out", f"{out} is a file, not a directory")
+    out = output_dir(args.out, "out")
     done = check_cells(sweep, out)
     log.info("%d of %d cells already done as asked", done, len(sweep.algos) * len(sweep.rhos) * len(sweep.seeds))
     out.mkdir(parents=True, exist_ok=True)

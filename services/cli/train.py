@@ -9,7 +9,7 @@ from pathlib import Path
 
 from tqdm import tqdm
 
-from services.cli.options import seed_arg
+from services.cli.options import output_dir, seed_arg
 from shared.errors import InputError
 from shared.rl.config import check_algo, validated
 
@@ -45,8 +45,7 @@ def config_from_args(args: argparse.Namespace):
 def check_out_dir(out: Path) -> Path:
     """``out`` when it can take a new run: not a file, and holding no run already (which a new run
     would overwrite file by file, leaving a mix)."""
-    if out.exists() and not out.is_dir():
-        raise InputError("out", f"{out} is a file, not a directory")
+    out = output_dir(out, "out")
     if (out / "config.json").exists() or (out / "policy.zip").exists():
         raise InputError("out", f"{out} already holds a run; choose a new directory or remove it")
     return out

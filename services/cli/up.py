@@ -24,8 +24,10 @@ from pathlib import Path
 from services.cli.evaluate import REPORTED
 from services.cli.options import (
     PLOT_SUFFIXES,
+    check_data_source,
     check_reward_rho,
     emit_json,
+    output_dir,
     output_file,
     positive_float,
     positive_int,
@@ -115,12 +117,11 @@ def check_args(args: argparse.Namespace) -> None:
     check_reward_rho(args.rho)
     if args.plot is not None:
         output_file(args.plot, "plot", PLOT_SUFFIXES)
-    if args.out_dir is not None and args.out_dir.exists() and not args.out_dir.is_dir():
-        raise InputError("out_dir", f"{args.out_dir} is a file, not a directory")
+    if args.out_dir is not None:
+        output_dir(args.out_dir, "out_dir")
     if args.dataset is not None and not args.dataset.is_file():
         raise InputError("dataset", f"{args.dataset}: no such file")
-    if args.dataset is not None and args.data_seed is not None:
-        raise InputError("data_seed", f"{args.dataset} was collected with its own noise seed; drop --data-seed")
+    check_data_source(args.dataset, args.data_seed)
 
 
 def run_up(args: argparse.Namespace) -> dict:
