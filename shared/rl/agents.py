@@ -9,12 +9,14 @@ at truncation.
 from __future__ import annotations
 
 import math
+import sys
 from typing import Literal
 
 import torch as th
 from pydantic import BaseModel, ConfigDict, Field
 from stable_baselines3 import DQN
 from stable_baselines3.common.base_class import BaseAlgorithm
+from stable_baselines3.common.logger import HumanOutputFormat, Logger
 
 from shared.errors import InputError
 from shared.rl.config import ALGOS, Algo, check_algo, validated
@@ -99,7 +101,17 @@ def _clip(value: float | None) -> float:
 
 
 def make_model(algo: str, env, hyper: _Hyper, seed: int, verbose: int = 0) -> BaseAlgorithm:
-    """A fresh SB3 model of ``algo`` on ``env`` (CPU) with ``hyper``."""
+    """A fresh SB3 model of ``algo`` on ``env`` (CPU) with ``hyper``.
+
+    Its logger writes to standard output when ``verbose`` and nowhere otherwise. SB3's own default
+    logger would make an empty temporary directory at every ``learn()``.
+    """
+    model = _build(env, hyper, seed, verbose)
+    model.set_logger(Logger(folder=None, output_formats=[HumanOutputFormat(sys.stdout)] if verbose else []))
+    return model
+
+
+def _build(env, hyper: _Hyper, seed: int, verbose: int) -> BaseAlgorithm:
     common = {"gamma": hyper.gamma, "seed": seed, "verbose": verbose, "device": "cpu"}
     if isinstance(hyper, DQNHyper):
         return DQN("MlpPolicy", env, learning_rate=hyper.learning_rate, buffer_size=hyper.buffer_size,

@@ -104,3 +104,11 @@ def test_lean_rollout_forward_has_the_law_of_sb3s(env) -> None:
         np.testing.assert_array_equal(greedy, distribution.get_actions(deterministic=True))
         policy.fast_rollout = False  # SB3's own forward: same greedy actions
         np.testing.assert_array_equal(policy(obs, deterministic=True)[0], greedy)
+
+
+def test_learning_leaves_no_temporary_log_directory(env, tmp_path, monkeypatch) -> None:
+    """SB3's default logger makes an empty ``SB3-<time>`` directory per ``learn()``; ours writes none."""
+    monkeypatch.delenv("SB3_LOGDIR", raising=False)
+    monkeypatch.setattr("tempfile.tempdir", str(tmp_path))
+    make_model("ppo", env, hyperparameters("ppo"), seed=0).learn(200)
+    assert list(tmp_path.iterdir()) == []
