@@ -8,6 +8,7 @@ are those of ``etdeepc evaluate``.
 
 from __future__ import annotations
 
+import math
 import threading
 import time
 from collections.abc import Callable
@@ -17,6 +18,7 @@ from typing import Literal
 from shared.arm.params import ArmParams
 from shared.deepc.config import DeePCConfig
 from shared.episode import EpisodeLog, run_episode
+from shared.errors import EtdeepcError
 from shared.messages import ArmCommand, EpisodeSummary, SolveReply, SolveRequest, TriggerDecision
 from shared.references import by_name
 from shared.remote_plant import LockstepLink, PlantPorts, WallClockLink
@@ -24,6 +26,10 @@ from shared.remote_solve import RemoteSolve
 from shared.trigger.loop import EventTriggeredLoop, StepOutcome
 from shared.trigger.policies import TriggerPolicy
 from shared.wire import decision
+
+
+class NonFiniteMetricsError(EtdeepcError):
+    """An episode whose metrics overflowed (a tip pose far outside the workspace): no summary can be sent."""
 
 
 @dataclass(frozen=True)
@@ -55,11 +61,13 @@ def run_remote_episode(ports: AgentPorts, policy: TriggerPolicy, plan: EpisodePl
                        stop: threading.Event | None = None) -> tuple[EpisodeSummary, EpisodeLog]:
     """Run one episode over the bus; returns the summary message and the per-step log.
 
-    Raises :class:`shared.remote_plant.EpisodeCancelledError` at the next step once ``stop`` is set.
+    Raises :class:`shared.remote_plant.EpisodeCancelledError` at the next step once ``stop`` is set,
+    :class:`NonFiniteMetricsError` when a metric of the finished episode is not finite.
     """
     config = config or DeePCConfig()
-    reference = by_name(plan.reference, ArmParams(), plan.steps)
-    loop = EventTriggeredLoop(RemoteSolve(ports.solve, config.horizon), config)
+    params = ArmParams()
+    reference = by_name(plan.reference, params, plan.steps)
+    loop = EventTriggeredLoop(RemoteSolve(ports.solve, config.horizon, params.actuator.max_abs_steps), config)
     decided: list[tuple[int, StepOutcome]] = []  # the step whose command goes out next
 
     def hold(t: int, outcome: StepOutcome) -> None:
@@ -81,6 +89,10 @@ def run_remote_episode(ports: AgentPorts, policy: TriggerPolicy, plan: EpisodePl
     start = time.perf_counter()
     log = run_episode(link, loop, policy, reference, rho=plan.rho, seed=plan.seed, on_step=hold)
     metrics = log.metrics()
+    if overflowed := [name for name in ("rmse_mm", "rmse_full_mm", "return", "decision_time_s")
+                      if not math.isfinite(metrics[name])]:
+        raise NonFiniteMetricsError(f"episode {episode}: {', '.join(overflowed)} not finite; a tip pose was far "
+                                    "outside the workspace")
     summary = EpisodeSummary(
         episode=episode, policy=policy.name, reference=plan.reference, seed=plan.seed, rho=plan.rho,
         clock=plan.clock, steps=metrics["steps"], rmse_mm=metrics["rmse_mm"], rmse_full_mm=metrics["rmse_full_mm"],

@@ -15,6 +15,7 @@ from pydantic import BaseModel, ConfigDict, Field
 
 Vec3 = tuple[float, float, float]
 Reason = Literal["skip", "policy", "empty", "horizon", "failed"]
+MAX_EPISODE_STEPS = 100_000  # longest episode (7 h at 4 Hz): its reference and its log are held in memory
 
 
 def now_ns() -> int:
@@ -69,7 +70,7 @@ class ResetRequest(Message):
     """Request to return the plant to its start pose (``plant/reset``)."""
 
     episode: int = 0
-    seed: int | None = Field(None, description="measurement-noise seed of the episode")
+    seed: int | None = Field(None, ge=0, description="measurement-noise seed of the episode")
 
 
 class SolveRequest(Message):
@@ -128,8 +129,8 @@ class EpisodeRequest(Message):
     policy: str | None = Field(None, description="periodic | threshold:<mm> | <policy file>; the agent keeps "
                                "using it afterwards, as it does a policy the trainer announces")
     reference: str | None = Field(None, description="circle | multistep | file:<path.csv>")
-    steps: int | None = Field(None, ge=1)
-    seed: int | None = None
+    steps: int | None = Field(None, ge=1, le=MAX_EPISODE_STEPS)
+    seed: int | None = Field(None, ge=0)
     rho: float | None = Field(None, ge=0)
 
 

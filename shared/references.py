@@ -15,6 +15,7 @@ import numpy as np
 from shared.arm.kinematics import tip_from_pose, workspace_distance
 from shared.arm.params import ArmParams
 from shared.errors import InputError
+from shared.messages import MAX_EPISODE_STEPS
 from shared.validate import finite_array
 
 CIRCLE_PERIOD = 144
@@ -48,6 +49,8 @@ def tips_from_poses(theta_rad: np.ndarray, direction_rad: np.ndarray, params: Ar
 def _check_length(steps: int) -> None:
     if steps < 1:
         raise InputError("steps", f"a reference needs at least one sample, got {steps}")
+    if steps > MAX_EPISODE_STEPS:
+        raise InputError("steps", f"at most {MAX_EPISODE_STEPS} samples, got {steps}")
 
 
 def circle(params: ArmParams, steps: int = EPISODE_STEPS, theta_rad: float = math.pi / 4,
@@ -104,9 +107,12 @@ def check_workspace(reference: np.ndarray, params: ArmParams, field: str = "refe
 
 
 def from_csv(path: Path, params: ArmParams) -> np.ndarray:
-    """Read a reference CSV with header ``x_mm,y_mm,z_mm`` (one row per step; UTF-8, a byte-order
-    mark allowed) and check it."""
+    """Read a reference CSV with header ``x_mm,y_mm,z_mm`` (one row per step, at most
+    :data:`MAX_EPISODE_STEPS`; UTF-8, a byte-order mark allowed) and check it. Only a regular file is read:
+    a device or a pipe (``/dev/zero``, a FIFO) could block the reader or fill its memory."""
     try:
+        if Path(path).exists() and not Path(path).is_file():
+            raise InputError(str(path), "not a regular file")
         with Path(path).open(newline="", encoding="utf-8-sig") as handle:
             reader = csv.DictReader(handle)
             missing = {"x_mm", "y_mm", "z_mm"} - set(reader.fieldnames or [])
@@ -115,6 +121,8 @@ def from_csv(path: Path, params: ArmParams) -> np.ndarray:
             rows = []
             for row in reader:
                 where = f"{path} line {reader.line_num}"
+                if len(rows) == MAX_EPISODE_STEPS:
+                    raise InputError(str(path), f"more than {MAX_EPISODE_STEPS} rows")
                 named = len(reader.fieldnames)
                 if None in row:  # more fields than the header names
                     raise InputError(where, f"{named + len(row[None])} fields, the header names {named}")

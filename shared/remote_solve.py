@@ -23,7 +23,7 @@ WIRE_FIELDS = {"u_ini": "u_ini_steps", "y_ini": "y_ini_mm", "ref": "ref_mm"}  # 
 
 def answer(solver: Solver, request: SolveRequest, solver_id: str) -> SolveReply:
     """Solve one request; raises :class:`InputError` (bad shapes, names the request's field) or
-    :class:`SolverError`."""
+    :class:`SolverError` (also for a plan that is not finite, which no reply may carry)."""
     u_ini, y_ini, ref = request_arrays(request)
     start = time.perf_counter()
     try:
@@ -32,6 +32,11 @@ def answer(solver: Solver, request: SolveRequest, solver_id: str) -> SolveReply:
         if exc.field not in WIRE_FIELDS:
             raise
         raise InputError(WIRE_FIELDS[exc.field], str(exc).split(": ", 1)[1]) from None
+    if not (np.all(np.isfinite(plan.u_steps)) and np.all(np.isfinite(plan.y_mm))):
+        # finite inputs so large that the QP overflowed (e.g. 1e308 mm): no plan can go on the wire
+        raise SolverError(
+            f"{plan.backend} returned a non-finite plan: the request's values are too large to solve with"
+        )
     return solve_reply(plan, request.request_id, time.perf_counter() - start, solver_id)
 
 
@@ -42,14 +47,19 @@ class RemoteSolve:
         call: sends the request and returns the reply; raises TimeoutError when nobody answered
             in time, :class:`RemoteError` for an error reply, :class:`MessageError` for a bad reply.
         horizon: N; a reply whose plan has another length is a solver error.
+        max_abs_steps: actuator range; a plan with an input beyond it (rounded) is a solver error,
+            so a wrong plan keeps the buffer instead of becoming a command the plant rejects.
 
     Every failure reaches the loop as :class:`SolverError` or ``TimeoutError``, the two it handles
     by keeping its buffer.
     """
 
-    def __init__(self, call: Callable[[SolveRequest], SolveReply], horizon: int) -> None:
+    def __init__(
+        self, call: Callable[[SolveRequest], SolveReply], horizon: int, max_abs_steps: float | None = None
+    ) -> None:
         self.call = call
         self.horizon = horizon
+        self.max_abs_steps = max_abs_steps
         self.requests = 0
         self.last_reply: SolveReply | None = None
 
@@ -64,7 +74,7 @@ class RemoteSolve:
         if reply.request_id != request.request_id:
             raise SolverError(f"reply to request {reply.request_id}, expected {request.request_id}")
         try:
-            plan = reply_plan(reply, self.horizon)
+            plan = reply_plan(reply, self.horizon, self.max_abs_steps)
         except InputError as exc:
             raise SolverError(f"malformed plan from {reply.solver_id}: {exc}") from None
         self.last_reply = reply

@@ -43,12 +43,16 @@ def solve_reply(plan: Plan, request_id: int, solve_time_s: float, solver_id: str
                       solve_time_s=solve_time_s, solver_id=solver_id)
 
 
-def reply_plan(reply: SolveReply, horizon: int) -> Plan:
-    """The plan of a reply, checked to span ``horizon`` steps."""
+def reply_plan(reply: SolveReply, horizon: int, max_abs_steps: float | None = None) -> Plan:
+    """The plan of a reply, checked to span ``horizon`` steps and, with ``max_abs_steps``, to stay
+    within the actuator range once rounded to the whole steps the loop applies."""
     u = np.asarray(reply.u_steps, dtype=float).reshape(-1, 3)
     y = np.asarray(reply.y_mm, dtype=float).reshape(-1, 3)
     if len(u) != horizon or len(y) != horizon:
         raise InputError("u_steps", f"plan of {len(u)} inputs and {len(y)} outputs, expected {horizon} each")
+    if max_abs_steps is not None and (worst := float(np.max(np.abs(np.rint(u))))) > max_abs_steps:
+        raise InputError("u_steps", f"planned input of {worst:g} steps, outside the actuator range "
+                         f"+-{max_abs_steps:g} steps")
     return Plan(u, y, reply.active_bounds, reply.backend, reply.iterations)
 
 

@@ -11,6 +11,7 @@ rule) and the decision message says why.
 from __future__ import annotations
 
 import logging
+import math
 import threading
 import time
 from typing import Literal
@@ -19,13 +20,13 @@ from pydantic import Field
 from pydantic_settings import SettingsConfigDict
 
 from services.shell import POLL_S, SingleWorkerSettings, answer_requests, declare_ready, settle_heap
-from shared.agent_episode import AgentPorts, EpisodePlan, run_remote_episode
+from shared.agent_episode import AgentPorts, EpisodePlan, NonFiniteMetricsError, run_remote_episode
 from shared.arm.params import ArmParams
 from shared.bus import Bus, Request, Subscription, open_bus
 from shared.codec import RemoteError
 from shared.deepc.config import DeePCConfig
-from shared.errors import EtdeepcError
-from shared.messages import EpisodeRequest, EpisodeSummary, PolicyAnnouncement, PolicyStatus
+from shared.errors import EtdeepcError, InputError
+from shared.messages import MAX_EPISODE_STEPS, EpisodeRequest, EpisodeSummary, PolicyAnnouncement, PolicyStatus
 from shared.policy_spec import parse_policy
 from shared.policy_swap import SwitchablePolicy
 from shared.references import check_spec
@@ -43,8 +44,8 @@ class AgentSettings(SingleWorkerSettings):
 
     policy: str = Field("periodic", description="periodic | threshold:<mm> | <policy file .zip>")
     reference: str = Field("circle", description="circle | multistep | file:<path.csv>")
-    steps: int = Field(200, ge=1, description="episode length, samples")
-    seed: int = Field(0, description="measurement-noise seed of the plant for an episode")
+    steps: int = Field(200, ge=1, le=MAX_EPISODE_STEPS, description="episode length, samples")
+    seed: int = Field(0, ge=0, description="measurement-noise seed of the plant for an episode")
     rho: float = Field(0.5, ge=0, description="trigger penalty of the reported return")
     clock: Literal["lockstep", "wallclock"] = Field("lockstep", description="must match the plant's clock")
     rate_hz: float = Field(4.0, gt=0, description="control rate of the wall clock, Hz")
@@ -88,7 +89,9 @@ class Agent:
                            rho=s.rho if request.rho is None else request.rho, clock=s.clock, rate_hz=s.rate_hz,
                            settle_s=s.settle_s, pose_timeout_s=s.pose_timeout_s)
         policy = parse_policy(request.policy) if request.policy is not None else None
-        check_spec(plan.reference, ArmParams(), plan.steps)
+        reference = check_spec(plan.reference, ArmParams(), plan.steps)
+        if not math.isfinite(plan.rho * len(reference)):  # the return, -sum(3.33 e^2 + rho delta_t), would overflow
+            raise InputError("rho", f"{plan.rho:g} is too large for an episode of {len(reference)} steps")
         if policy is not None:
             self.policy.set(policy)
         episode, self.next_episode = self.next_episode, self.next_episode + 1
@@ -107,10 +110,12 @@ class Agent:
 
     def handle(self, request: Request[EpisodeRequest, EpisodeSummary]) -> None:
         """Answer an ``agent/run`` request with the summary (a silent or failing plant is a ``plant``
-        error; an episode cut short by a stop request is ``cancelled``)."""
+        error, and so is an episode whose metrics a far-off pose made non-finite; an episode cut short by
+        a stop request is ``cancelled``)."""
         try:
             summary = self.run_episode(request.message)
-        except (PlantTimeoutError, TimeoutError, RemoteError) as exc:  # the reset's reply is late or an error
+        # the reset's reply is late or an error, or a pose so far off that the metrics overflowed
+        except (PlantTimeoutError, TimeoutError, RemoteError, NonFiniteMetricsError) as exc:
             log.error("episode failed: %s", exc)
             request.fail("plant", str(exc))
             return

@@ -51,7 +51,7 @@ class PlantSettings(SingleWorkerSettings):
         "lockstep", description="answer every command in order, or the newest one and stream the state on a clock")
     rate_hz: float = Field(4.0, gt=0, description="wall clock: sample the held command again after a period "
                                                   "of this rate without a published state, Hz")
-    seed: int = Field(0, description="measurement-noise seed until the first reset")
+    seed: int = Field(0, ge=0, description="measurement-noise seed until the first reset")
     effects: NonIdealEffects = Field(NonIdealEffects(), description="opt-in non-ideal effects of the twin")
 
 

@@ -18,6 +18,7 @@ from pydantic import Field, ValidationError
 from pydantic_settings import SettingsConfigDict
 
 from services.shell import ServiceSettings, answer_requests, declare_ready
+from shared.arm.params import ArmParams
 from shared.bus import Client, Publisher, Request, open_bus
 from shared.errors import EtdeepcError
 from shared.messages import PolicyAnnouncement, SolveReply, SolveRequest, TrainAccepted, TrainProgress, TrainRequest
@@ -100,7 +101,8 @@ class Trainer:
                 raise JobCancelledError(f"job {job_id} cancelled: the trainer is stopping")
             return self.solver.call(request)
 
-        solve = RemoteSolve(call_solver, self.settings.horizon) if job.remote_solver else None
+        max_abs_steps = ArmParams().actuator.max_abs_steps
+        solve = RemoteSolve(call_solver, self.settings.horizon, max_abs_steps) if job.remote_solver else None
         log.info("job %s: %s rho %g seed %d, %d steps%s", job_id, config.algo, config.rho, config.seed,
                  config.steps, " (remote solver)" if solve else "")
         try:

@@ -16,9 +16,9 @@ from services.plant.service import run as run_plant
 from shared.bus import Bus
 from shared.codec import RemoteError
 from shared.errors import InputError
-from shared.messages import ArmCommand, EpisodeRequest, PolicyAnnouncement, TipPose
+from shared.messages import ArmCommand, EpisodeRequest, ErrorReply, PolicyAnnouncement, TipPose
 from shared.remote_solve import answer
-from shared.topics import COMMAND, DECISION, ERRORS, POLICY, POLICY_STATUS, RUN, SOLVE, STATE, TIP
+from shared.topics import COMMAND, DECISION, ERRORS, POLICY, POLICY_STATUS, RESET, RUN, SOLVE, STATE, TIP
 from tests.integration.conftest import settings_for, start_loop_services
 
 
@@ -82,6 +82,39 @@ def test_a_late_solve_keeps_the_buffer(services, bus: Bus, bus_config, controlle
     assert summary.solve_failures == 1
 
 
+def test_a_plan_beyond_the_actuator_range_keeps_the_buffer(services, bus: Bus, bus_config, controller):
+    services(run_plant, settings_for(PlantSettings, bus_config), "plant")
+    services(run_mocap, settings_for(MocapSettings, bus_config), "mocap")
+    services(run_agent, settings_for(AgentSettings, bus_config, pose_timeout_s=2.0), "agent")
+    server = bus.serve(SOLVE)  # a replica whose second plan is well formed but out of the actuator's reach
+    stop = threading.Event()
+
+    def solver() -> None:
+        count = 0
+        while not stop.is_set():
+            if (request := server.next(0.1)) is None:
+                continue
+            count += 1
+            reply = answer(controller.solver, request.message, "rogue")
+            if count == 2:
+                reply = reply.model_copy(update={"u_steps": [(1e6, 0.0, 0.0)] * len(reply.u_steps)})
+            request.reply(reply)
+
+    worker = threading.Thread(target=solver, daemon=True)
+    worker.start()
+    bus.wait_alive(["plant", "mocap", "agent"], 30)
+    decisions = bus.fifo(DECISION)
+    try:
+        summary = bus.client(RUN, 60).call(EpisodeRequest(steps=4))  # before: the plant refused u_t, no pose came
+    finally:
+        stop.set()
+        worker.join(5)
+    got = [decisions.recv(5) for _ in range(4)]
+    assert "outside the actuator range" in got[1].solve_error and got[1].buffer_left == got[0].buffer_left - 1
+    assert all(max(map(abs, d.motor_steps)) <= 3200 for d in got)
+    assert summary.steps == 4 and summary.solve_failures == 1
+
+
 def test_bad_episode_request_and_bad_commands_leave_services_running(services, bus: Bus, bus_config, dataset_file):
     start_loop_services(services, bus_config, dataset_file)
     bus.wait_alive(["plant", "mocap", "solver", "agent"], 30)
@@ -97,6 +130,16 @@ def test_bad_episode_request_and_bad_commands_leave_services_running(services, b
     assert info.value.reply.field == "reference" and "does-not-exist.csv" in info.value.reply.message
     with pytest.raises(RemoteError) as info:  # a good policy in a bad request is not taken up
         run.call(EpisodeRequest(policy="threshold:5", reference="square"))
+    with pytest.raises(RemoteError) as info:  # the return would overflow
+        run.call(EpisodeRequest(steps=3, rho=1e308))
+    assert info.value.reply.kind == "input" and info.value.reply.field == "rho"
+    for key, body, field in ((bus.key(RUN), b'{"steps": 1000000000}', "steps"),  # its reference alone: 10^9 rows
+                             (bus.key(RUN), b'{"steps": 3, "seed": -1}', "seed"),
+                             (bus.key(RESET), b'{"seed": -1}', "seed")):
+        replies = list(bus.session.get(key, payload=body, timeout=10))
+        assert len(replies) == 1 and replies[0].err is not None
+        error = ErrorReply.model_validate_json(replies[0].err.payload.to_bytes())
+        assert (error.kind, error.field) == ("invalid_request", field), error
 
     plant_errors, states = bus.fifo(ERRORS["plant"]), bus.fifo(STATE)
     with Bus(bus_config, "replay") as other:

@@ -66,6 +66,17 @@ def test_wrong_shapes_get_an_input_error_naming_the_field_and_the_solver_keeps_s
     assert solver.call(solve_request(u_ini, y_ini, ref, request_id=2)).request_id == 2
 
 
+def test_values_too_large_to_solve_get_a_solver_error_not_an_internal_one(solver, params):
+    u_ini, y_ini, ref = instance(params)
+    for request in (solve_request(u_ini, np.full_like(y_ini, 1e308), ref, request_id=1),
+                    solve_request(np.full_like(u_ini, 1e308), y_ini, ref, request_id=1),
+                    solve_request(u_ini, y_ini, np.full_like(ref, 1e308), request_id=1)):
+        with pytest.raises(RemoteError) as info:  # finite, but the QP overflows into a NaN plan
+            solver.call(request)
+        assert info.value.reply.kind == "solver" and "non-finite plan" in info.value.reply.message
+    assert solver.call(solve_request(u_ini, y_ini, ref, request_id=2)).request_id == 2
+
+
 def test_two_replicas_serve_one_key(services, solver, bus, bus_config, dataset_file, params):
     b = services(run_solver, settings_for(SolverSettings, bus_config, dataset=dataset_file, replica="solver-b"))
     u_ini, y_ini, ref = instance(params)

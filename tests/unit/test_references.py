@@ -1,10 +1,14 @@
 """Reference trajectories and reference files."""
 
+import contextlib
 import math
+import os
+import threading
 
 import numpy as np
 import pytest
 
+from shared import references
 from shared.errors import InputError
 from shared.metrics import rmse_mm
 from shared.references import by_name, check_workspace, circle, multistep, preview, ramp_and_hold_poses
@@ -79,6 +83,41 @@ def test_file_reference(tmp_path, params):
     binary.write_bytes(b"x_mm,y_mm,z_mm\n\xff\xfe\x00,0,0\n")
     with pytest.raises(InputError, match="not a UTF-8 CSV"):
         by_name(f"file:{binary}", params)
+
+
+def test_a_reference_is_not_read_from_a_pipe_or_a_device(tmp_path, params):
+    fifo = tmp_path / "ref.csv"
+    os.mkfifo(fifo)
+
+    def write() -> None:  # a good file's content, had the reader opened the pipe
+        with contextlib.suppress(BrokenPipeError), open(fifo, "w") as handle:
+            handle.write("x_mm,y_mm,z_mm\n0,0,-93\n")
+
+    writer = threading.Thread(target=write, daemon=True)
+    writer.start()
+    try:
+        with pytest.raises(InputError, match="not a regular file"):
+            by_name(f"file:{fifo}", params)
+        with pytest.raises(InputError, match="not a regular file"):  # endless: would fill the memory
+            by_name("file:/dev/zero", params)
+    finally:
+        os.close(os.open(fifo, os.O_RDONLY | os.O_NONBLOCK))  # lets the writer's open return
+        writer.join(5)
+
+
+def test_references_longer_than_the_limit_are_refused(tmp_path, params, monkeypatch):
+    monkeypatch.setattr(references, "MAX_EPISODE_STEPS", 5)
+    assert len(circle(params, 5)) == 5
+    with pytest.raises(InputError, match="steps: at most 5 samples, got 6"):
+        circle(params, 6)
+    with pytest.raises(InputError, match="steps"):
+        multistep(params, 6)
+    long = tmp_path / "long.csv"
+    long.write_text("x_mm,y_mm,z_mm\n" + "0,0,-93\n" * 6)
+    with pytest.raises(InputError, match="more than 5 rows"):
+        by_name(f"file:{long}", params)
+    long.write_text("x_mm,y_mm,z_mm\n" + "0,0,-93\n" * 5)
+    assert len(by_name(f"file:{long}", params)) == 5
 
 
 @pytest.mark.parametrize("build, field", [(lambda p: circle(p, 0), "steps"), (lambda p: circle(p, -3), "steps"),

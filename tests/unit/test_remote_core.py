@@ -52,6 +52,20 @@ def test_remote_failures_reach_the_loop_as_the_two_errors_it_handles(controller,
         RemoteSolve(silent, 25)(*args)
 
 
+def test_a_plan_beyond_the_actuator_range_is_a_solver_error(controller, params):
+    args = np.zeros((20, 3)), np.tile([0.0, 0.0, -93.0], (20, 1)), preview(circle(params), 3, 25)
+
+    def rogue(request: SolveRequest):  # the right shape, but inputs no plant accepts
+        reply = answer(controller.solver, request, "rogue")
+        return reply.model_copy(update={"u_steps": [(3200.6, 0.0, 0.0)] * 25})
+
+    remote = RemoteSolve(rogue, 25, params.actuator.max_abs_steps)
+    with pytest.raises(SolverError, match="malformed plan from rogue.*3201 steps, outside the actuator range"):
+        remote(*args)
+    inside = RemoteSolve(lambda r: answer(controller.solver, r, "x"), 25, params.actuator.max_abs_steps)
+    assert inside(*args).u_steps.shape == (25, 3)
+
+
 class Wire:
     """An in-memory plant+mocap: the plant answers each command with a pose (a transport, not a mock of one)."""
 
@@ -120,6 +134,22 @@ def test_each_decision_goes_out_right_after_its_command(controller):
     assert [kind for kind, *_ in events] == ["command", "decision"] * 6
     assert all(c[1:] == d[1:] for c, d in zip(events[::2], events[1::2], strict=True))  # same step, same u_t
     assert [step for _, step, _ in events[::2]] == list(range(6))
+
+
+@pytest.mark.filterwarnings("ignore:overflow encountered:RuntimeWarning")
+def test_a_pose_that_overflows_the_metrics_ends_the_episode_with_a_typed_error(controller):
+    from shared.agent_episode import AgentPorts, EpisodePlan, NonFiniteMetricsError, run_remote_episode
+
+    wire = Wire()
+
+    def far_off(command: ArmCommand) -> None:  # finite, but its squared error is not
+        wire.poses.put(TipPose(episode=command.episode, step=command.step, x_mm=1e200, y_mm=0.0, z_mm=-90.0))
+
+    ports = AgentPorts(plant=PlantPorts(wire.reset, far_off, wire.wait_pose),
+                       solve=lambda request: answer(controller.solver, request, "here"),
+                       publish_decision=lambda _decision: None)
+    with pytest.raises(NonFiniteMetricsError, match="rmse_mm, rmse_full_mm, return not finite"):
+        run_remote_episode(ports, PeriodicPolicy(), EpisodePlan(steps=3), episode=2)
 
 
 def test_lockstep_link_gives_up_on_a_silent_plant():
