@@ -15,6 +15,7 @@ import json
 import logging
 import math
 import multiprocessing
+import signal
 import sys
 from concurrent.futures import Future, ProcessPoolExecutor, as_completed
 from pathlib import Path
@@ -22,6 +23,7 @@ from pathlib import Path
 from tqdm import tqdm
 
 from services.cli.options import output_dir, parse_seeds
+from services.cli.processes import sigterm_as_interrupt
 from services.cli.provenance import provenance
 from services.cli.train import add_train_options, check_rho
 from shared.errors import EtdeepcError, InputError
@@ -105,19 +107,30 @@ def _run_pool(sweep, out: Path, clarabel_seeds: list[int], jobs: int) -> tuple[l
         futures: dict[Future, str] = {pool.submit(_cell_task, cell, sweep, out): cell.name for cell in grid}
         for seed in clarabel_seeds:
             futures[pool.submit(_periodic_task, seed, "clarabel", data_seed, out)] = f"periodic_clarabel_seed{seed}"
-        with tqdm(total=len(futures), desc="sweep", unit="task", disable=not sys.stderr.isatty()) as bar:
-            for future in as_completed(futures):
-                name = futures[future]
-                try:
-                    result = future.result()
-                except Exception as exc:  # a failed cell must not stop the others
-                    log.error("%s failed: %s: %s", name, type(exc).__name__, exc)
-                    failures.append(name)
-                else:
-                    (periodic if name.startswith("periodic") else results).append(result)
-                    log.info("%s %s", name, "skipped (done)" if result.get("skipped") else "done")
-                bar.update()
+        try:
+            with tqdm(total=len(futures), desc="sweep", unit="task", disable=not sys.stderr.isatty()) as bar:
+                for future in as_completed(futures):
+                    name = futures[future]
+                    try:
+                        result = future.result()
+                    except Exception as exc:  # a failed cell must not stop the others
+                        log.error("%s failed: %s: %s", name, type(exc).__name__, exc)
+                        failures.append(name)
+                    else:
+                        (periodic if name.startswith("periodic") else results).append(result)
+                        log.info("%s %s", name, "skipped (done)" if result.get("skipped") else "done")
+                    bar.update()
+        except BaseException:  # Ctrl-C or SIGTERM: leaving the pool would wait for every queued cell
+            _stop_pool(pool)
+            raise
     return results, periodic, failures
+
+
+def _stop_pool(pool: ProcessPoolExecutor) -> None:
+    """End the workers, so the pool fails its queued tasks instead of running them. A cell cut short
+    has no ``result.json`` (written last, atomically): a rerun trains it again."""
+    for process in list((pool._processes or {}).values()):  # noqa: SLF001 - the executor has no public kill
+        process.terminate()
 
 
 def _thresholds(results: list[dict], sweep, out: Path) -> dict[float, dict]:
@@ -159,12 +172,17 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     done = check_cells(sweep, out)
     log.info("%d of %d cells already done as asked", done, len(sweep.algos) * len(sweep.rhos) * len(sweep.seeds))
     out.mkdir(parents=True, exist_ok=True)
-    results, periodic_clarabel, failures = _run_pool(sweep, out, clarabel_seeds, args.jobs)
+    previous = signal.signal(signal.SIGTERM, sigterm_as_interrupt)  # stops the workers too, as Ctrl-C does
+    try:
+        results, periodic_clarabel, failures = _run_pool(sweep, out, clarabel_seeds, args.jobs)
+    finally:
+        signal.signal(signal.SIGTERM, previous)
     if failures:
         raise EtdeepcError(f"{len(failures)} task(s) failed: {', '.join(failures)}; the finished cells are kept "
                            f"and no table was written (rerun to retry them)")
     data_seed = sweep.train.get("data_seed", 0)
     periodic_fast = periodic_baseline(sweep.eval_seeds, "fast", data_seed)
+    periodic_clarabel.sort(key=lambda p: p["seeds"])  # in seed order, not the order the tasks finished in
     clarabel = {"runs": [r for p in periodic_clarabel for r in p["runs"]]} if periodic_clarabel else None
     rows = table.learned_rows(results) + table.baseline_rows(periodic_fast, clarabel, _thresholds(results, sweep, out))
     found = table.checks(rows)

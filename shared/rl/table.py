@@ -40,9 +40,12 @@ def _paper(key: tuple[str, float | None]) -> dict:
 
 
 def learned_rows(results: Sequence[dict]) -> list[dict]:
-    """One row per (algorithm, rho): mean +- std over training seeds of each cell's mean over noise seeds."""
+    """One row per (algorithm, rho): mean +- std over training seeds of each cell's mean over noise seeds.
+
+    Cells are taken in seed order, whatever order they finished in (a float sum depends on it).
+    """
     groups: dict[tuple[str, float], list[dict]] = {}
-    for result in results:
+    for result in sorted(results, key=lambda r: r["seed"]):
         groups.setdefault((result["algo"], result["rho"]), []).append(result)
     rows = []
     for (algo, rho), cell_results in sorted(groups.items(), key=lambda kv: (("dqn", "a2c", "ppo").index(kv[0][0]),

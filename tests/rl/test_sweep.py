@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import csv
 import json
+import signal
 
 import pytest
 
@@ -95,3 +96,36 @@ def test_checks_follow_the_acceptance_criteria() -> None:
     assert found["PPO rho=1.0 <= 40 % triggers, RMSE <= 0.35 mm"]["passed"]
     assert found["PPO rho=1 RMSE <= threshold at equal rate"]["passed"]
     assert not found["PPO rho=0.5 RMSE <= threshold at equal rate"]["passed"]
+
+
+@pytest.mark.parametrize("how", ["ctrl-c", "sigterm"])
+def test_an_interrupted_sweep_trains_no_further_cell(tmp_path, monkeypatch, how) -> None:
+    """Ctrl-C or SIGTERM after the first cell: the workers stop, the queued cells are not trained on the way out."""
+    from services.cli import sweep as sweep_cli
+
+    every = sweep_cli.as_completed
+    default = signal.getsignal(signal.SIGTERM)
+
+    def interrupted(futures):
+        for future in every(futures):
+            yield future
+            if how == "ctrl-c":
+                raise KeyboardInterrupt
+            assert signal.getsignal(signal.SIGTERM) is not signal.SIG_DFL  # else the signal would end pytest
+            signal.raise_signal(signal.SIGTERM)
+
+    monkeypatch.setattr(sweep_cli, "as_completed", interrupted)
+    argv = ["-q", "sweep", "--algos", "ppo", "--rhos", "1.0", "--seeds", "0-5", "--steps", "200", "--eval-seeds", "0",
+            "--clarabel-seeds", "none", "--jobs", "1", "--out", str(tmp_path)]
+    assert main(argv) == 130
+    assert len(list((tmp_path / "runs").glob("*/result.json"))) <= 2 and not (tmp_path / "table1.md").exists()
+    assert signal.getsignal(signal.SIGTERM) == default
+
+
+def test_table_rows_do_not_depend_on_the_order_cells_finished_in() -> None:
+    def cell(seed: int, rate: float) -> dict:
+        mean = {"return": -200.0 - rate, "trigger_rate": rate, "rmse_mm": rate / 3, "decision_time_s": 0.01}
+        return {"algo": "ppo", "rho": 1.0, "seed": seed, "fast": {"mean": mean}}
+
+    results = [cell(0, 0.1), cell(1, 0.2), cell(2, 0.3)]  # (0.1 + 0.2) + 0.3 != (0.3 + 0.2) + 0.1
+    assert table.learned_rows(results) == table.learned_rows(results[::-1])
