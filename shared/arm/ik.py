@@ -21,6 +21,10 @@ from shared.errors import InputError
 
 _TENSION_TOL_N = 1e-9
 _RESIDUAL_TOL = 1e-10
+# Below this bending angle the exact equations lose their accuracy to round-off (their moment
+# residuals do not shrink with k_b) and the small-curvature limit is used; it agrees with the
+# exact answer to 1e-7 steps up to 1e-3 rad.
+_SMALL_THETA_RAD = 1e-4
 
 
 @dataclass(frozen=True, slots=True)
@@ -55,6 +59,8 @@ class InverseKinematics:
         if theta_rad < 1e-9:
             return IKSolution(np.full(3, length), np.zeros(3), np.zeros(3))
         kb = theta_rad / length
+        if theta_rad < _SMALL_THETA_RAD:
+            return self._small_curvature(kb, direction_rad)
         best: IKSolution | None = None
         # The tendon most opposite the bending direction first: it is slack in the answer.
         opposition = np.abs(np.angle(np.exp(1j * (self._angles - direction_rad))))
@@ -67,6 +73,30 @@ class InverseKinematics:
         if best is None:
             raise InputError("theta_rad", f"no tendon state realises theta={theta_rad:.4f} rad")
         return best
+
+    def _small_curvature(self, kb: float, direction: float) -> IKSolution:
+        """First-order limit k_b -> 0 of the answer, for bending angles below ``_SMALL_THETA_RAD``.
+
+        The entry angles vanish to this order, eq. 5 becomes L - l_i = L d k_b cos(a_i - g), and
+        the tensions solve the moment equations 1-2 with one tendon slack (the non-negative
+        choice with the smallest sum T_i^2, as in the exact solve).
+        """
+        m = self.module
+        b = self._angles - direction
+        lengths = m.length_mm * (1.0 - m.tendon_offset_mm * kb * np.cos(b))
+        best: np.ndarray | None = None
+        for slack in range(3):
+            pulling = [i for i in range(3) if i != slack]
+            moment_arms = np.array([np.cos(b[pulling]), np.sin(b[pulling])])
+            tensions = np.zeros(3)
+            scale = m.bending_stiffness_n_mm2 * kb / m.tendon_offset_mm  # N, the size of the tensions
+            tensions[pulling] = np.linalg.solve(moment_arms, [scale, 0.0])
+            # Round-off only: an absolute tolerance would let a truly negative tension win at these sizes.
+            if np.all(tensions >= -1e-12 * scale) and (best is None or np.sum(tensions**2) < np.sum(best**2)):
+                best = tensions
+        if best is None:  # cannot happen: two of the three tendons span every direction
+            raise InputError("direction_rad", f"no tendon pair realises direction {direction}")
+        return IKSolution(lengths, best, np.zeros(3))
 
     # -- the per-tendon relations of eqs. 3-5 at fixed (k_b, g) ---------------------------------
 

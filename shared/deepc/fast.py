@@ -80,12 +80,14 @@ class FastSolver:
 
     def _solve_ldp(self, low_gap: np.ndarray, high_gap: np.ndarray) -> tuple[np.ndarray, int, int]:
         if self._qp is None:
-            self._qp = daqp.Model()
+            qp = daqp.Model()
             n = self._uy_of_v.shape[1]
-            flag, _ = self._qp.setup(np.eye(n), np.zeros(n), np.ascontiguousarray(self._uy_of_v), high_gap, low_gap)
+            flag, _ = qp.setup(np.eye(n), np.zeros(n), np.ascontiguousarray(self._uy_of_v), high_gap, low_gap)
             if flag < 0:
+                # Keep no half-built model: the next solve must set up afresh, not update it.
                 raise SolverError(f"DAQP set-up failed (exit flag {flag})")
-            self._qp.settings = _DAQP_SETTINGS
+            qp.settings = _DAQP_SETTINGS
+            self._qp = qp
         else:
             self._qp.update(bupper=high_gap, blower=low_gap)  # keeps the last active set: warm start
         v, _, flag, info = self._qp.solve()

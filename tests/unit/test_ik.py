@@ -67,3 +67,23 @@ def test_straight_pose_and_bad_poses(ik):
     for bad in [(-0.1, 0.0), (math.pi, 0.0), (float("nan"), 0.0)]:
         with pytest.raises(InputError):
             ik.solve(*bad)
+
+
+@pytest.mark.parametrize("theta_rad", [2e-9, 1e-7, 1e-6, 1e-5, 9.9e-5])
+@pytest.mark.parametrize("g_deg", [0.0, 77.0, 180.0, 359.9])
+def test_near_straight_poses_take_the_first_order_limit(ik, params, theta_rad, g_deg):
+    # the exact solve refused these (its moment residuals are round-off, which does not shrink with theta)
+    m, g = params.module, math.radians(g_deg)
+    s = ik.solve(theta_rad, g)
+    drop = m.length_mm * m.tendon_offset_mm * (theta_rad / m.length_mm) * np.cos(np.asarray(m.tendon_angles_rad) - g)
+    steps = steps_from_lengths(s.lengths_mm, m, params.actuator)
+    assert steps == pytest.approx(drop / params.actuator.mm_per_step, abs=1e-9)
+    assert np.all(s.tensions_n >= -1e-12 * np.max(s.tensions_n)) and np.sum(s.tensions_n == 0.0) >= 1
+
+
+def test_first_order_limit_meets_the_exact_solve(ik, params):
+    m, theta = params.module, 1e-4  # the exact solve from here up
+    for g in np.linspace(-math.pi, 3 * math.pi, 13):
+        exact = steps_from_lengths(ik.solve(theta, g).lengths_mm, m, params.actuator)
+        limit = steps_from_lengths(ik.solve(theta * (1 - 1e-12), g).lengths_mm, m, params.actuator)
+        assert limit == pytest.approx(exact, abs=1e-7)

@@ -1,5 +1,6 @@
 """Both QP backends: exactness by objective and KKT conditions, active bounds, bad input."""
 
+import dataclasses
 import math
 
 import numpy as np
@@ -8,8 +9,10 @@ import pytest
 from shared.arm.kinematics import tip_from_pose
 from shared.controller import build_controller
 from shared.deepc.clarabel_backend import ClarabelSolver
+from shared.deepc.fast import FastSolver
+from shared.deepc.problem import DeePCProblem
 from shared.deepc.solvers import make_solver
-from shared.errors import InputError
+from shared.errors import InputError, SolverError
 from shared.references import circle
 
 REST_U = np.zeros((20, 3))
@@ -86,3 +89,16 @@ def test_unknown_backend_and_bad_shapes(controller):
     with pytest.raises(InputError) as info:
         controller.solver.solve(np.zeros((20, 2)), REST_Y, np.zeros((25, 3)))
     assert info.value.field == "u_ini"
+
+
+def test_a_failed_active_set_set_up_leaves_the_backend_usable(controller):
+    # The paper's model truncated to r = 70 (10 free directions beyond the past-input equalities):
+    # a large differential u_ini makes the bounds infeasible on the very first bound-constrained
+    # solve, where the active-set model is set up.
+    model = controller.model
+    keep = {name: getattr(model, name)[:, :70] for name in ("up", "uf", "yp", "yf")}
+    solver = FastSolver(DeePCProblem(dataclasses.replace(model, **keep)))
+    with pytest.raises(SolverError, match="set-up failed"):
+        solver.solve(np.tile([1200.0, -1200.0, 0.0], (20, 1)), REST_Y, _far_target(62.0))
+    plan = solver.solve(REST_U, REST_Y, _far_target(62.0))  # set up afresh, not a RuntimeError
+    assert plan.active_bounds > 0 and plan.iterations > 0
