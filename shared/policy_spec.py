@@ -21,10 +21,18 @@ def parse_policy(spec: str) -> TriggerPolicy:
             value = float(text)
         except ValueError:
             raise InputError("policy", f"threshold {text!r} is not a number (use threshold:<mm>)") from None
-        return ThresholdPolicy(value)
+        return _named(ThresholdPolicy, value)
     path = Path(spec)
     if not path.is_file():
         raise InputError("policy", f"{spec!r} is neither periodic, threshold:<mm> nor an existing policy file")
     from shared.rl.policy_io import load_policy  # torch is imported only when a learned policy is used
 
-    return load_policy(path)
+    return _named(load_policy, path)
+
+
+def _named(build, argument) -> TriggerPolicy:
+    """``build(argument)``, its input error restated as one of ``policy`` (keeping its own field in the text)."""
+    try:
+        return build(argument)
+    except InputError as exc:
+        raise InputError("policy", str(exc)) from None

@@ -9,6 +9,7 @@ from shared.controller import build_controller
 from shared.episode import run_episode
 from shared.errors import InputError, SolverError
 from shared.metrics import rmse_mm, rmse_window, stage_reward
+from shared.policy_spec import parse_policy
 from shared.references import circle, multistep
 from shared.trigger.loop import EventTriggeredLoop
 from shared.trigger.policies import PeriodicPolicy, ThresholdPolicy
@@ -116,3 +117,12 @@ def test_bad_thresholds_name_the_field(bad):
     with pytest.raises(InputError) as info:
         ThresholdPolicy(bad)
     assert info.value.field == "threshold_mm"
+
+
+def test_a_bad_policy_spec_is_named_policy_whatever_part_is_wrong(tmp_path):
+    junk = tmp_path / "junk.zip"
+    junk.write_text("not a zip archive")
+    for spec, detail in (("threshold:-1", "threshold_mm: "), (str(junk), f"{junk}: not a policy file")):
+        with pytest.raises(InputError) as info:
+            parse_policy(spec)
+        assert info.value.field == "policy" and detail in str(info.value)
