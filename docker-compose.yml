@@ -7,8 +7,9 @@
 #   docker compose logs -f agent
 #   docker compose down                     # the recorder gets SIGTERM and finishes its MCAP file
 #
-# Recordings and training runs land in ./runs. Every service connects to the router as a client
-# (deploy/zenoh/client.json5); multicast scouting is off everywhere. See docs/distributed.md.
+# Recordings and training runs land in ./runs: create it first, owned by uid 1000 (the services'
+# user). Every service connects to the router as a client (deploy/zenoh/client.json5); multicast
+# scouting is off everywhere. See docs/distributed.md.
 name: etdeepc
 
 x-service: &service

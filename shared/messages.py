@@ -180,7 +180,7 @@ class TrainRequest(Message):
 
     algorithm: str = Field("ppo", description="dqn | a2c | ppo")
     rho: float = Field(0.5, ge=0)
-    seed: int = 0
+    seed: int = Field(0, ge=0)
     steps: int = Field(50_000, ge=1, description="environment steps")
     remote_solver: bool = Field(False, description="solve DeePC through the solver service")
 

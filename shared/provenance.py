@@ -17,13 +17,22 @@ _PACKAGES = ("etdeepc", "numpy", "scipy", "daqp", "clarabel", "eclipse-zenoh", "
 
 
 def git_revision() -> str:
-    """``<sha>`` of the checkout this code runs from, ``<sha>-dirty`` with local changes, else 'unknown'."""
-    here = Path(__file__).resolve().parent
+    """``<sha>`` of the checkout this code runs from, ``<sha>-dirty`` with local changes, else 'unknown'.
+
+    Only a checkout that tracks this very file counts: an installed copy in a virtual environment
+    that happens to lie inside some git work tree (a lab project's ``.venv``) is not that tree's code.
+    """
+    here = Path(__file__).resolve()
+
+    def git(*args: str) -> str:
+        return subprocess.run(
+            ["git", *args], cwd=here.parent, capture_output=True, text=True, timeout=5, check=True
+        ).stdout.strip()
+
     try:
-        sha = subprocess.run(["git", "rev-parse", "HEAD"], cwd=here, capture_output=True, text=True,
-                             timeout=5, check=True).stdout.strip()
-        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=here,
-                               capture_output=True, text=True, timeout=5, check=True).stdout.strip()
+        git("ls-files", "--error-unmatch", here.name)
+        sha = git("rev-parse", "HEAD")
+        dirty = git("status", "--porcelain", "--untracked-files=no")
     except (OSError, subprocess.SubprocessError):
         return "unknown"
     return f"{sha}-dirty" if dirty else sha

@@ -7,6 +7,9 @@ import math
 import pytest
 from pydantic import ValidationError
 
+from services.agent.service import AgentSettings
+from services.plant.service import PlantSettings
+from services.shell import main
 from services.solver.service import SolverSettings
 from shared.arm.effects import NonIdealEffects
 from shared.arm.params import ArmParams, TendonModel
@@ -45,3 +48,15 @@ def test_models_refuse_non_finite_numbers(build, field, value) -> None:
 def test_rl_settings_refuse_non_finite_numbers_as_input_errors(build, field, value) -> None:
     with pytest.raises(InputError, match=field):
         build(value)
+
+
+@pytest.mark.parametrize("settings, option, field", [
+    (PlantSettings, "--seed", "seed"),
+    (AgentSettings, "--seed", "seed"),
+    (SolverSettings, "--data-seed", "data_seed"),
+])
+def test_service_seeds_refuse_negative_values_at_start(settings, option, field, capsys) -> None:
+    """A negative noise seed is a bad setting (status 2, naming it), not a numpy traceback at the first reset."""
+    assert main(settings, lambda _settings, _stop: 0, [option, "-1"]) == 2
+    err = capsys.readouterr().err
+    assert "invalid settings" in err and field in err

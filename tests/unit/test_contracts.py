@@ -108,6 +108,13 @@ def test_bad_payloads_raise_message_error(payload, encoding, match):
         decode(m.TipPose, payload, "softarm/arm0/mocap/tip", encoding)
 
 
+@pytest.mark.parametrize("model", [m.ResetRequest, m.EpisodeRequest, m.TrainRequest])
+def test_a_negative_seed_is_an_invalid_request(model):
+    """Refused as a request naming the field, not a numpy error inside the plant's handler."""
+    with pytest.raises(MessageError, match="seed"):
+        decode(model, b'{"seed": -1}', "softarm/arm0/request", None)
+
+
 def test_bus_config_defaults_to_a_client_without_multicast():
     entries = BusConfig().zenoh_entries()
     assert json.loads(entries["mode"]) == "client"
