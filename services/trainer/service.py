@@ -4,7 +4,9 @@
 job id; the job runs in a worker thread (:func:`shared.rl.training.run_training`), optionally
 solving DeePC through the solver service, publishes ``trainer/progress`` as it goes and, when it
 ends, announces the policy file on ``trainer/policy`` with its SHA-256, so running agents can
-switch to it. More jobs than ``max_jobs`` at once are refused with a ``busy`` error reply.
+switch to it. More jobs than ``max_jobs`` at once are refused with a ``busy`` error reply. A
+remote-solver job whose solves keep failing (``max_solve_failures`` in a row: the solver is gone)
+fails instead of training on held commands, and announces nothing.
 """
 
 from __future__ import annotations
@@ -20,7 +22,7 @@ from pydantic_settings import SettingsConfigDict
 from services.shell import ServiceSettings, answer_requests, declare_ready
 from shared.arm.params import ArmParams
 from shared.bus import Client, Publisher, Request, open_bus
-from shared.errors import EtdeepcError
+from shared.errors import EtdeepcError, SolverError
 from shared.messages import PolicyAnnouncement, SolveReply, SolveRequest, TrainAccepted, TrainProgress, TrainRequest
 from shared.policy_swap import sha256_of
 from shared.topics import POLICY, PROGRESS, SOLVE, TRAIN
@@ -35,13 +37,21 @@ class TrainerSettings(ServiceSettings):
     model_config = SettingsConfigDict(env_prefix="ETDEEPC_TRAINER_", cli_prog_name="python -m services.trainer")
 
     out_dir: Path = Field(Path("runs/training"), description="each job writes into <out_dir>/<job id>/")
-    max_jobs: int = Field(1, ge=1, description="jobs running at once; more are refused as busy")
+    max_jobs: int = Field(1, ge=1, description="jobs running at once; more are refused as busy (jobs share "
+                                               "the process's random generators: beyond 1, a seed no longer "
+                                               "gives the same run)")
     solve_deadline_s: float = Field(1.0, gt=0, description="deadline of a remote solve during training, s")
     horizon: int = Field(25, ge=2, description="prediction horizon N of the solver's data model")
+    max_solve_failures: int = Field(
+        200, ge=1, description="remote solves failing in a row (200: a whole episode) after which a job fails")
 
 
 class JobCancelledError(EtdeepcError):
     """The trainer is stopping: the job ends at its next progress report."""
+
+
+class SolverLostError(EtdeepcError):
+    """A remote-solver job's solves kept failing: whatever it learned, it learned without DeePC."""
 
 
 class Trainer:
@@ -102,7 +112,25 @@ class Trainer:
             return self.solver.call(request)
 
         max_abs_steps = ArmParams().actuator.max_abs_steps
-        solve = RemoteSolve(call_solver, self.settings.horizon, max_abs_steps) if job.remote_solver else None
+        remote = RemoteSolve(call_solver, self.settings.horizon, max_abs_steps)
+        failed = 0  # remote solves in a row without a plan
+
+        def solve_remotely(u_ini, y_ini, ref):  # the loop's SolveFn
+            # A failed solve forces the next step's, so a dead solver fails every step: the plant then
+            # holds its last command for the rest of the job and the policy learns nothing of DeePC.
+            nonlocal failed
+            try:
+                plan = remote(u_ini, y_ini, ref)
+            except (SolverError, TimeoutError) as exc:
+                failed += 1
+                if failed >= self.settings.max_solve_failures:
+                    raise SolverLostError(f"job {job_id}: {failed} remote solves in a row failed (last: {exc}); "
+                                          "no policy is announced") from None
+                raise
+            failed = 0
+            return plan
+
+        solve = solve_remotely if job.remote_solver else None
         log.info("job %s: %s rho %g seed %d, %d steps%s", job_id, config.algo, config.rho, config.seed,
                  config.steps, " (remote solver)" if solve else "")
         try:

@@ -51,6 +51,8 @@ def read_meta(path: Path) -> dict[str, Any]:
         raise InputError(str(path), f"not an etdeepc policy file (no {META_ENTRY} entry)") from None
     except (OSError, ValueError) as exc:
         raise InputError(str(path), f"unreadable policy file ({exc})") from None
+    if not isinstance(meta, dict):
+        raise InputError(str(path), f"not an etdeepc policy file ({META_ENTRY} holds no JSON object)")
     if meta.get("format") != FORMAT:
         raise InputError(str(path), f"policy format {meta.get('format')!r}, expected {FORMAT!r}")
     return meta
@@ -74,7 +76,28 @@ def load_model(path: Path):
     if not (isinstance(obs, spaces.Box) and obs.shape == (6,) and isinstance(act, spaces.Discrete) and act.n == 2):
         raise InputError(str(path), f"incompatible policy: observation {obs}, action {act}; "
                                     "expected a (6,) box and 2 discrete actions")
+    _check_normalisation(path, meta, obs)
     return model, meta
+
+
+def _check_normalisation(path: Path, meta: dict[str, Any], obs) -> None:
+    """A policy file's environment settings, scales and observation box must agree: a network trained on
+    scaled observations (a box of +-clip) must not be fed raw mm (a box of +-1000 mm), nor the reverse."""
+    from shared.rl.config import NormalisationConfig
+    from shared.rl.env import RAW_BOUND_MM
+
+    env = meta.get("env")
+    if not isinstance(env, dict):
+        return  # no environment settings recorded: nothing to compare the scales with
+    norm = env.get("normalisation") or {}
+    normalised = bool(norm.get("enabled", False))
+    if normalised != (meta.get("scales") is not None):
+        raise InputError(str(path), f"inconsistent policy file: normalisation is {'on' if normalised else 'off'} "
+                                    f"but it {'has no' if normalised else 'has'} observation scales")
+    bound = float(norm.get("clip", NormalisationConfig().clip)) if normalised else RAW_BOUND_MM
+    if not (np.allclose(obs.high, bound) and np.allclose(obs.low, -bound)):
+        raise InputError(str(path), f"inconsistent policy file: observation box {obs} for "
+                                    f"{'normalised (+-clip)' if normalised else 'raw (+-1000 mm)'} observations")
 
 
 def scales_of(meta: dict[str, Any]) -> Scales | None:

@@ -6,7 +6,7 @@ import pytest
 
 pytest.importorskip("shared.rl.training")
 
-from services.trainer.service import TrainerSettings  # noqa: E402
+from services.trainer.service import Trainer, TrainerSettings  # noqa: E402
 from services.trainer.service import run as run_trainer  # noqa: E402
 from shared.codec import RemoteError  # noqa: E402
 from shared.messages import EpisodeRequest, TrainRequest  # noqa: E402
@@ -60,3 +60,39 @@ def test_stopping_the_trainer_cancels_a_job_and_reports_how_far_it_got(services,
     last = reports[-1]
     assert last.done and last.error.startswith("cancelled: ") and last.step >= first.step > 0
     assert not [r for r in caplog.records if r.levelname == "ERROR"]  # a cancel is not a failure
+
+
+class _Sink:
+    """A publisher that keeps what is put."""
+
+    def __init__(self) -> None:
+        self.messages = []
+
+    def put(self, message) -> None:
+        self.messages.append(message)
+
+
+def test_a_remote_solver_job_whose_solver_dies_fails_and_announces_nothing(tmp_path):
+    from shared.remote_solve import answer
+    from shared.rl.env import default_controller
+    from shared.rl.training import TrainConfig
+
+    solver = default_controller().solver
+
+    class DyingSolver:  # answers the first 150 solves, then nobody is there
+        calls = 0
+
+        def call(self, request):
+            self.calls += 1
+            if self.calls > 150:
+                raise TimeoutError("solver/solve: no queryable answered")
+            return answer(solver, request, "solver-a")
+
+    progress, policies = _Sink(), _Sink()
+    trainer = Trainer(TrainerSettings(out_dir=tmp_path), progress, policies, DyingSolver())
+    job = TrainRequest(algorithm="ppo", rho=0.5, seed=0, steps=1000, remote_solver=True)
+    config = TrainConfig(algo="ppo", rho=0.5, seed=0, steps=1000)
+    trainer.train("job-1", job, config, tmp_path / "job-1")
+    last = progress.messages[-1]
+    assert last.done and (last.error or "").startswith("SolverLostError: ") and last.step < 1000, last
+    assert not policies.messages  # a policy trained without DeePC is never offered to an agent

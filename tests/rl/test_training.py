@@ -136,6 +136,36 @@ def test_incompatible_or_foreign_policy_files_are_named(tmp_path, capsys) -> Non
         assert info.value.field == str(damaged)
 
 
+def _with_meta(source: Path, target: Path, edit) -> Path:
+    """A copy of the policy file ``source`` whose etdeepc.json is ``edit(meta)``."""
+    with zipfile.ZipFile(source) as old, zipfile.ZipFile(target, "w") as new:
+        for item in old.infolist():
+            data = old.read(item.filename)
+            new.writestr(item, json.dumps(edit(json.loads(data))) if item.filename == "etdeepc.json" else data)
+    return target
+
+
+def test_policy_files_whose_normalisation_disagrees_with_their_network_are_named(tmp_path) -> None:
+    committed = Path(__file__).parents[2] / "models" / "ppo_rho1_seed0" / "policy.zip"  # raw: a +-1000 mm box
+    scales = {"error_mm": 0.08, "delta_mm": 0.04, "stage_cost": 0.06}
+
+    def normalised(meta: dict, with_scales: bool) -> dict:
+        meta["env"]["normalisation"]["enabled"] = True
+        meta["scales"] = scales if with_scales else None
+        return meta
+
+    cases = {"raw_with_scales": (lambda meta: meta | {"scales": scales}, "has observation scales"),
+             "normalised_no_scales": (lambda meta: normalised(meta, False), "has no observation scales"),
+             "normalised_raw_box": (lambda meta: normalised(meta, True), "observation box"),
+             "not_an_object": (lambda meta: [meta], "no JSON object")}
+    for name, (edit, needle) in cases.items():
+        damaged = _with_meta(committed, tmp_path / f"{name}.zip", edit)
+        with pytest.raises(InputError, match=needle) as info:
+            load_policy(damaged)
+        assert info.value.field == str(damaged)
+    assert load_policy(_with_meta(committed, tmp_path / "same.zip", lambda meta: meta)).propose(np.zeros(6)) in (0, 1)
+
+
 def test_an_output_path_that_is_a_file_is_named(tmp_path, capsys) -> None:
     taken = tmp_path / "taken"
     taken.write_text("")
