@@ -42,10 +42,12 @@ def setup() -> None:
 
 
 def run(*cmd: str) -> int:
+    """Run ``cmd[0]`` from .venv's bin directory in the repository; returns its exit status."""
     return subprocess.run([str(BIN / cmd[0]), *cmd[1:]], cwd=ROOT).returncode
 
 
 def main(argv: list[str]) -> int:
+    """``dev.py [demo|test|setup] [extra args]``; returns the exit status (test: lint or pytest failed)."""
     job = argv[1] if len(argv) > 1 else "test"
     setup()
     if job == "setup":

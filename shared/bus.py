@@ -21,12 +21,12 @@ from typing import Generic, TypeVar
 import zenoh
 
 from shared.bus_config import RUNTIME_ENV, BusConfig, router_config
-from shared.bus_query import Client, Request, Server, _encoding, reply_error, wait_matched
+from shared.bus_query import Client, Request, Server, reply_error, wait_matched, zenoh_encoding
 from shared.channels import Channel, FifoChannel, LatestChannel
 from shared.codec import MessageError, decode, encode
 from shared.errors import EtdeepcError
 from shared.messages import Message, ServiceError
-from shared.topics import ERRORS, QueryTopic, Topic, alive_key, alive_pattern, service_of_alive_key
+from shared.topics import DEFAULT_ARM, ERRORS, QueryTopic, Topic, alive_key, alive_pattern, service_of_alive_key
 
 log = logging.getLogger(__name__)
 
@@ -94,7 +94,7 @@ class Publisher(Generic[M]):
     def __init__(self, session: zenoh.Session, topic: Topic[M], key: str, express: bool, block: bool) -> None:
         self.topic, self.key = topic, key
         congestion = zenoh.CongestionControl.BLOCK if block else zenoh.CongestionControl.DROP
-        self._pub = session.declare_publisher(key, encoding=_encoding(topic.model), express=express,
+        self._pub = session.declare_publisher(key, encoding=zenoh_encoding(topic.model), express=express,
                                               congestion_control=congestion)
 
     def put(self, message: M) -> None:
@@ -283,7 +283,7 @@ def open_bus(config: BusConfig, service: str) -> Bus:
     return Bus(config.bus_config(), service)
 
 
-def open_router(listen: list[str], arm_id: str = "arm0", io_threads: int = 0) -> Bus:
+def open_router(listen: list[str], arm_id: str = DEFAULT_ARM, io_threads: int = 0) -> Bus:
     """An embedded Zenoh router listening on ``listen``; its token is ``alive/router``.
 
     ``io_threads`` as in :class:`BusConfig`: keep 0 (Zenoh's pools) where the process also runs

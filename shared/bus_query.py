@@ -31,7 +31,7 @@ _ZENOH_TIMEOUT = b"Timeout"  # payload of the error reply Zenoh makes up when a 
 
 
 @functools.cache
-def _encoding(model: type[Message]) -> zenoh.Encoding:
+def zenoh_encoding(model: type[Message]) -> zenoh.Encoding:
     """The Zenoh encoding object of a model, built once (parsing the string costs on every call)."""
     return zenoh.Encoding(encoding_of(model))
 
@@ -59,7 +59,7 @@ class Request(Generic[Q, R]):
         if type(reply) is not self._reply_model:
             raise TypeError(f"{self.key} replies {self._reply_model.__name__}, not {type(reply).__name__}")
         with self._query as query:
-            query.reply(self.key, encode(reply), encoding=_encoding(self._reply_model))
+            query.reply(self.key, encode(reply), encoding=zenoh_encoding(self._reply_model))
         self.answered = True
 
     def fail(self, kind: ErrorKind, message: str, field: str | None = None) -> None:
@@ -75,7 +75,7 @@ class Request(Generic[Q, R]):
 def reply_error(query: zenoh.Query, error: ErrorReply) -> None:
     """Send ``error`` as the error reply of ``query`` and finalise the query."""
     with query:
-        query.reply_err(encode(error), encoding=_encoding(ErrorReply))
+        query.reply_err(encode(error), encoding=zenoh_encoding(ErrorReply))
 
 
 class Server(Generic[Q, R]):
@@ -138,7 +138,7 @@ class Client(Generic[Q, R]):
 
     def call(self, request: Q) -> R:
         """Send ``request`` and return the first reply."""
-        replies = self._querier.get(payload=encode(request), encoding=_encoding(type(request)))
+        replies = self._querier.get(payload=encode(request), encoding=zenoh_encoding(type(request)))
         try:
             reply = replies.recv()
         except zenoh.ZError:
@@ -148,7 +148,7 @@ class Client(Generic[Q, R]):
     def call_all(self, request: Q) -> list[R | EtdeepcError | TimeoutError]:
         """Every reply (use with ``every_replica=True``), each a reply model or the error it stands for."""
         results: list[R | EtdeepcError | TimeoutError] = []
-        for reply in self._querier.get(payload=encode(request), encoding=_encoding(type(request))):
+        for reply in self._querier.get(payload=encode(request), encoding=zenoh_encoding(type(request))):
             try:
                 results.append(self._result(reply))
             except (EtdeepcError, TimeoutError) as exc:

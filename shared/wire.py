@@ -25,27 +25,28 @@ def rows(values: np.ndarray) -> list[Vec3]:
 
 
 def solve_request(u_ini: np.ndarray, y_ini: np.ndarray, ref: np.ndarray, request_id: int) -> SolveRequest:
-    """The wire form of one solve call of the loop."""
+    """The wire form of one solve call of the loop: u_ini (T_ini, 3) steps, y_ini (T_ini, 3) mm, ref (N, 3) mm."""
     return SolveRequest(request_id=request_id, u_ini_steps=rows(u_ini), y_ini_mm=rows(y_ini), ref_mm=rows(ref))
 
 
 def request_arrays(request: SolveRequest) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(u_ini, y_ini, ref) arrays of a request; raises :class:`InputError` naming a non-finite field."""
+    """(u_ini (T_ini, 3) steps, y_ini (T_ini, 3) mm, ref (N, 3) mm) of a request; raises :class:`InputError`
+    naming a non-finite or misshapen field (row counts are the solver's to check)."""
     return (finite_array(request.u_ini_steps, "u_ini_steps", (None, 3)),
             finite_array(request.y_ini_mm, "y_ini_mm", (None, 3)),
             finite_array(request.ref_mm, "ref_mm", (None, 3)))
 
 
 def solve_reply(plan: Plan, request_id: int, solve_time_s: float, solver_id: str) -> SolveReply:
-    """The wire form of a plan."""
+    """The wire form of a plan (u (N, 3) steps, y (N, 3) mm) and its solve time, s."""
     return SolveReply(request_id=request_id, u_steps=rows(plan.u_steps), y_mm=rows(plan.y_mm),
                       active_bounds=plan.active_bounds, backend=plan.backend, iterations=plan.iterations,
                       solve_time_s=solve_time_s, solver_id=solver_id)
 
 
 def reply_plan(reply: SolveReply, horizon: int, max_abs_steps: float | None = None) -> Plan:
-    """The plan of a reply, checked to span ``horizon`` steps and, with ``max_abs_steps``, to stay
-    within the actuator range once rounded to the whole steps the loop applies."""
+    """The plan of a reply (u (N, 3) steps, y (N, 3) mm), checked to span ``horizon`` = N samples and,
+    with ``max_abs_steps``, to stay within the actuator range once rounded to the whole steps the loop applies."""
     u = np.asarray(reply.u_steps, dtype=float).reshape(-1, 3)
     y = np.asarray(reply.y_mm, dtype=float).reshape(-1, 3)
     if len(u) != horizon or len(y) != horizon:

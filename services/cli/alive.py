@@ -9,7 +9,7 @@ from services.cli.options import positive_float
 from shared.bus import Bus, BusError
 from shared.bus_config import DEFAULT_ENDPOINT, BusConfig
 from shared.errors import EtdeepcError
-from shared.topics import SERVICES
+from shared.topics import DEFAULT_ARM, SERVICES
 
 
 def cmd_alive(args: argparse.Namespace) -> int:
@@ -40,6 +40,6 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("services", nargs="+", choices=SERVICES, metavar="SERVICE", help=f"one of {', '.join(SERVICES)}")
     p.add_argument("--connect", action="append", default=[], help=f"router endpoint (default {DEFAULT_ENDPOINT})")
     p.add_argument("--zenoh-config", type=Path, default=None, help="Zenoh JSON5 file (e.g. deploy/zenoh/client.json5)")
-    p.add_argument("--arm-id", default="arm0", help="arm of the keys (default arm0)")
+    p.add_argument("--arm-id", default=DEFAULT_ARM, help=f"arm of the keys (default {DEFAULT_ARM})")
     p.add_argument("--timeout-s", type=positive_float, default=2.0, help="how long to wait for answers, s (default 2)")
     p.set_defaults(func=cmd_alive)

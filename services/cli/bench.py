@@ -5,8 +5,8 @@ from __future__ import annotations
 import argparse
 
 from services.cli.options import add_controller_options, controller_from_args, emit_json, positive_int, seed_arg
-from services.cli.provenance import provenance
 from services.cpu_latency import CPU_LATENCY_HELP, cpu_latency_request
+from shared.provenance import provenance
 
 
 def cmd_bench_solver(args: argparse.Namespace) -> int:

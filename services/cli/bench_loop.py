@@ -51,6 +51,7 @@ class TwinStandIn:
         self.latency_s: list[float] = []
 
     def reset(self, request: Request[ResetRequest, ArmState]) -> None:
+        """Answer ``plant/reset`` with the start pose and publish that pose (step -1)."""
         start = self.arm.reset(request.message.seed)
         self.episode = request.message.episode
         request.reply(ArmState(episode=self.episode, step=-1, motor_steps=(0.0, 0.0, 0.0),

@@ -40,7 +40,7 @@ def env_steps_per_s(steps: int = 2000, seed: int = 0) -> float:
 def forward_us(fast_rollout: bool, calls: int = 2000) -> float:
     """Median microseconds of one rollout forward (a batch of one observation)."""
     env = SoftArmTriggerEnv({"rho": 1.0}, controller=default_controller())
-    policy = make_model("ppo", env, hyperparameters("ppo", {"fast_rollout": fast_rollout}), seed=0).policy
+    policy = make_model(env, hyperparameters("ppo", {"fast_rollout": fast_rollout}), seed=0).policy
     obs = th.zeros((1, 6))
     times = []
     with th.no_grad():

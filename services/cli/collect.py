@@ -8,13 +8,13 @@ from pathlib import Path
 import numpy as np
 
 from services.cli.options import emit_json, output_file, positive_int, seed_arg
-from services.cli.provenance import provenance
 from shared.arm.params import ArmParams
 from shared.dataset import collect
 from shared.deepc.config import DeePCConfig
 from shared.deepc.hankel import excitation_report
 from shared.deepc.model import build_model
 from shared.errors import InputError
+from shared.provenance import provenance
 from shared.references import RAMP_HOLD_DURATION_S, RAMP_HOLD_RATE_HZ
 
 

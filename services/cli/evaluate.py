@@ -15,18 +15,19 @@ from services.cli.options import (
     check_reward_rho,
     controller_from_args,
     emit_json,
+    key_values,
     output_file,
     parse_seeds,
     seed_arg,
 )
 from services.cli.plots import plot_episodes
-from services.cli.provenance import provenance
 from shared.arm.params import ArmParams
 from shared.episode import EpisodeLog, twin_episode
 from shared.errors import InputError
 from shared.metrics import RMSE_WINDOW, rmse_window
 from shared.policy_spec import parse_policy
 from shared.progress import progress
+from shared.provenance import provenance
 from shared.references import by_name
 from shared.trigger.tuning import check_target_rate, tune_threshold
 
@@ -85,8 +86,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     if args.json:
         emit_json(record | {"provenance": made_by})
     else:
-        print(" ".join(f"{k}={record[k]:.4g}" if isinstance(record[k], float) else f"{k}={record[k]}"
-                       for k in REPORTED))
+        print(key_values(record, REPORTED))
     return 0
 
 

@@ -18,10 +18,10 @@ import numpy as np
 
 from services.cli import rl_plots
 from services.cli.options import output_dir, parse_seeds, seed_arg
-from services.cli.provenance import provenance
 from shared.arm.params import ArmParams
 from shared.episode import twin_episode
 from shared.errors import InputError
+from shared.provenance import provenance
 from shared.references import circle, multistep
 from shared.trigger.policies import PeriodicPolicy, ThresholdPolicy
 from shared.trigger.tuning import tune_threshold

@@ -142,6 +142,11 @@ def emit_json(record: dict) -> None:
     print(json.dumps(_finite(record), default=_jsonable, sort_keys=False, allow_nan=False), flush=True)
 
 
+def key_values(record: dict, keys: tuple[str, ...]) -> str:
+    """``key=value`` of each of ``keys`` on one line, floats to 4 significant digits (a command's summary line)."""
+    return " ".join(f"{k}={record[k]:.4g}" if isinstance(record[k], float) else f"{k}={record[k]}" for k in keys)
+
+
 def _finite(value: object) -> object:
     if isinstance(value, float | np.floating):
         return float(value) if math.isfinite(value) else None

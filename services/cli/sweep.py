@@ -24,9 +24,9 @@ from tqdm import tqdm
 
 from services.cli.options import output_dir, parse_seeds
 from services.cli.processes import sigterm_as_interrupt
-from services.cli.provenance import provenance
 from services.cli.train import add_train_options, check_rho
 from shared.errors import EtdeepcError, InputError
+from shared.provenance import provenance
 from shared.rl.config import check_algo, validated
 
 log = logging.getLogger(__name__)

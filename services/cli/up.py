@@ -27,6 +27,7 @@ from services.cli.options import (
     check_data_source,
     check_reward_rho,
     emit_json,
+    key_values,
     output_dir,
     output_file,
     positive_float,
@@ -34,10 +35,10 @@ from services.cli.options import (
     seed_arg,
 )
 from services.cli.processes import ProcessGroup, sigterm_as_interrupt
-from services.cli.provenance import provenance
 from shared.bus import Bus, open_router
 from shared.errors import EtdeepcError, InputError
 from shared.messages import EpisodeRequest, EpisodeSummary
+from shared.provenance import provenance
 from shared.topics import RUN
 
 log = logging.getLogger(__name__)
@@ -192,8 +193,7 @@ def cmd_up(args: argparse.Namespace) -> int:
     if args.json:
         emit_json(record | {"provenance": provenance(seed=args.seed)})
     else:
-        print(" ".join(f"{k}={record[k]:.4g}" if isinstance(record[k], float) else f"{k}={record[k]}"
-                       for k in (*REPORTED, "mcap")))
+        print(key_values(record, (*REPORTED, "mcap")))
     return 0
 
 

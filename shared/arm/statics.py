@@ -20,8 +20,6 @@ import numpy as np
 
 from shared.arm.params import TendonModel
 
-N_UNKNOWNS = 11  # k_b, g, T (3), t0 (3), kc (3)
-
 
 def split(x: np.ndarray) -> tuple[float, float, np.ndarray, np.ndarray, np.ndarray]:
     """Unpack the 11-vector (k_b, g, T_1..3, t0_1..3, kc_1..3)."""

@@ -45,7 +45,7 @@ class FastSolver:
         q_1, r_1 = np.linalg.qr(problem.A @ null_basis)
         z_map = null_basis @ sla.solve_triangular(r_1, np.eye(r_1.shape[0]))  # Z R_1^{-1}, (r, r - n_eq)
         # b = B [y_ini; ref]: pick the rows of Q_1^T that meet b's nonzero blocks.
-        n_y, n_u, n_p, _ = problem._rows
+        n_y, n_u, n_p, _ = problem.row_blocks
         q_ref = q_1[:n_y].T * problem.sqrt_q
         q_yini = q_1[n_y + n_u:n_y + n_u + n_p].T * problem.sqrt_ly
         affine_u = particular - z_map @ (q_1.T @ (problem.A @ particular))

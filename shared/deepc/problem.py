@@ -55,7 +55,7 @@ class DeePCProblem:
         self.sqrt_lg = np.sqrt(cfg.lambda_g)
         self.A = np.vstack((self.sqrt_q * model.yf, self.sqrt_r * model.uf, self.sqrt_ly * model.yp,
                             self.sqrt_lg * np.eye(model.r)))
-        self._rows = (p * n, m * n, p * t_ini, model.r)
+        self.row_blocks = (p * n, m * n, p * t_ini, model.r)  # rows of A: Y_f, U_f, Y_p and g blocks
         self.u_lower = np.full(m * n, cfg.u_min_steps / cfg.u_scale_steps)
         self.u_upper = np.full(m * n, cfg.u_max_steps / cfg.u_scale_steps)
         self.y_lower = np.tile(np.asarray(cfg.y_min_mm) / cfg.y_scale_mm, n)
@@ -92,7 +92,7 @@ class DeePCProblem:
 
     def rhs(self, inst: ScaledInstance) -> np.ndarray:
         """b of the least-squares cost ||A g - b||^2."""
-        n_y, n_u, n_p, n_g = self._rows
+        n_y, n_u, n_p, n_g = self.row_blocks
         return np.concatenate((self.sqrt_q * inst.ref, np.zeros(n_u), self.sqrt_ly * inst.y_ini, np.zeros(n_g)))
 
     # -- evaluation of a candidate --------------------------------------------------------------

@@ -100,8 +100,8 @@ def _clip(value: float | None) -> float:
     return math.inf if value is None else value
 
 
-def make_model(algo: str, env, hyper: _Hyper, seed: int, verbose: int = 0) -> BaseAlgorithm:
-    """A fresh SB3 model of ``algo`` on ``env`` (CPU) with ``hyper``.
+def make_model(env, hyper: _Hyper, seed: int, verbose: int = 0) -> BaseAlgorithm:
+    """A fresh SB3 model on ``env`` (CPU) of the algorithm ``hyper`` belongs to (see :func:`hyperparameters`).
 
     Its logger writes to standard output when ``verbose`` and nowhere otherwise. SB3's own default
     logger would make an empty temporary directory at every ``learn()``.

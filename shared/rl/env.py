@@ -7,7 +7,7 @@ The environment composes the core's pieces and copies none of their logic: the t
 * observation s_t = [e_t, de_t] (6,), e = r - y in mm (reference-facts §6; scaled when
   normalisation is on), de = 0 at reset;
 * action a_t in {0, 1}: propose a re-solve;
-* reward R_t = -(||e_t||^2_W + rho delta_t) with W = 3.33 I and delta_t the action **after** the
+* reward R_t = -(||e_t||^2_W + rho delta_t) with W = weight I (3.33 I by default) and delta_t the action **after** the
   override, so forced solves (empty buffer, N - 1 reuses, failed solve) are paid for;
 * episodes of ``episode_steps`` (200) samples end by truncation only.
 """

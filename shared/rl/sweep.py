@@ -63,6 +63,7 @@ class Cell:
 
     @property
     def name(self) -> str:
+        """Directory name of the cell, e.g. ``ppo_rho0.5_seed0``."""
         return f"{self.algo}_rho{self.rho:g}_seed{self.seed}"
 
     def train_config(self, sweep: SweepConfig) -> TrainConfig:

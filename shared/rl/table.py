@@ -21,8 +21,6 @@ PAPER_TABLE1: dict[tuple[str, float | None], tuple[tuple[float, float] | None, .
     ("ppo", 1.0): ((-207.23, 2.74), (33.9, 0.5), (0.288, 0.005), (3.02, 0.07)),
     ("periodic", None): (None, (100.0, 0.0), (0.144, 0.001), (8.94, 0.07)),
 }
-COLUMNS = ("method", "rho", "n", "return", "trigger_pct", "rmse_mm", "time_fast_s", "time_clarabel_s",
-           "paper_return", "paper_trigger_pct", "paper_rmse_mm", "paper_time_s", "note")
 PPO_RHO1_MAX_TRIGGER = 0.40
 PPO_RHO1_MAX_RMSE_MM = 0.35
 

@@ -136,7 +136,7 @@ def run_training(config: TrainConfig, out_dir: Path, on_progress: Callable[[int,
     th.set_num_threads(config.torch_threads)
     hyper = hyperparameters(config.algo, config.hyper)
     env = SoftArmTriggerEnv(config.env_config(), controller=default_controller(config.data_seed), solve=solve)
-    model = make_model(config.algo, TimedEnv(env, timings), hyper, config.seed)
+    model = make_model(TimedEnv(env, timings), hyper, config.seed)
     scales = env.nominal_scales()
     meta = {"algo": config.algo, "rho": config.rho, "seed": config.seed, "env": config.env_config().model_dump(),
             "scales": None if scales is None else scales.to_dict(), "hyper": hyper.model_dump(),
@@ -167,12 +167,8 @@ def run_training(config: TrainConfig, out_dir: Path, on_progress: Callable[[int,
               "steps_run": model.num_timesteps,
               "timings": timings.summary(), "files": {"policy": policy_path.name, "final": "final.zip",
                                                       "curve": "curve.csv"},
-              "provenance": _provenance(config.seed)}
+              "provenance": provenance(seed=config.seed)}
     (out_dir / "config.json").write_text(json.dumps(record, indent=2, default=str) + "\n")
     log.info("%s rho=%g seed=%d: %d steps in %.1f s, selected %s", config.algo, config.rho, config.seed,
              model.num_timesteps, timings.total_s, record["selected"])
     return policy_path
-
-
-def _provenance(seed: int) -> dict[str, object]:
-    return provenance(seed=seed)

@@ -67,7 +67,10 @@ class EventTriggeredLoop:
         self.reset(np.zeros(3), np.zeros(3))  # a placeholder episode; every user resets first
 
     def reset(self, y0_mm: np.ndarray, r0_mm: np.ndarray, u0_steps: np.ndarray | None = None) -> np.ndarray:
-        """Start an episode at rest: u_ini = u0 (zeros), y_ini = y0 repeated; returns s_0."""
+        """Start an episode at rest: u_ini = u0 (3,) steps (zeros), y_ini = y0 (3,) mm repeated; returns s_0 (6,) mm.
+
+        ``r0_mm`` (3,) is the first reference sample, so that e_0 = r_0 - y_0.
+        """
         t_ini = self.config.t_ini
         u0 = np.zeros(3) if u0_steps is None else np.asarray(u0_steps, dtype=float)
         self.u_ini = np.tile(u0, (t_ini, 1))
@@ -85,7 +88,16 @@ class EventTriggeredLoop:
         return np.concatenate((self.error, self.delta_error))
 
     def step(self, reference: np.ndarray, t: int, proposed: bool) -> StepOutcome:
-        """Decide, maybe solve, and return the command u_t for step ``t`` of ``reference`` (T, 3)."""
+        """Decide delta_t (eq. 8), solve if so, and pick the command u_t for step ``t`` (Algorithm 1).
+
+        Args:
+            reference: (T, 3) reference, mm; the solve previews rows t .. t + N - 1.
+            t: index of this step.
+            proposed: the policy's a_t.
+
+        Returns:
+            what was done; its ``command`` (3,) is u_t in whole steps.
+        """
         decision = self.supervisor.decide(proposed, self.buffer)
         solve_time, error, plan = 0.0, None, None
         command = None
@@ -108,7 +120,7 @@ class EventTriggeredLoop:
         return StepOutcome(command, decision, solve_time, error, len(self.buffer), plan)
 
     def observe(self, y_mm: np.ndarray, r_mm: np.ndarray) -> np.ndarray:
-        """Record y_t after u_t: shift the past windows and update s_{t+1}; returns it."""
+        """Record y_t (3,) mm after u_t, with r_t (3,) mm: shift the past windows and return s_{t+1} (6,) mm."""
         self.u_ini = np.vstack((self.u_ini[1:], self.last_command))
         self.y_ini = np.vstack((self.y_ini[1:], y_mm))
         error = np.asarray(r_mm, dtype=float) - y_mm

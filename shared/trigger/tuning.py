@@ -16,7 +16,7 @@ if TYPE_CHECKING:
 
 
 def mean_rate(controller: Controller, threshold: float, reference: np.ndarray, seeds: list[int]) -> tuple[float, float]:
-    """Mean trigger rate and RMSE of the threshold rule over ``seeds``."""
+    """Mean trigger rate (fraction of steps) and RMSE (mm) of the rule with ``threshold`` (mm) over ``seeds``."""
     runs = [twin_episode(controller, ThresholdPolicy(threshold), reference, s, 0.0).metrics() for s in seeds]
     return float(np.mean([r["trigger_rate"] for r in runs])), float(np.mean([r["rmse_mm"] for r in runs]))
 

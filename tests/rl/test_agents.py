@@ -25,7 +25,7 @@ def env(small_controller) -> SoftArmTriggerEnv:
 
 @pytest.mark.parametrize("algo, cls", [("ppo", SplitRatePPO), ("a2c", SplitRateA2C)])
 def test_actor_and_critic_rates_survive_learn_and_save_load(env, tmp_path, algo, cls) -> None:
-    model = make_model(algo, env, hyperparameters(algo), seed=0)
+    model = make_model(env, hyperparameters(algo), seed=0)
     assert rates(model) == {"actor": 1e-3, "critic": 1e-2}
     model.learn(400)  # two updates: SB3 would reset every group to one rate here
     assert rates(model) == {"actor": 1e-3, "critic": 1e-2}
@@ -39,7 +39,7 @@ def test_actor_and_critic_rates_survive_learn_and_save_load(env, tmp_path, algo,
 
 def test_plain_sb3_would_overwrite_the_critic_rate(env) -> None:
     """Why the subclass exists: SB3's own rate update puts one rate in every group."""
-    model = make_model("ppo", env, hyperparameters("ppo"), seed=0)
+    model = make_model(env, hyperparameters("ppo"), seed=0)
     model._setup_learn(10)
     BaseAlgorithm._update_learning_rate(model, model.policy.optimizer)
     assert rates(model) == {"actor": 1e-3, "critic": 1e-3}
@@ -47,7 +47,7 @@ def test_plain_sb3_would_overwrite_the_critic_rate(env) -> None:
 
 def test_a2c_clips_actor_and_critic_gradients_separately(env) -> None:
     """A huge critic gradient must not shrink the actor's step (it would under SB3's joint clip)."""
-    model = make_model("a2c", env, hyperparameters("a2c"), seed=0)
+    model = make_model(env, hyperparameters("a2c"), seed=0)
     optimizer = model.policy.optimizer
     actor, critic = (g["params"] for g in optimizer.param_groups)
     for p in actor:
@@ -63,18 +63,18 @@ def test_a2c_clips_actor_and_critic_gradients_separately(env) -> None:
 
 
 def test_settings_follow_the_reference(env) -> None:
-    ppo = make_model("ppo", env, hyperparameters("ppo"), seed=0)
+    ppo = make_model(env, hyperparameters("ppo"), seed=0)
     assert isinstance(ppo, PPO) and ppo.n_steps == 200 and ppo.batch_size == 200 and ppo.n_epochs == 10
     assert ppo.gamma == 0.98 and ppo.gae_lambda == 0.95 and ppo.clip_range(1.0) == 0.2 and ppo.ent_coef == 0.0
     assert not ppo.normalize_advantage
     assert ppo.policy.mlp_extractor.policy_net[0].out_features == 128
     assert ppo.policy.mlp_extractor.value_net[0].out_features == 128
-    a2c = make_model("a2c", env, hyperparameters("a2c"), seed=0)
+    a2c = make_model(env, hyperparameters("a2c"), seed=0)
     assert isinstance(a2c, A2C) and a2c.ent_coef == 0.01 and a2c.normalize_advantage
     assert a2c.max_grad_norm == float("inf")  # SB3's joint clip is off: each network is clipped at 0.5
     assert isinstance(a2c.policy.optimizer, th.optim.Adam)
     assert [g["max_grad_norm"] for g in a2c.policy.optimizer.param_groups] == [0.5, 0.5]
-    dqn = make_model("dqn", env, hyperparameters("dqn"), seed=0)
+    dqn = make_model(env, hyperparameters("dqn"), seed=0)
     assert isinstance(dqn, DQN) and dqn.learning_rate == 2e-3 and dqn.buffer_size == 5000
     assert dqn.learning_starts == 500 and dqn.batch_size == 64 and dqn.target_update_interval == 10
     assert dqn.exploration_schedule(1.0) == dqn.exploration_schedule(0.0) == 0.02
@@ -91,7 +91,7 @@ def test_unknown_algorithm_and_misspelt_setting_are_named() -> None:
 def test_lean_rollout_forward_has_the_law_of_sb3s(env) -> None:
     import torch as th
 
-    model = make_model("ppo", env, hyperparameters("ppo"), seed=0)
+    model = make_model(env, hyperparameters("ppo"), seed=0)
     model.learn(400)
     policy = model.policy
     obs = th.as_tensor(np.random.default_rng(0).normal(0, 0.5, (256, 6)), dtype=th.float32)
@@ -110,5 +110,5 @@ def test_learning_leaves_no_temporary_log_directory(env, tmp_path, monkeypatch) 
     """SB3's default logger makes an empty ``SB3-<time>`` directory per ``learn()``; ours writes none."""
     monkeypatch.delenv("SB3_LOGDIR", raising=False)
     monkeypatch.setattr("tempfile.tempdir", str(tmp_path))
-    make_model("ppo", env, hyperparameters("ppo"), seed=0).learn(200)
+    make_model(env, hyperparameters("ppo"), seed=0).learn(200)
     assert list(tmp_path.iterdir()) == []

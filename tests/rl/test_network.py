@@ -21,7 +21,7 @@ def model(request, small_controller):
     if request.param == "committed_ppo":
         return load_model(COMMITTED)[0]
     env = SoftArmTriggerEnv({"rho": 1.0}, controller=small_controller)
-    return make_model(request.param, env, hyperparameters(request.param), seed=5)
+    return make_model(env, hyperparameters(request.param), seed=5)
 
 
 def _observations(n=3000):
@@ -71,7 +71,7 @@ def test_a_near_tie_is_decided_by_torch(model):
 
 def test_sampled_actions_equal_torchs_draws(small_controller):
     env = SoftArmTriggerEnv({"rho": 1.0}, controller=small_controller)
-    a2c = make_model("a2c", env, hyperparameters("a2c"), seed=3)
+    a2c = make_model(env, hyperparameters("a2c"), seed=3)
     fast, slow = NetworkActor(a2c, temperature=0.5), NetworkActor(a2c, temperature=0.5)
     slow.head = None  # torch for every draw
     obs = _observations(1000)

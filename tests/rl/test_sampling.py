@@ -14,7 +14,7 @@ from shared.rl.policy_io import NetworkActor, learned
 @pytest.fixture(scope="module")
 def a2c(small_controller):
     env = SoftArmTriggerEnv({"rho": 1.0}, controller=small_controller)
-    return make_model("a2c", env, hyperparameters("a2c"), seed=3)
+    return make_model(env, hyperparameters("a2c"), seed=3)
 
 
 def _observations(n=300):
@@ -38,7 +38,7 @@ def test_sampled_rate_follows_the_tempered_softmax(small_controller):
     import torch as th
 
     env = SoftArmTriggerEnv({"rho": 1.0}, controller=small_controller)
-    model = make_model("a2c", env, hyperparameters("a2c"), seed=4)
+    model = make_model(env, hyperparameters("a2c"), seed=4)
     with th.no_grad():
         model.policy.action_net.bias.copy_(th.tensor([0.0, 0.8]))  # logits differ by ~0.8 at zero error
         logits = model.policy.action_net(model.policy.mlp_extractor.forward_actor(th.zeros(1, 6)))[0].numpy()

@@ -36,7 +36,7 @@ def test_short_ppo_run_beats_a_random_trigger(small_controller) -> None:
     rng = np.random.default_rng(0)
     random_return = mean_return(small_controller, LearnedPolicy(lambda o: int(rng.random() < 0.5), "random"), rho)
     env = SoftArmTriggerEnv({"rho": rho}, controller=small_controller)
-    model = make_model("ppo", env, hyperparameters("ppo"), seed=0)
+    model = make_model(env, hyperparameters("ppo"), seed=0)
     model.learn(2000)
     learned_return = mean_return(small_controller, LearnedPolicy(greedy_act(model), "ppo"), rho)
     assert learned_return > random_return + 50.0
@@ -45,7 +45,7 @@ def test_short_ppo_run_beats_a_random_trigger(small_controller) -> None:
 @pytest.mark.parametrize("algo", ["dqn", "a2c", "ppo"])
 def test_policy_file_round_trip_gives_identical_actions(small_controller, tmp_path, algo) -> None:
     env = SoftArmTriggerEnv({"rho": 1.0}, controller=small_controller)
-    model = make_model(algo, env, hyperparameters(algo, {"learning_starts": 100} if algo == "dqn" else {}), seed=1)
+    model = make_model(env, hyperparameters(algo, {"learning_starts": 100} if algo == "dqn" else {}), seed=1)
     model.learn(400)
     path = save_policy(model, tmp_path / "p.zip", {"algo": algo, "rho": 1.0, "scales": None})
     loaded = load_policy(path)

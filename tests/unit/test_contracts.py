@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from typing import get_args
 
 import numpy as np
 import pytest
@@ -24,6 +25,11 @@ from shared.topics import (
     split_key,
     topic_for_key,
 )
+from shared.trigger.supervisor import Reason
+
+
+def test_the_wire_reasons_are_the_supervisors():
+    assert set(get_args(m.Reason)) == {reason.value for reason in Reason}
 
 
 def test_every_key_is_bound_to_exactly_one_message_model():

@@ -61,7 +61,7 @@ def test_fast_matches_tight_clarabel_in_objective_and_kkt(controller, reference_
         assert fast.active_bounds == 0 and fast.iterations == 0
 
 
-def test_active_set_warm_start_reuses_the_previous_active_set(controller, params):
+def test_active_set_warm_start_reuses_the_previous_active_set(controller):
     solver = make_solver("fast", controller.problem)
     first = solver.solve(REST_U, REST_Y, _far_target(62.0))
     again = solver.solve(REST_U, REST_Y, _far_target(61.5))
