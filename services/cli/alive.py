@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import sys
 from pathlib import Path
 
 from services.cli.options import positive_float
@@ -27,7 +28,7 @@ def cmd_alive(args: argparse.Namespace) -> int:
         try:
             bus.wait_alive(args.services, args.timeout_s)
         except TimeoutError as exc:
-            print(exc)
+            print(exc, file=sys.stderr)
             return 1
     print(f"alive: {', '.join(args.services)}")
     return 0
