@@ -99,8 +99,9 @@ def run_episode(plant: Plant, loop: EventTriggeredLoop, policy: TriggerPolicy, r
 
 def twin_episode(controller: Controller, policy: TriggerPolicy, reference: np.ndarray, seed: int, rho: float,
                  solve: SolveFn | None = None, params: ArmParams | None = None,
-                 show_progress: bool = False) -> EpisodeLog:
-    """One closed-loop episode on the nominal twin with noise ``seed``; ``solve`` replaces the solver call."""
+                 show_progress: bool = False, weight: float = REWARD_WEIGHT) -> EpisodeLog:
+    """One closed-loop episode on the nominal twin with noise ``seed``; ``solve`` replaces the solver call,
+    ``weight`` is W's (1/mm^2) in the reward."""
     loop = controller.loop() if solve is None else EventTriggeredLoop(solve, controller.model.config)
     return run_episode(SimArm(params or ArmParams(), seed=seed), loop, policy, reference, rho=rho, seed=seed,
-                       show_progress=show_progress)
+                       weight=weight, show_progress=show_progress)

@@ -8,15 +8,17 @@ import numpy as np
 
 from shared.controller import Controller
 from shared.episode import twin_episode
+from shared.metrics import REWARD_WEIGHT
 from shared.rl.normalisation import Scales
 from shared.trigger.loop import SolveFn
 from shared.trigger.policies import TriggerPolicy
 
 
 def evaluate(controller: Controller, policy: TriggerPolicy, references: Mapping[str, np.ndarray],
-             seeds: Sequence[int], rho: float, solve: SolveFn | None = None) -> dict[str, list[dict]]:
-    """Metrics of every (reference, seed) episode, by reference name."""
-    return {name: [twin_episode(controller, policy, ref, seed, rho, solve).metrics() for seed in seeds]
+             seeds: Sequence[int], rho: float, solve: SolveFn | None = None,
+             weight: float = REWARD_WEIGHT) -> dict[str, list[dict]]:
+    """Metrics of every (reference, seed) episode, by reference name; returns with W = ``weight`` I."""
+    return {name: [twin_episode(controller, policy, ref, seed, rho, solve, weight=weight).metrics() for seed in seeds]
             for name, ref in references.items()}
 
 

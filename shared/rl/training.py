@@ -104,7 +104,7 @@ class _Validator:
         start = time.perf_counter()
         policy = learned(self.model, self.meta, "candidate")
         runs = [r for rs in evaluate(self.env.controller, policy, self.references, self.seeds, self.config.rho,
-                                     self.solve).values() for r in rs]
+                                     self.solve, self.env.config.weight).values() for r in rs]
         value = float(sum(score(r, self.config.rho, self.env.nominal_scales()) for r in runs) / len(runs))
         means = mean_metrics(runs)
         row = {"val_score": value, "val_trigger_rate": means["trigger_rate"], "val_rmse_mm": means["rmse_mm"]}

@@ -207,3 +207,16 @@ def test_time_breakdown_books_the_final_validation_outside_the_rollouts() -> Non
     assert parts["env_s"] == 3.0 and parts["policy_and_sb3_s"] == pytest.approx(2.0)
     assert parts["update_s"] == pytest.approx(3.0) and parts["validation_s"] == 2.0
     assert sum(parts[k] for k in ("env_s", "policy_and_sb3_s", "update_s", "validation_s")) == pytest.approx(10.0)
+
+
+def test_validation_scores_returns_with_the_environments_weight(small_controller) -> None:
+    """Checkpoints are chosen by the objective trained on: the tracking part scales with W, the solve price does not."""
+    from shared.rl.evaluation import evaluate
+    from shared.trigger.policies import ThresholdPolicy
+
+    refs, rho = {"circle": circle(ArmParams(), 40)}, 0.5
+    nominal, doubled = (evaluate(small_controller, ThresholdPolicy(0.3), refs, [0], rho, weight=w)["circle"][0]
+                        for w in (3.33, 6.66))
+    assert doubled["solves"] == nominal["solves"] > 0
+    tracking = [run["return"] + rho * run["solves"] for run in (nominal, doubled)]
+    assert tracking[1] == pytest.approx(2 * tracking[0])
