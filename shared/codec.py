@@ -52,7 +52,7 @@ def encode(message: Message) -> bytes:
     return message.model_dump_json().encode()
 
 
-def decode(model: type[M], payload: bytes, key: str, encoding: str | None = None) -> M:
+def decode(model: type[M], payload: bytes, key: str, encoding: str | None = None, strict: bool = False) -> M:
     """Validate ``payload`` as ``model``; raises :class:`MessageError`, never anything else.
 
     Args:
@@ -60,13 +60,14 @@ def decode(model: type[M], payload: bytes, key: str, encoding: str | None = None
         payload: raw bytes received.
         key: where it arrived (for the error message).
         encoding: the sample's encoding; a different model name in it is a wrong-typed payload.
+        strict: no type coercion (e.g. no number given as a string): only what the model's JSON schema describes.
     """
     if encoding and ";" in encoding:
         sent = encoding.split(";", 1)[1]
         if sent and sent != model.__name__:
             raise MessageError(key, model.__name__, f"payload is a {sent}, the key carries {model.__name__}")
     try:
-        return model.model_validate_json(payload)
+        return model.model_validate_json(payload, strict=strict)
     except ValidationError as exc:
         errors = exc.errors()
         problems = "; ".join(f"{'.'.join(str(p) for p in err['loc']) or '<root>'}: {err['msg']}"

@@ -47,6 +47,7 @@ class RecordingWriter:
         self._writer.start(profile=PROFILE, library=LIBRARY)
         if metadata:
             self._writer.add_metadata("etdeepc", metadata)
+        self._writer.flush()  # header and metadata on disk at once: a recorder killed early leaves a readable file
         self._schemas: dict[str, int] = {}
         self._channels: dict[str, int] = {}
         self.counts: collections.Counter[str] = collections.Counter()

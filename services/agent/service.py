@@ -68,7 +68,9 @@ class Agent:
                  policy: TriggerPolicy | None = None) -> None:
         self.settings, self.bus, self.stop = settings, bus, stop
         self.policy = SwitchablePolicy(policy or checked_start(settings))
-        tips: Subscription = bus.latest(TIP)
+        # lockstep waits for the pose of each step: in a latest-value channel a pose of another episode
+        # (a replay) arriving just after it would replace it before it is read, and the step would time out
+        tips: Subscription = bus.fifo(TIP) if settings.clock == "lockstep" else bus.latest(TIP)
         commands, decisions = bus.publisher(COMMAND), bus.publisher(DECISION)
         reset = bus.client(RESET, settings.pose_timeout_s)
         self.solver = bus.client(SOLVE, settings.solve_deadline_s)

@@ -3,7 +3,10 @@
 Samples queue in arrival order (FIFO) and are written by the main thread; the open chunk is
 flushed every ``flush_interval_s`` so a killed recorder loses little, and SIGTERM drains the
 queue and finishes the file (summary and footer). Messages on keys that no model describes are
-not written: they are counted and reported once per key. ``recorder/status`` answers with counts.
+not written: they are counted and reported once per key. Nor are payloads that are not a valid
+message of their key's model (not JSON, of another model, not what the channel's JSON schema
+describes): each is reported on ``recorder/error``, so the recording holds the report instead of
+bytes its ``json`` channel cannot decode. ``recorder/status`` answers with counts.
 """
 
 from __future__ import annotations
@@ -22,11 +25,12 @@ from pydantic_settings import SettingsConfigDict
 from services.shell import ServiceSettings, declare_ready, serve_in_thread
 from shared.bus import Bus, Raw, Request, open_bus
 from shared.channels import FifoChannel
+from shared.codec import MessageError, decode
 from shared.errors import InputError
 from shared.messages import RecorderStatus, StatusRequest
 from shared.provenance import git_revision, versions
 from shared.recording import RecordingWriter
-from shared.topics import ALL_KEYS, RECORDER_STATUS, UnknownKeyError
+from shared.topics import ALL_KEYS, RECORDER_STATUS, UnknownKeyError, model_for_key
 
 log = logging.getLogger(__name__)
 
@@ -57,19 +61,25 @@ class Recorder:
         self.bus = bus
         self.lock = threading.Lock()
         self.unknown = 0
+        self.invalid = 0
         self._reported: set[str] = set()
 
     def write(self, item: Raw) -> None:
-        """Write one sample; a key without a model is counted and reported once."""
-        key, payload, _encoding, received_ns = item
+        """Write one sample; a key without a model is counted and reported once, an invalid payload
+        is counted and reported each time."""
+        key, payload, encoding, received_ns = item
         with self.lock:
             try:
+                decode(model_for_key(key), payload, key, encoding, strict=True)
                 self.writer.write(key, payload, received_ns)
             except UnknownKeyError as exc:
                 self.unknown += 1
                 if key not in self._reported:
                     self._reported.add(key)
                     self.bus.report(exc, key, "unknown_key")
+            except MessageError as exc:
+                self.invalid += 1
+                self.bus.report(exc, key, "invalid_message")
 
     def status(self, request: Request[StatusRequest, RecorderStatus]) -> None:
         """Answer ``recorder/status``."""
@@ -117,6 +127,6 @@ def run(settings: RecorderSettings, stop: threading.Event) -> int:
                 log.error("%s is not the file written: %d messages were recorded into a removed or replaced file",
                           settings.out, counted)
             else:
-                log.info("recorded %d messages on %d keys to %s (%d on unknown keys)", counted,
-                         len(recorder.writer.counts), settings.out, recorder.unknown)
+                log.info("recorded %d messages on %d keys to %s (%d on unknown keys, %d invalid not written)",
+                         counted, len(recorder.writer.counts), settings.out, recorder.unknown, recorder.invalid)
     return 2 if lost else 0

@@ -220,6 +220,19 @@ def test_stale_or_foreign_poses_do_not_confuse_lockstep(services, bus: Bus, bus_
     assert summary.steps == 20 and summary.solve_failures == 0 and summary.rmse_full_mm < 40
 
 
+def test_a_foreign_pose_just_after_a_lockstep_pose_does_not_hide_it(bus: Bus, bus_config):
+    """A replay running during an episode: its pose may arrive before the agent has read the live one."""
+    from services.agent.service import Agent
+    from shared.codec import encode, encoding_of
+
+    agent = Agent(settings_for(AgentSettings, bus_config), bus)
+    tips = agent.ports.plant.wait_pose.__self__  # the agent's subscription to the poses
+    live = TipPose(episode=7, step=3, x_mm=1.0, y_mm=2.0, z_mm=-90.0)
+    for pose in (live, TipPose(episode=1, step=30, x_mm=50.0, y_mm=50.0, z_mm=-50.0)):
+        tips.channel.put((bus.key(TIP), encode(pose), encoding_of(TipPose), 0))
+    assert agent.ports.plant.wait_pose(lambda p: p.episode == 7 and p.step == 3, 0.5) == live
+
+
 def test_a_stop_request_ends_a_running_episode_at_the_next_step(services, bus: Bus, bus_config):
     services(run_plant, settings_for(PlantSettings, bus_config), "plant")
     services(run_mocap, settings_for(MocapSettings, bus_config), "mocap")

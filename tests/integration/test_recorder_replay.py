@@ -164,6 +164,30 @@ def test_unknown_keys_are_reported_and_not_recorded(services, bus: Bus, bus_conf
     assert sorted(read_recording(out).keys()) == ["softarm/arm0/mocap/tip", "softarm/arm0/recorder/error"]
 
 
+def test_invalid_payloads_are_reported_and_not_recorded(services, bus: Bus, bus_config, tmp_path):
+    from shared.codec import decode, encode
+    from shared.messages import ArmCommand
+    from shared.topics import ERRORS, model_for_key
+
+    out = tmp_path / "invalid.mcap"
+    recorder = services(run_recorder, settings_for(RecorderSettings, bus_config, out=out), "recorder")
+    bus.wait_alive(["recorder"], 30)
+    errors = bus.fifo(ERRORS["recorder"])
+    with Bus(bus_config, "mocap") as other:
+        raw, tips = other.raw_publisher(TIP.key()), other.publisher(TIP)
+        assert raw.wait_for_subscribers(5) and tips.wait_for_subscribers(5)
+        raw.put(b"\xff\xfe not json", "application/octet-stream")
+        raw.put(b'{"x_mm": "1.5", "y_mm": 0, "z_mm": 0}', "application/json;TipPose")  # a string is no JSON number
+        raw.put(encode(ArmCommand(step=0, motor_steps=(1.0, 2.0, 3.0))), "application/json;ArmCommand")
+        tips.put(TipPose(x_mm=0.0, y_mm=0.0, z_mm=-93.0))
+        assert [errors.recv(5).kind for _ in range(3)] == ["invalid_message"] * 3
+        counts = wait_recorded(bus, 4)
+    recorder.stop()
+    assert counts == {"softarm/arm0/mocap/tip": 1, "softarm/arm0/recorder/error": 3}
+    for message in read_recording(out).messages:  # what a json channel with the model's schema can decode
+        decode(model_for_key(message.key), message.data, message.key, message.encoding, strict=True)
+
+
 def test_a_recording_removed_under_the_recorder_is_reported_lost(services, bus: Bus, bus_config, tmp_path):
     out = tmp_path / "removed.mcap"
     recorder = services(run_recorder, settings_for(RecorderSettings, bus_config, out=out, flush_interval_s=0.05),

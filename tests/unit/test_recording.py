@@ -53,6 +53,14 @@ def test_an_unfinished_file_keeps_its_flushed_chunks(tmp_path):
     assert len(read_recording(tmp_path / "partial.mcap").messages) > 100
 
 
+def test_a_writer_killed_before_its_first_flush_leaves_a_readable_file(tmp_path):
+    path = tmp_path / "early.mcap"
+    writer = RecordingWriter(path, metadata={"note": "unit"})  # neither flushed nor closed: killed at once
+    recording = read_recording(path)
+    assert not recording.complete and recording.messages == [] and recording.metadata["etdeepc"] == {"note": "unit"}
+    writer.close()
+
+
 def test_a_recorded_episode_gives_the_same_metrics(tmp_path, controller, params):
     reference = circle(params, 30)
     messages = []
