@@ -16,7 +16,7 @@ import threading
 import time
 from typing import Literal
 
-from pydantic import Field
+from pydantic import Field, model_validator
 from pydantic_settings import SettingsConfigDict
 
 from services.shell import POLL_S, SingleWorkerSettings, answer_requests, declare_ready, settle_heap
@@ -59,6 +59,14 @@ class AgentSettings(SingleWorkerSettings):
     require: list[str] = Field(["plant", "mocap", "solver"], description="services awaited before autostart")
     peer_timeout_s: float = Field(60.0, gt=0, description="how long to wait for `require`, s")
     exit_when_done: bool = Field(False, description="exit after the autostart episodes")
+
+    @model_validator(mode="after")
+    def _settle_within_the_period(self) -> AgentSettings:
+        """On a wall clock the pose is read within the control period (else every episode would fail)."""
+        if self.clock == "wallclock" and self.settle_s is not None and self.settle_s >= 1.0 / self.rate_hz:
+            raise ValueError(f"settle_s: {self.settle_s:g} s must be shorter than the control period "
+                             f"{1.0 / self.rate_hz:g} s (rate_hz {self.rate_hz:g})")
+        return self
 
 
 class Agent:

@@ -3,10 +3,11 @@
 Every command on ``plant/command`` is applied on arrival, once, and answered by one ``plant/state``
 holding the twin's measurement, as the Arduino starts its steppers when a target arrives.
 Lockstep (deterministic, as fast as the agent goes) takes every command in order; on a wall clock
-only the newest counts, and when nothing has been published for a period of ``rate_hz`` the twin
-is sampled again with the command it holds (a mocap keeps streaming, and with lag or slew on the
-arm is still moving). ``plant/reset`` returns the arm to its start pose with the episode's noise
-seed.
+only the newest counts, and when no command has come for 1.5 periods of ``rate_hz`` the twin is
+sampled again with the command it holds, then once a period (a mocap keeps streaming, and with lag
+or slew on the arm is still moving; the half period of grace keeps a command that is a little late
+from racing a held sample, which would advance the effects and the noise by one sample more).
+``plant/reset`` returns the arm to its start pose with the episode's noise seed.
 
 Only commands of the episode of the last reset move the arm, each step once, in order: commands
 of another episode (a replayed recording, an agent that restarted) are ignored, and logged.
@@ -18,6 +19,7 @@ from __future__ import annotations
 import logging
 import threading
 import time
+from collections.abc import Callable
 from typing import Literal
 
 import numpy as np
@@ -37,6 +39,9 @@ from shared.topics import COMMAND, RESET, STATE
 from shared.wire import branch_name, vec3
 
 log = logging.getLogger(__name__)
+
+HOLD_GRACE = 1.5  # periods after an answer before the held command is sampled: a command due on the
+# same clock, a little late, must not race a held sample (which advances the effects and the noise)
 
 
 class PlantSettings(SingleWorkerSettings):
@@ -58,7 +63,8 @@ class PlantSettings(SingleWorkerSettings):
 class TwinPlant:
     """The twin and its bookkeeping, shared by the reset thread and the command loop."""
 
-    def __init__(self, settings: PlantSettings, states: Publisher[ArmState]) -> None:
+    def __init__(self, settings: PlantSettings, states: Publisher[ArmState],
+                 clock: Callable[[], float] = time.monotonic) -> None:
         self.arm = SimArm(ArmParams(), settings.effects, seed=settings.seed)
         self.clock = settings.clock
         self.states = states
@@ -66,7 +72,9 @@ class TwinPlant:
         self.episode: int | None = None  # of the last reset; None until the first
         self.applied = np.zeros(3)
         self.last_step = -1
-        self.published_at: float | None = None  # time.monotonic() of the last state; None before any
+        self.time = clock
+        self.published_at: float | None = None  # time of the last state; None before any
+        self.held = False  # the last state was a held sample, not an answer or a reset
         self.ignored = 0
         self._warned = False
 
@@ -77,7 +85,7 @@ class TwinPlant:
             self.episode, self.applied, self.last_step = request.message.episode, np.zeros(3), -1
             state = self._state(-1, start)
             self._warned = False
-            self._publish(state)
+            self._publish(state, held=False)
         request.reply(state)
 
     def apply(self, command: ArmCommand, bus: Bus) -> bool:
@@ -95,19 +103,27 @@ class TwinPlant:
                 self._ignore(command)
                 return False
             self.applied, self.last_step = steps, command.step
-            self._publish(self._state(command.step, self.arm.step(steps)))
+            self._publish(self._state(command.step, self.arm.step(steps)), held=False)
         return True
 
-    def hold(self, after_s: float) -> None:
-        """Sample the twin again with the command it holds and publish that (labelled with the last
-        step applied), if nothing was published for ``after_s``; nothing before the first command or reset."""
-        with self.lock:
-            if self.published_at is not None and time.monotonic() - self.published_at >= after_s:
-                self._publish(self._state(self.last_step, self.arm.step(self.applied)))
+    def hold_due(self, period_s: float) -> float | None:
+        """When the held command is to be sampled: ``HOLD_GRACE`` periods after an answer or a reset,
+        one period after a held sample; None before the first command or reset."""
+        if self.published_at is None:
+            return None
+        return self.published_at + period_s * (1.0 if self.held else HOLD_GRACE)
 
-    def _publish(self, state: ArmState) -> None:
+    def hold(self, period_s: float) -> None:
+        """Sample the twin again with the command it holds and publish that (labelled with the last
+        step applied), once :meth:`hold_due`; nothing before the first command or reset."""
+        with self.lock:
+            due = self.hold_due(period_s)
+            if due is not None and self.time() >= due:
+                self._publish(self._state(self.last_step, self.arm.step(self.applied)), held=True)
+
+    def _publish(self, state: ArmState, held: bool) -> None:
         """Send ``state`` (under the lock: states leave in the order they were measured)."""
-        self.published_at = time.monotonic()
+        self.published_at, self.held = self.time(), held
         self.states.put(state)
 
     def _ignore(self, command: ArmCommand) -> None:
@@ -146,13 +162,13 @@ def run(settings: PlantSettings, stop: threading.Event) -> int:
 
 def _serve_commands(plant: TwinPlant, commands: Subscription[ArmCommand], bus: Bus, hold_after_s: float | None,
                     stop: threading.Event) -> None:
-    """Apply commands as they come; with ``hold_after_s``, sample the held command again whenever
-    nothing (no answer, no reset) has been published for that long."""
+    """Apply commands as they come; with ``hold_after_s`` (the period), sample the held command again
+    whenever nothing has been published for a while (:meth:`TwinPlant.hold_due`)."""
     while not stop.is_set():
-        due = None if hold_after_s is None or plant.published_at is None else plant.published_at + hold_after_s
-        wait = POLL_S if due is None else min(POLL_S, max(0.0, due - time.monotonic()))
+        due = None if hold_after_s is None else plant.hold_due(hold_after_s)
+        wait = POLL_S if due is None else min(POLL_S, max(0.0, due - plant.time()))
         command = commands.recv(wait)
         if command is not None:
             plant.apply(command, bus)
-        elif due is not None and time.monotonic() >= due:
+        elif due is not None and plant.time() >= due:
             plant.hold(hold_after_s)  # checks the time again: a reset may have published meanwhile

@@ -60,3 +60,13 @@ def test_service_seeds_refuse_negative_values_at_start(settings, option, field, 
     assert main(settings, lambda _settings, _stop: 0, [option, "-1"]) == 2
     err = capsys.readouterr().err
     assert "invalid settings" in err and field in err
+
+
+def test_agent_refuses_a_settle_time_beyond_the_wall_clock_period_at_start(capsys) -> None:
+    """settle_s >= the period would fail every episode; it is a bad setting (status 2, naming it)."""
+    argv = ["--clock", "wallclock", "--rate-hz", "4", "--settle-s", "0.3"]
+    assert main(AgentSettings, lambda _settings, _stop: 0, argv) == 2
+    err = capsys.readouterr().err
+    assert "invalid settings" in err and "settle_s" in err
+    assert AgentSettings(clock="wallclock", settle_s=0.2).settle_s == 0.2
+    assert AgentSettings(clock="lockstep", settle_s=0.3).settle_s == 0.3  # unused in lockstep

@@ -52,3 +52,24 @@ def test_before_any_reset_the_plant_follows_the_first_command() -> None:
     held, answer = out.sent[-1], out.sent[-2]
     assert (held.episode, held.step, held.motor_steps) == (answer.episode, answer.step, answer.motor_steps)
     assert held.sim_tip_mm != answer.sim_tip_mm and abs(held.sim_tip_mm[0] - answer.sim_tip_mm[0]) < 0.2
+
+
+def test_a_held_sample_waits_half_a_period_more_after_an_answer() -> None:
+    """On a wall clock a command a little late must not race a held sample (which advances the
+    effects, e.g. the latency line, by one sample more); once holding, one sample a period."""
+    now = [0.0]
+    out = Outbox()
+    plant = TwinPlant(PlantSettings(clock="wallclock"), out, clock=lambda: now[0])
+    plant.reset(Reset(episode=2, seed=0))
+    assert plant.apply(command(2, 0), bus=None)
+    now[0] = 0.26  # the next command of a 4 Hz agent is 10 ms late
+    plant.hold(0.25)
+    assert [s.step for s in out.sent] == [-1, 0], "no held sample one period after an answer"
+    assert plant.hold_due(0.25) == 0.375
+    now[0] = 0.375
+    plant.hold(0.25)
+    now[0] = 0.6
+    plant.hold(0.25)  # one period after the held sample: not yet
+    now[0] = 0.625
+    plant.hold(0.25)
+    assert [s.step for s in out.sent] == [-1, 0, 0, 0]
