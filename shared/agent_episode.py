@@ -8,6 +8,7 @@ are those of ``etdeepc evaluate``.
 
 from __future__ import annotations
 
+import logging
 import math
 import threading
 import time
@@ -26,6 +27,8 @@ from shared.remote_solve import RemoteSolve
 from shared.trigger.loop import EventTriggeredLoop, StepOutcome
 from shared.trigger.policies import TriggerPolicy
 from shared.wire import decision
+
+log = logging.getLogger(__name__)
 
 
 class NonFiniteMetricsError(EtdeepcError):
@@ -87,8 +90,12 @@ def run_remote_episode(ports: AgentPorts, policy: TriggerPolicy, plan: EpisodePl
         link = WallClockLink(plant_ports, episode, plan.rate_hz, plan.pose_timeout_s, plan.settle_s, stop=stop)
 
     start = time.perf_counter()
-    log = run_episode(link, loop, policy, reference, rho=plan.rho, seed=plan.seed, on_step=hold)
-    metrics = log.metrics()
+    episode_log = run_episode(link, loop, policy, reference, rho=plan.rho, seed=plan.seed, on_step=hold)
+    if isinstance(link, WallClockLink) and (link.late_steps or link.held_poses):
+        log.warning("episode %d: %d of %d steps ended after their %g s period (the clock stretched), "
+                    "%d held the last pose (none fresh within the settle time)", episode, link.late_steps,
+                    plan.steps, link.period_s, link.held_poses)
+    metrics = episode_log.metrics()
     if overflowed := [name for name in ("rmse_mm", "rmse_full_mm", "return", "decision_time_s")
                       if not math.isfinite(metrics[name])]:
         raise NonFiniteMetricsError(f"episode {episode}: {', '.join(overflowed)} not finite; a tip pose was far "
@@ -99,4 +106,4 @@ def run_remote_episode(ports: AgentPorts, policy: TriggerPolicy, plan: EpisodePl
         trigger_rate=metrics["trigger_rate"], decision_time_s=metrics["decision_time_s"],
         return_=metrics["return"], solves=metrics["solves"], solve_failures=metrics["solve_failures"],
         wall_time_s=time.perf_counter() - start)
-    return summary, log
+    return summary, episode_log

@@ -103,6 +103,10 @@ class WallClockLink:
     min(0.1 s, half the period)) keeps the pose fresh even when a step's computation runs late; a
     pose that has not arrived is held (``fresh=False``), until none has come for
     ``pose_timeout_s``: then the plant is taken for dead (:class:`PlantTimeoutError`).
+
+    ``late_steps`` counts the steps that ended after their period (a slow solve stretches the clock:
+    the next tick is taken from the late end, not kept by shortening the next period), and
+    ``held_poses`` the steps that had to hold the last pose.
     """
 
     def __init__(self, ports: PlantPorts, episode: int, rate_hz: float, pose_timeout_s: float,
@@ -118,6 +122,8 @@ class WallClockLink:
         self.next_tick = 0.0
         self.last: TipMeasurement | None = None
         self.last_fresh_at = 0.0
+        self.late_steps = 0
+        self.held_poses = 0
 
     def reset(self, seed: int | None = None) -> TipMeasurement:
         """Reset the plant and wait for its first pose of this episode."""
@@ -127,6 +133,7 @@ class WallClockLink:
             raise PlantTimeoutError(f"no tip pose after the reset of episode {self.episode}")
         self.t, self.next_tick, self.last = 0, self.clock(), measurement(pose)
         self.last_fresh_at = self.next_tick
+        self.late_steps = self.held_poses = 0
         return self.last
 
     def step(self, steps: np.ndarray) -> TipMeasurement:
@@ -143,7 +150,10 @@ class WallClockLink:
                                     f"(step {self.t - 1})")
         elif self.last is not None:
             self.last = TipMeasurement(self.last.tip_mm, fresh=False, fk_branch=None)
-        self.next_tick = max(self.next_tick + self.period_s, self.clock())  # a late step does not shorten the next
+            self.held_poses += 1
+        now, due = self.clock(), self.next_tick + self.period_s
+        self.late_steps += now > due
+        self.next_tick = max(due, now)  # a late step does not shorten the next
         self._sleep_until(self.next_tick)
         return self.last
 

@@ -182,6 +182,23 @@ def test_wall_clock_link_keeps_time_and_holds_the_last_pose():
         link.step(np.zeros(3))
 
 
+def test_wall_clock_link_counts_late_steps_and_held_poses():
+    now = [0.0]
+
+    def sleep(seconds: float) -> None:
+        now[0] += seconds
+
+    link = WallClockLink(Wire(answer_steps={0, 2}).ports(), episode=2, rate_hz=4.0, pose_timeout_s=5.0,
+                         clock=lambda: now[0], sleep=sleep)
+    link.reset(0)
+    link.step(np.zeros(3))  # on time, fresh
+    now[0] += 0.3  # the agent's step (a slow solve) outlasts the 0.25 s period
+    link.step(np.zeros(3))  # late, and no pose: held
+    start = now[0]
+    link.step(np.zeros(3))  # on time again, fresh: the tick was taken from the late end
+    assert (link.late_steps, link.held_poses) == (1, 1) and now[0] - start == pytest.approx(0.25)
+
+
 @pytest.mark.parametrize("clock", ["lockstep", "wallclock"])
 def test_a_stop_request_cancels_the_episode_at_the_next_step(controller, clock):
     from shared.agent_episode import AgentPorts, EpisodePlan, run_remote_episode
