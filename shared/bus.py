@@ -204,9 +204,9 @@ class Bus:
         """Subscribe keeping only the newest message (control inputs)."""
         return Subscription(self, topic.model, self.key(topic), LatestChannel())
 
-    def fifo(self, topic: Topic[M]) -> Subscription[M]:
-        """Subscribe keeping every message in order."""
-        return Subscription(self, topic.model, self.key(topic), FifoChannel())
+    def fifo(self, topic: Topic[M], limit: int | None = None) -> Subscription[M]:
+        """Subscribe keeping every message in order (with ``limit``, the newest ``limit`` of them)."""
+        return Subscription(self, topic.model, self.key(topic), FifoChannel(limit))
 
     def subscribe_raw(self, key_expr: str, channel: Channel) -> zenoh.Subscriber:
         """Hand every sample matching ``key_expr`` to ``channel`` as :data:`Raw` tuples."""

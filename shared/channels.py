@@ -43,16 +43,16 @@ class LatestChannel(Generic[T]):
 
 
 class FifoChannel(Generic[T]):
-    """Every item in arrival order (unbounded; the consumer is expected to keep up).
+    """Every item in arrival order; unbounded, or the newest ``limit`` (the oldest are dropped).
 
     Built on a condition variable rather than ``queue.SimpleQueue``: in CPython 3.11 a signal that
     interrupts ``SimpleQueue.get(timeout=...)`` just before its deadline makes it wait forever
     (a negative remaining timeout means "block"), which would hang a service's main thread on SIGTERM.
     """
 
-    def __init__(self) -> None:
+    def __init__(self, limit: int | None = None) -> None:
         self._cond = threading.Condition()
-        self._items: collections.deque[T] = collections.deque()
+        self._items: collections.deque[T] = collections.deque(maxlen=limit)
         self.received = 0
 
     def put(self, item: T) -> None:

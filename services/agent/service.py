@@ -36,6 +36,8 @@ from shared.trigger.policies import TriggerPolicy
 
 log = logging.getLogger(__name__)
 
+POSE_QUEUE = 1024  # lockstep: tip poses kept unread; a step reads its own within milliseconds of its arrival
+
 
 class AgentSettings(SingleWorkerSettings):
     """Settings of the agent service (env prefix ETDEEPC_AGENT_)."""
@@ -77,8 +79,9 @@ class Agent:
         self.settings, self.bus, self.stop = settings, bus, stop
         self.policy = SwitchablePolicy(policy or checked_start(settings))
         # lockstep waits for the pose of each step: in a latest-value channel a pose of another episode
-        # (a replay) arriving just after it would replace it before it is read, and the step would time out
-        tips: Subscription = bus.fifo(TIP) if settings.clock == "lockstep" else bus.latest(TIP)
+        # (a replay) arriving just after it would replace it before it is read, and the step would time out.
+        # Bounded, so that poses nobody reads between episodes cannot pile up.
+        tips: Subscription = bus.fifo(TIP, POSE_QUEUE) if settings.clock == "lockstep" else bus.latest(TIP)
         commands, decisions = bus.publisher(COMMAND), bus.publisher(DECISION)
         reset = bus.client(RESET, settings.pose_timeout_s)
         self.solver = bus.client(SOLVE, settings.solve_deadline_s)
@@ -99,9 +102,7 @@ class Agent:
                            rho=s.rho if request.rho is None else request.rho, clock=s.clock, rate_hz=s.rate_hz,
                            settle_s=s.settle_s, pose_timeout_s=s.pose_timeout_s)
         policy = parse_policy(request.policy) if request.policy is not None else None
-        reference = check_spec(plan.reference, ArmParams(), plan.steps)
-        if not math.isfinite(plan.rho * len(reference)):  # the return, -sum(3.33 e^2 + rho delta_t), would overflow
-            raise InputError("rho", f"{plan.rho:g} is too large for an episode of {len(reference)} steps")
+        check_rho(plan.rho, len(check_spec(plan.reference, ArmParams(), plan.steps)))
         if policy is not None:
             self.policy.set(policy)
         episode, self.next_episode = self.next_episode, self.next_episode + 1
@@ -168,10 +169,16 @@ class Agent:
 
 def checked_start(settings: AgentSettings) -> TriggerPolicy:
     """The start-up policy, once it and the default reference are known to be good (else an
-    :class:`InputError` naming ``policy`` or ``reference``)."""
+    :class:`InputError` naming ``policy``, ``reference`` or ``rho``)."""
     policy = parse_policy(settings.policy)
-    check_spec(settings.reference, ArmParams(), settings.steps)
+    check_rho(settings.rho, len(check_spec(settings.reference, ArmParams(), settings.steps)))
     return policy
+
+
+def check_rho(rho: float, steps: int) -> None:
+    """Refuse a ``rho`` whose return, -sum(3.33 ||e||^2 + rho delta_t) over ``steps``, would overflow."""
+    if not math.isfinite(rho * steps):
+        raise InputError("rho", f"{rho:g} is too large for an episode of {steps} steps")
 
 
 def run(settings: AgentSettings, stop: threading.Event) -> int:

@@ -54,8 +54,8 @@ class PlantSettings(SingleWorkerSettings):
     baud_rate: int = Field(1_000_000, gt=0, description="serial speed of the Arduino firmware (arm = serial)")
     clock: Literal["lockstep", "wallclock"] = Field(
         "lockstep", description="answer every command in order, or the newest one and stream the state on a clock")
-    rate_hz: float = Field(4.0, gt=0, description="wall clock: sample the held command again after a period "
-                                                  "of this rate without a published state, Hz")
+    rate_hz: float = Field(4.0, gt=0, description="wall clock: sample the held command again 1.5 periods of "
+                                                  "this rate after an answer or a reset, then once a period, Hz")
     seed: int = Field(0, ge=0, description="measurement-noise seed until the first reset")
     effects: NonIdealEffects = Field(NonIdealEffects(), description="opt-in non-ideal effects of the twin")
 
@@ -152,23 +152,23 @@ def run(settings: PlantSettings, stop: threading.Event) -> int:
         declare_ready(bus, settings)
         log.info("plant (%s, %s) ready on %s", settings.arm, settings.clock, bus.key(COMMAND))
         try:
-            hold_after_s = None if settings.clock == "lockstep" else 1.0 / settings.rate_hz
-            _serve_commands(plant, commands, bus, hold_after_s, stop)
+            period_s = None if settings.clock == "lockstep" else 1.0 / settings.rate_hz
+            _serve_commands(plant, commands, bus, period_s, stop)
         finally:
             stop.set()
             reset_thread.join()  # no thread of ours outlives the session
     return 0
 
 
-def _serve_commands(plant: TwinPlant, commands: Subscription[ArmCommand], bus: Bus, hold_after_s: float | None,
+def _serve_commands(plant: TwinPlant, commands: Subscription[ArmCommand], bus: Bus, period_s: float | None,
                     stop: threading.Event) -> None:
-    """Apply commands as they come; with ``hold_after_s`` (the period), sample the held command again
+    """Apply commands as they come; with ``period_s`` (the wall-clock period), sample the held command again
     whenever nothing has been published for a while (:meth:`TwinPlant.hold_due`)."""
     while not stop.is_set():
-        due = None if hold_after_s is None else plant.hold_due(hold_after_s)
+        due = None if period_s is None else plant.hold_due(period_s)
         wait = POLL_S if due is None else min(POLL_S, max(0.0, due - plant.time()))
         command = commands.recv(wait)
         if command is not None:
             plant.apply(command, bus)
         elif due is not None and plant.time() >= due:
-            plant.hold(hold_after_s)  # checks the time again: a reset may have published meanwhile
+            plant.hold(period_s)  # checks the time again: a reset may have published meanwhile

@@ -8,6 +8,7 @@ observations it was trained on. SB3's loader ignores the extra entry.
 from __future__ import annotations
 
 import json
+import math
 import zipfile
 from collections.abc import Callable
 from pathlib import Path
@@ -83,21 +84,40 @@ def load_model(path: Path):
 def _check_normalisation(path: Path, meta: dict[str, Any], obs) -> None:
     """A policy file's environment settings, scales and observation box must agree: a network trained on
     scaled observations (a box of +-clip) must not be fed raw mm (a box of +-1000 mm), nor the reverse."""
-    from shared.rl.config import NormalisationConfig
     from shared.rl.env import RAW_BOUND_MM
 
-    env = meta.get("env")
-    if not isinstance(env, dict):
+    if meta.get("env") is None:
         return  # no environment settings recorded: nothing to compare the scales with
-    norm = env.get("normalisation") or {}
-    normalised = bool(norm.get("enabled", False))
+    try:
+        normalised, clip = normalisation_of(meta)
+    except InputError as exc:
+        raise InputError(str(path), f"inconsistent policy file: {exc}") from None
     if normalised != (meta.get("scales") is not None):
         raise InputError(str(path), f"inconsistent policy file: normalisation is {'on' if normalised else 'off'} "
                                     f"but it {'has no' if normalised else 'has'} observation scales")
-    bound = float(norm.get("clip", NormalisationConfig().clip)) if normalised else RAW_BOUND_MM
+    bound = clip if normalised else RAW_BOUND_MM
     if not (np.allclose(obs.high, bound) and np.allclose(obs.low, -bound)):
         raise InputError(str(path), f"inconsistent policy file: observation box {obs} for "
                                     f"{'normalised (+-clip)' if normalised else 'raw (+-1000 mm)'} observations")
+
+
+def normalisation_of(meta: dict[str, Any]) -> tuple[bool, float]:
+    """(enabled, clip) of the normalisation in a policy file's environment settings (off, the default clip,
+    when none are recorded); :class:`InputError` naming ``env`` or ``normalisation`` for a malformed block."""
+    from shared.rl.config import NormalisationConfig
+
+    env = meta.get("env") or {}
+    if not isinstance(env, dict):
+        raise InputError("env", f"malformed environment settings {env!r}")
+    norm = env.get("normalisation") or {}
+    if not isinstance(norm, dict):
+        raise InputError("normalisation", f"malformed settings {norm!r}")
+    enabled, clip = norm.get("enabled", False), norm.get("clip", NormalisationConfig().clip)
+    if not (isinstance(enabled, bool) and isinstance(clip, int | float) and not isinstance(clip, bool)
+            and math.isfinite(clip) and clip > 0):
+        raise InputError("normalisation", f"malformed settings {norm!r} (enabled: true or false; "
+                                          "clip: a finite number > 0)")
+    return enabled, float(clip)
 
 
 def scales_of(meta: dict[str, Any]) -> Scales | None:
@@ -217,8 +237,7 @@ def learned(model, meta: dict[str, Any], name: str) -> LearnedPolicy:
     PPO and DQN act greedily; A2C samples softmax(logits / T) with the ``eval_temperature`` stored
     in the policy file (0.5, as the reference's A2C test), reseeded with every episode's seed.
     """
-    clip = float(meta.get("env", {}).get("normalisation", {}).get("clip", 10.0))
-    actor = NetworkActor(model, scales_of(meta), clip, meta.get("eval_temperature"))
+    actor = NetworkActor(model, scales_of(meta), normalisation_of(meta)[1], meta.get("eval_temperature"))
     return LearnedPolicy(actor.act, name=name, reseed=actor.reseed)
 
 

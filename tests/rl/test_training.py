@@ -157,7 +157,13 @@ def test_policy_files_whose_normalisation_disagrees_with_their_network_are_named
     cases = {"raw_with_scales": (lambda meta: meta | {"scales": scales}, "has observation scales"),
              "normalised_no_scales": (lambda meta: normalised(meta, False), "has no observation scales"),
              "normalised_raw_box": (lambda meta: normalised(meta, True), "observation box"),
-             "not_an_object": (lambda meta: [meta], "no JSON object")}
+             "not_an_object": (lambda meta: [meta], "no JSON object"),
+             # malformed blocks are input errors, not an AttributeError or ValueError from reading them
+             "env_not_an_object": (lambda meta: meta | {"env": "raw"}, "malformed environment settings"),
+             "normalisation_not_an_object": (lambda meta: meta | {"env": meta["env"] | {"normalisation": "on"}},
+                                             "normalisation: malformed settings 'on'"),
+             "clip_not_a_number": (lambda meta: normalised(meta, True) | {"env": meta["env"] | {
+                 "normalisation": meta["env"]["normalisation"] | {"clip": "x"}}}, "malformed settings")}
     for name, (edit, needle) in cases.items():
         damaged = _with_meta(committed, tmp_path / f"{name}.zip", edit)
         with pytest.raises(InputError, match=needle) as info:

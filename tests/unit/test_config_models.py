@@ -70,3 +70,11 @@ def test_agent_refuses_a_settle_time_beyond_the_wall_clock_period_at_start(capsy
     assert "invalid settings" in err and "settle_s" in err
     assert AgentSettings(clock="wallclock", settle_s=0.2).settle_s == 0.2
     assert AgentSettings(clock="lockstep", settle_s=0.3).settle_s == 0.3  # unused in lockstep
+
+
+def test_agent_refuses_a_rho_whose_return_would_overflow_at_start() -> None:
+    from services.agent.service import checked_start
+
+    with pytest.raises(InputError) as info:
+        checked_start(AgentSettings(rho=1e308))
+    assert info.value.field == "rho"

@@ -277,6 +277,10 @@ def test_fifo_channel_keeps_order():
     for value in range(3):
         channel.put(value)
     assert [channel.get(0), channel.get(0), channel.get(0), channel.get(0)] == [0, 1, 2, None]
+    bounded: FifoChannel[int] = FifoChannel(limit=2)
+    for value in range(5):
+        bounded.put(value)
+    assert (bounded.received, [bounded.get(0), bounded.get(0), bounded.get(0)]) == (5, [3, 4, None])
 
 
 def test_a_policy_set_while_an_offer_is_checked_wins(tmp_path):
