@@ -3,7 +3,7 @@
 The callback side (``put``) never blocks, so a Zenoh callback only hands the sample over; the
 service side (``get``) waits with a timeout, so a service loop can notice a stop request.
 :class:`LatestChannel` keeps only the newest item (control inputs), :class:`FifoChannel` keeps
-all of them in order (recorder, lockstep commands).
+all of them in order, or the newest ``limit`` (recorder, lockstep commands and poses).
 """
 
 from __future__ import annotations
