@@ -16,6 +16,8 @@ from collections.abc import Callable
 from dataclasses import dataclass, replace
 from typing import Literal
 
+import numpy as np
+
 from shared.arm.params import ArmParams
 from shared.deepc.config import DeePCConfig
 from shared.episode import EpisodeLog, run_episode
@@ -60,16 +62,19 @@ class AgentPorts:
 
 
 def run_remote_episode(ports: AgentPorts, policy: TriggerPolicy, plan: EpisodePlan, episode: int,
-                       config: DeePCConfig | None = None,
-                       stop: threading.Event | None = None) -> tuple[EpisodeSummary, EpisodeLog]:
+                       config: DeePCConfig | None = None, stop: threading.Event | None = None,
+                       reference: np.ndarray | None = None) -> tuple[EpisodeSummary, EpisodeLog]:
     """Run one episode over the bus; returns the summary message and the per-step log.
+
+    ``reference`` (steps, 3) mm is ``plan.reference`` already built and checked (else it is built here).
 
     Raises :class:`shared.remote_plant.EpisodeCancelledError` at the next step once ``stop`` is set,
     :class:`NonFiniteMetricsError` when a metric of the finished episode is not finite.
     """
     config = config or DeePCConfig()
     params = ArmParams()
-    reference = by_name(plan.reference, params, plan.steps)
+    if reference is None:
+        reference = by_name(plan.reference, params, plan.steps)
     loop = EventTriggeredLoop(RemoteSolve(ports.solve, config.horizon, params.actuator.max_abs_steps), config)
     decided: list[tuple[int, StepOutcome]] = []  # the step whose command goes out next
 

@@ -102,7 +102,8 @@ class Agent:
                            rho=s.rho if request.rho is None else request.rho, clock=s.clock, rate_hz=s.rate_hz,
                            settle_s=s.settle_s, pose_timeout_s=s.pose_timeout_s)
         policy = parse_policy(request.policy) if request.policy is not None else None
-        check_rho(plan.rho, len(check_spec(plan.reference, ArmParams(), plan.steps)))
+        reference = check_spec(plan.reference, ArmParams(), plan.steps)
+        check_rho(plan.rho, len(reference))
         if policy is not None:
             self.policy.set(policy)
         episode, self.next_episode = self.next_episode, self.next_episode + 1
@@ -113,7 +114,7 @@ class Agent:
             settle_heap()  # what the last episode and a newly loaded policy left, before the first step
         log.info("episode %d: %s on %s, %d steps, seed %s", episode, self.policy.name, plan.reference,
                  plan.steps, plan.seed)
-        summary, _ = run_remote_episode(self.ports, self.policy, plan, episode, self.config, self.stop)
+        summary, _ = run_remote_episode(self.ports, self.policy, plan, episode, self.config, self.stop, reference)
         self.summaries.put(summary)
         log.info("episode %d: RMSE %.4f mm, trigger rate %.3f, %d solve failures, %.2f s", episode,
                  summary.rmse_mm, summary.trigger_rate, summary.solve_failures, summary.wall_time_s)
