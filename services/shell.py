@@ -37,7 +37,7 @@ class ServiceSettings(BaseSettings, BusConfig):
     """Bus options plus logging; each service extends it with its own fields and env prefix."""
 
     model_config = SettingsConfigDict(cli_kebab_case=True, cli_implicit_flags=True, cli_hide_none_type=True,
-                                      cli_avoid_json=True, extra="forbid")
+                                      cli_avoid_json=True, env_nested_delimiter="__", extra="forbid")
 
     log_level: Literal["DEBUG", "INFO", "WARNING", "ERROR"] = Field("INFO", description="logging level")
     cpu_latency_us: int | None = Field(None, ge=0, description=CPU_LATENCY_HELP)

@@ -78,3 +78,11 @@ def test_agent_refuses_a_rho_whose_return_would_overflow_at_start() -> None:
     with pytest.raises(InputError) as info:
         checked_start(AgentSettings(rho=1e308))
     assert info.value.field == "rho"
+
+
+def test_one_field_of_a_settings_group_can_come_from_its_own_environment_variable(monkeypatch) -> None:
+    monkeypatch.setenv("ETDEEPC_PLANT_EFFECTS__LATENCY_SAMPLES", "2")
+    assert PlantSettings().effects.latency_samples == 2
+    monkeypatch.setenv("ETDEEPC_PLANT_EFFECTS__LATENCY_SAMPLES", "-1")
+    with pytest.raises(ValidationError, match="latency_samples"):
+        PlantSettings()
