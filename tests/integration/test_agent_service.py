@@ -41,52 +41,13 @@ def test_without_a_solver_the_agent_holds_and_says_why(loop_without_solver, bus:
     assert [d.reason for d in got] == ["empty"] * 6
 
 
-def test_a_late_solve_keeps_the_buffer(services, bus: Bus, bus_config, controller):
+def episode_with_solver(services, bus: Bus, bus_config, controller, serve, steps: int, **agent_fields):
+    """Plant, mocap and agent as services, and a solver on the router that answers through
+    ``serve(count, request, reply)``; returns the summary of a ``steps``-step episode and its decisions."""
     services(run_plant, settings_for(PlantSettings, bus_config), "plant")
     services(run_mocap, settings_for(MocapSettings, bus_config), "mocap")
-    services(run_agent, settings_for(AgentSettings, bus_config, solve_deadline_s=0.25), "agent")
-    server = bus.serve(SOLVE)  # a real queryable on the router, answering the third request too late
-    stop = threading.Event()
-    late: list[threading.Timer] = []
-
-    def solver() -> None:
-        count = 0
-        while not stop.is_set():
-            request = server.next(0.1)
-            if request is None:
-                continue
-            count += 1
-            reply = answer(controller.solver, request.message, "test-solver")
-            if count == 3:
-                late.append(threading.Timer(0.6, request.reply, (reply,)))
-                late[-1].start()
-            else:
-                request.reply(reply)
-
-    worker = threading.Thread(target=solver, daemon=True)
-    worker.start()
-    bus.wait_alive(["plant", "mocap", "agent"], 30)
-    decisions = bus.fifo(DECISION)
-    try:
-        summary = bus.client(RUN, 60).call(EpisodeRequest(steps=5))
-    finally:
-        stop.set()
-        worker.join(5)
-        for timer in late:
-            timer.join(5)  # the late answer goes out while the session is still open
-    got = [decisions.recv(5) for _ in range(5)]
-    assert [d.solve_error is None for d in got] == [True, True, False, True, True]
-    assert "no reply within 0.25 s" in got[2].solve_error
-    assert got[2].buffer_left == got[1].buffer_left - 1  # the buffered input was used
-    assert got[3].reason == "failed"  # the supervisor forces the next solve
-    assert summary.solve_failures == 1
-
-
-def test_a_plan_beyond_the_actuator_range_keeps_the_buffer(services, bus: Bus, bus_config, controller):
-    services(run_plant, settings_for(PlantSettings, bus_config), "plant")
-    services(run_mocap, settings_for(MocapSettings, bus_config), "mocap")
-    services(run_agent, settings_for(AgentSettings, bus_config, pose_timeout_s=2.0), "agent")
-    server = bus.serve(SOLVE)  # a replica whose second plan is well formed but out of the actuator's reach
+    services(run_agent, settings_for(AgentSettings, bus_config, **agent_fields), "agent")
+    server = bus.serve(SOLVE)
     stop = threading.Event()
 
     def solver() -> None:
@@ -95,21 +56,50 @@ def test_a_plan_beyond_the_actuator_range_keeps_the_buffer(services, bus: Bus, b
             if (request := server.next(0.1)) is None:
                 continue
             count += 1
-            reply = answer(controller.solver, request.message, "rogue")
-            if count == 2:
-                reply = reply.model_copy(update={"u_steps": [(1e6, 0.0, 0.0)] * len(reply.u_steps)})
-            request.reply(reply)
+            serve(count, request, answer(controller.solver, request.message, "test-solver"))
 
     worker = threading.Thread(target=solver, daemon=True)
     worker.start()
     bus.wait_alive(["plant", "mocap", "agent"], 30)
     decisions = bus.fifo(DECISION)
     try:
-        summary = bus.client(RUN, 60).call(EpisodeRequest(steps=4))  # before: the plant refused u_t, no pose came
+        summary = bus.client(RUN, 60).call(EpisodeRequest(steps=steps))
     finally:
         stop.set()
         worker.join(5)
-    got = [decisions.recv(5) for _ in range(4)]
+    return summary, [decisions.recv(5) for _ in range(steps)]
+
+
+def test_a_late_solve_keeps_the_buffer(services, bus: Bus, bus_config, controller):
+    late: list[threading.Timer] = []
+
+    def serve(count, request, reply) -> None:  # the third request is answered too late
+        if count == 3:
+            late.append(threading.Timer(0.6, request.reply, (reply,)))
+            late[-1].start()
+        else:
+            request.reply(reply)
+
+    try:
+        summary, got = episode_with_solver(services, bus, bus_config, controller, serve, 5, solve_deadline_s=0.25)
+    finally:
+        for timer in late:
+            timer.join(5)  # the late answer goes out while the session is still open
+    assert [d.solve_error is None for d in got] == [True, True, False, True, True]
+    assert "no reply within 0.25 s" in got[2].solve_error
+    assert got[2].buffer_left == got[1].buffer_left - 1  # the buffered input was used
+    assert got[3].reason == "failed"  # the supervisor forces the next solve
+    assert summary.solve_failures == 1
+
+
+def test_a_plan_beyond_the_actuator_range_keeps_the_buffer(services, bus: Bus, bus_config, controller):
+    def serve(count, request, reply) -> None:  # the second plan is well formed but out of the actuator's reach
+        if count == 2:
+            reply = reply.model_copy(update={"u_steps": [(1e6, 0.0, 0.0)] * len(reply.u_steps)})
+        request.reply(reply)
+
+    # before: the plant refused u_t, no pose came and the episode failed
+    summary, got = episode_with_solver(services, bus, bus_config, controller, serve, 4, pose_timeout_s=2.0)
     assert "outside the actuator range" in got[1].solve_error and got[1].buffer_left == got[0].buffer_left - 1
     assert all(max(map(abs, d.motor_steps)) <= 3200 for d in got)
     assert summary.steps == 4 and summary.solve_failures == 1
