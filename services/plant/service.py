@@ -64,7 +64,7 @@ class TwinPlant:
     """The twin and its bookkeeping, shared by the reset thread and the command loop."""
 
     def __init__(self, settings: PlantSettings, states: Publisher[ArmState],
-                 clock: Callable[[], float] = time.monotonic) -> None:
+                 now: Callable[[], float] = time.monotonic) -> None:
         self.arm = SimArm(ArmParams(), settings.effects, seed=settings.seed)
         self.clock = settings.clock
         self.states = states
@@ -72,7 +72,7 @@ class TwinPlant:
         self.episode: int | None = None  # of the last reset; None until the first
         self.applied = np.zeros(3)
         self.last_step = -1
-        self.time = clock
+        self.now = now  # the time source, s
         self.published_at: float | None = None  # time of the last state; None before any
         self.held = False  # the last state was a held sample, not an answer or a reset
         self.ignored = 0
@@ -118,12 +118,12 @@ class TwinPlant:
         step applied), once :meth:`hold_due`; nothing before the first command or reset."""
         with self.lock:
             due = self.hold_due(period_s)
-            if due is not None and self.time() >= due:
+            if due is not None and self.now() >= due:
                 self._publish(self._state(self.last_step, self.arm.step(self.applied)), held=True)
 
     def _publish(self, state: ArmState, held: bool) -> None:
         """Send ``state`` (under the lock: states leave in the order they were measured)."""
-        self.published_at, self.held = self.time(), held
+        self.published_at, self.held = self.now(), held
         self.states.put(state)
 
     def _ignore(self, command: ArmCommand) -> None:
@@ -166,9 +166,9 @@ def _serve_commands(plant: TwinPlant, commands: Subscription[ArmCommand], bus: B
     whenever nothing has been published for a while (:meth:`TwinPlant.hold_due`)."""
     while not stop.is_set():
         due = None if period_s is None else plant.hold_due(period_s)
-        wait = POLL_S if due is None else min(POLL_S, max(0.0, due - plant.time()))
+        wait = POLL_S if due is None else min(POLL_S, max(0.0, due - plant.now()))
         command = commands.recv(wait)
         if command is not None:
             plant.apply(command, bus)
-        elif due is not None and plant.time() >= due:
+        elif due is not None and plant.now() >= due:
             plant.hold(period_s)  # checks the time again: a reset may have published meanwhile

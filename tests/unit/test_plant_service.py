@@ -59,7 +59,7 @@ def test_a_held_sample_waits_half_a_period_more_after_an_answer() -> None:
     effects, e.g. the latency line, by one sample more); once holding, one sample a period."""
     now = [0.0]
     out = Outbox()
-    plant = TwinPlant(PlantSettings(clock="wallclock"), out, clock=lambda: now[0])
+    plant = TwinPlant(PlantSettings(clock="wallclock"), out, now=lambda: now[0])
     plant.reset(Reset(episode=2, seed=0))
     assert plant.apply(command(2, 0), bus=None)
     now[0] = 0.26  # the next command of a 4 Hz agent is 10 ms late
