@@ -13,6 +13,7 @@ import logging
 import signal
 import subprocess
 import sys
+from collections.abc import Iterator
 from pathlib import Path
 
 from shared.errors import EtdeepcError
@@ -44,6 +45,17 @@ def sigterm_as_interrupt(_signum: int, _frame: object) -> None:
     recorder's finishing of its file)."""
     if not _stopping:
         raise KeyboardInterrupt
+
+
+@contextlib.contextmanager
+def sigterm_interrupts() -> Iterator[None]:
+    """Inside the block SIGTERM is :func:`sigterm_as_interrupt`, so it unwinds like Ctrl-C (and stops
+    the children on its way out); the previous handler is back afterwards."""
+    previous = signal.signal(signal.SIGTERM, sigterm_as_interrupt)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
 
 
 class ChildExitedError(EtdeepcError):

@@ -15,7 +15,6 @@ import json
 import logging
 import math
 import multiprocessing
-import signal
 import sys
 from concurrent.futures import Future, ProcessPoolExecutor, as_completed
 from pathlib import Path
@@ -23,7 +22,7 @@ from pathlib import Path
 from tqdm import tqdm
 
 from services.cli.options import output_dir, parse_seeds
-from services.cli.processes import sigterm_as_interrupt
+from services.cli.processes import sigterm_interrupts
 from services.cli.train import add_train_options, check_rho
 from shared.errors import EtdeepcError, InputError
 from shared.provenance import provenance
@@ -172,11 +171,8 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     done = check_cells(sweep, out)
     log.info("%d of %d cells already done as asked", done, len(sweep.algos) * len(sweep.rhos) * len(sweep.seeds))
     out.mkdir(parents=True, exist_ok=True)
-    previous = signal.signal(signal.SIGTERM, sigterm_as_interrupt)  # stops the workers too, as Ctrl-C does
-    try:
+    with sigterm_interrupts():  # stops the workers too, as Ctrl-C does
         results, periodic_clarabel, failures = _run_pool(sweep, out, clarabel_seeds, args.jobs)
-    finally:
-        signal.signal(signal.SIGTERM, previous)
     if failures:
         raise EtdeepcError(f"{len(failures)} task(s) failed: {', '.join(failures)}; the finished cells are kept "
                            f"and no table was written (rerun to retry them)")

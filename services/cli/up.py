@@ -15,7 +15,6 @@ import argparse
 import importlib.util
 import json
 import logging
-import signal
 import threading
 import time
 from datetime import UTC, datetime
@@ -34,7 +33,7 @@ from services.cli.options import (
     positive_int,
     seed_arg,
 )
-from services.cli.processes import ProcessGroup, sigterm_as_interrupt
+from services.cli.processes import ProcessGroup, sigterm_interrupts
 from shared.bus import Bus, open_router
 from shared.errors import EtdeepcError, InputError
 from shared.messages import EpisodeRequest, EpisodeSummary
@@ -183,11 +182,8 @@ def _report(args: argparse.Namespace, summary: EpisodeSummary, run_dir: Path, ex
 
 def cmd_up(args: argparse.Namespace) -> int:
     """Run the distributed system once (see the module docstring)."""
-    previous = signal.signal(signal.SIGTERM, sigterm_as_interrupt)  # unwinds through the group, which stops all
-    try:
+    with sigterm_interrupts():  # unwinds through the group, which stops all
         record = run_up(args)
-    finally:
-        signal.signal(signal.SIGTERM, previous)
     for key in REPORTED:
         log.info("%-16s %s", key, record[key])
     if args.json:
