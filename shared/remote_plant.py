@@ -95,6 +95,15 @@ class LockstepLink:
         """Nothing to release."""
 
 
+def settle_time(settle_s: float | None, rate_hz: float) -> float:
+    """The wait (s) between a command and its pose on a ``rate_hz`` clock: ``settle_s``, or by default
+    min(0.1 s, half the period); :class:`InputError` unless it lies within the control period."""
+    settle_s = min(0.1, 0.5 / rate_hz) if settle_s is None else settle_s
+    if not 0.0 <= settle_s < 1.0 / rate_hz:
+        raise InputError("settle_s", f"{settle_s:g} s must lie in [0, {1.0 / rate_hz:g}) s, the control period")
+    return settle_s
+
+
 class WallClockLink:
     """Plant protocol on a wall clock, as the hardware host loop: send u_t, wait ``settle_s``, read the
     newest pose, then wait for the next tick of the control clock (``rate_hz``).
@@ -112,9 +121,7 @@ class WallClockLink:
     def __init__(self, ports: PlantPorts, episode: int, rate_hz: float, pose_timeout_s: float,
                  settle_s: float | None = None, clock: Callable[[], float] = time.monotonic,
                  sleep: Callable[[float], None] = time.sleep, stop: threading.Event | None = None) -> None:
-        settle_s = min(0.1, 0.5 / rate_hz) if settle_s is None else settle_s
-        if not 0.0 <= settle_s < 1.0 / rate_hz:
-            raise InputError("settle_s", f"must lie in [0, {1.0 / rate_hz:g}) s, the control period")
+        settle_s = settle_time(settle_s, rate_hz)
         self.ports, self.episode, self.pose_timeout_s = ports, episode, pose_timeout_s
         self.period_s, self.settle_s = 1.0 / rate_hz, settle_s
         self.clock, self.sleep, self.stop = clock, sleep, stop

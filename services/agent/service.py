@@ -30,7 +30,7 @@ from shared.messages import MAX_EPISODE_STEPS, EpisodeRequest, EpisodeSummary, P
 from shared.policy_spec import parse_policy
 from shared.policy_swap import SwitchablePolicy
 from shared.references import check_spec
-from shared.remote_plant import EpisodeCancelledError, PlantPorts, PlantTimeoutError
+from shared.remote_plant import EpisodeCancelledError, PlantPorts, PlantTimeoutError, settle_time
 from shared.topics import COMMAND, DECISION, EPISODE, POLICY, POLICY_STATUS, RESET, RUN, SOLVE, TIP
 from shared.trigger.policies import TriggerPolicy
 
@@ -65,9 +65,11 @@ class AgentSettings(SingleWorkerSettings):
     @model_validator(mode="after")
     def _settle_within_the_period(self) -> AgentSettings:
         """On a wall clock the pose is read within the control period (else every episode would fail)."""
-        if self.clock == "wallclock" and self.settle_s is not None and self.settle_s >= 1.0 / self.rate_hz:
-            raise ValueError(f"settle_s: {self.settle_s:g} s must be shorter than the control period "
-                             f"{1.0 / self.rate_hz:g} s (rate_hz {self.rate_hz:g})")
+        if self.clock == "wallclock":
+            try:
+                settle_time(self.settle_s, self.rate_hz)
+            except InputError as exc:
+                raise ValueError(str(exc)) from None
         return self
 
 
