@@ -107,8 +107,16 @@ def make_model(env, hyper: _Hyper, seed: int, verbose: int = 0) -> BaseAlgorithm
     logger would make an empty temporary directory at every ``learn()``.
     """
     model = _build(env, hyper, seed, verbose)
-    model.set_logger(Logger(folder=None, output_formats=[HumanOutputFormat(sys.stdout)] if verbose else []))
+    model.set_logger(quiet_logger(verbose))
     return model
+
+
+def quiet_logger(verbose: int = 0) -> Logger:
+    """An SB3 logger that writes to standard output when ``verbose`` and makes no directory.
+
+    Set it on a loaded model before training it further (``model.set_logger(quiet_logger())``).
+    """
+    return Logger(folder=None, output_formats=[HumanOutputFormat(sys.stdout)] if verbose else [])
 
 
 def _build(env, hyper: _Hyper, seed: int, verbose: int) -> BaseAlgorithm:

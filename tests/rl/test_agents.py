@@ -9,7 +9,7 @@ from stable_baselines3 import A2C, DQN, PPO
 from stable_baselines3.common.base_class import BaseAlgorithm
 
 from shared.errors import InputError
-from shared.rl.agents import hyperparameters, make_model
+from shared.rl.agents import hyperparameters, make_model, quiet_logger
 from shared.rl.env import SoftArmTriggerEnv
 from shared.rl.split_rate import SplitRateA2C, SplitRatePPO
 
@@ -33,6 +33,7 @@ def test_actor_and_critic_rates_survive_learn_and_save_load(env, tmp_path, algo,
     model.save(tmp_path / "model.zip")
     loaded = cls.load(tmp_path / "model.zip", env=env, device="cpu")
     assert rates(loaded) == {"actor": 1e-3, "critic": 1e-2}
+    loaded.set_logger(quiet_logger())
     loaded.learn(200, reset_num_timesteps=False)
     assert rates(loaded) == {"actor": 1e-3, "critic": 1e-2}
 
