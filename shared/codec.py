@@ -12,6 +12,9 @@ from shared.messages import ErrorReply, Message
 
 M = TypeVar("M", bound=Message)
 JSON = "application/json"
+MAX_PAYLOAD_BYTES = 1 << 20
+"""Largest payload decoded (1 MiB). The largest legitimate message, a solve request or reply, is a few
+kB (N = 25 rows); validating a 17 MB request would take ~350 MB, much of it kept by the allocator."""
 
 
 class MessageError(EtdeepcError):
@@ -62,6 +65,9 @@ def decode(model: type[M], payload: bytes, key: str, encoding: str | None = None
         encoding: the sample's encoding; a different model name in it is a wrong-typed payload.
         strict: no type coercion (e.g. no number given as a string): only what the model's JSON schema describes.
     """
+    if len(payload) > MAX_PAYLOAD_BYTES:
+        raise MessageError(key, model.__name__,
+                           f"payload of {len(payload)} bytes exceeds the {MAX_PAYLOAD_BYTES} allowed")
     if encoding and ";" in encoding:
         sent = encoding.split(";", 1)[1]
         if sent and sent != model.__name__:

@@ -184,6 +184,15 @@ def test_decode_names_the_problem() -> None:
         decode(m.ArmCommand, b'{"step": 1, "motor_steps": [1, 2]}', "softarm/arm0/plant/command")
 
 
+def test_decode_refuses_an_oversized_payload_before_parsing_it() -> None:
+    from shared.codec import MAX_PAYLOAD_BYTES, decode
+
+    padded = b'{"step": 1, "motor_steps": [1, 2, 3]}'.ljust(MAX_PAYLOAD_BYTES, b" ")
+    assert decode(m.ArmCommand, padded, "softarm/arm0/plant/command").step == 1
+    with pytest.raises(MessageError, match=f"{MAX_PAYLOAD_BYTES + 1} bytes exceeds"):
+        decode(m.ArmCommand, padded + b" ", "softarm/arm0/plant/command")
+
+
 def test_liveliness_readiness(bus: Bus, bus_config) -> None:
     with pytest.raises(TimeoutError, match="plant"):
         bus.wait_alive(["plant"], 0.3)
