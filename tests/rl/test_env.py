@@ -226,3 +226,38 @@ def test_episode_stats_rmse_so_far_is_over_the_steps_taken(controller) -> None:
         errors.append(env.loop.error.copy())
     squares = [float(e @ e) for e in errors]
     assert env.episode_stats()["rmse_mm"] == math.sqrt(sum(squares) / len(squares))  # summed in step order, exactly
+
+
+def test_the_tracking_term_uses_the_configured_weight(controller) -> None:
+    weight, rho = 6.66, 0.7
+    env = SoftArmTriggerEnv({"rho": rho, "weight": weight, "episode_steps": 30}, controller=controller)
+    rewards, infos, observations = rollout(env, lambda o: 0, seed=0)
+    for reward, info, obs in zip(rewards, infos, observations[1:], strict=True):
+        e = obs[:3].astype(float)
+        assert reward == pytest.approx(-(weight * float(e @ e) + rho * info["solved"]), rel=1e-5, abs=1e-4)
+
+
+@pytest.mark.parametrize("effects", [NonIdealEffects(), NonIdealEffects(lag_time_constant_s=0.1, backlash_steps=12.0)])
+def test_scaled_errors_and_costs_are_unit_sized_in_the_calibration_episode(controller, effects) -> None:
+    """Periodic DeePC on the calibration circle, in the episode's own domain, is what the scales measure:
+    there e / sigma_e and de / sigma_de have unit RMS per component, and the scaled stage cost a unit mean."""
+    from shared.arm.twin import SimArm
+    from shared.episode import run_episode
+    from shared.rl.curriculum import calibration_reference
+    from shared.rl.normalisation import CALIBRATION_SEED
+    from shared.trigger.policies import PeriodicPolicy
+
+    env = SoftArmTriggerEnv({"rho": 0.5, "normalisation": {"enabled": True}}, controller=controller)
+    reference = calibration_reference(env.params, 200)
+    rewards, infos, observations = rollout(env, lambda o: 1, seed=0, options={
+        "reference": reference, "plant_seed": CALIBRATION_SEED, "effects": effects})
+    assert all(i["solved"] for i in infos)
+    window = np.array(observations[1:], dtype=float)[-144:]
+    assert np.sqrt(np.mean(window[:, :3] ** 2)) == pytest.approx(1.0, rel=1e-4)
+    assert np.sqrt(np.mean(window[:, 3:] ** 2)) == pytest.approx(1.0, rel=1e-4)
+    assert np.mean(-np.array(rewards[-144:]) - 0.5) == pytest.approx(1.0, rel=1e-4)
+    core = run_episode(SimArm(env.params, effects, seed=CALIBRATION_SEED), controller.loop(), PeriodicPolicy(),
+                       reference, rho=0.5, seed=CALIBRATION_SEED)
+    np.testing.assert_allclose(env.episode_stats()["raw_return"], sum(core.rewards), rtol=1e-9)
+    if effects.active:  # calibrated in that domain: not the nominal twin's scales
+        assert env.scales != env.nominal_scales()
