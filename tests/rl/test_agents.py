@@ -113,3 +113,42 @@ def test_learning_leaves_no_temporary_log_directory(env, tmp_path, monkeypatch) 
     monkeypatch.setattr("tempfile.tempdir", str(tmp_path))
     make_model(env, hyperparameters("ppo"), seed=0).learn(200)
     assert list(tmp_path.iterdir()) == []
+
+
+def test_dqn_syncs_its_target_network_outright(env) -> None:
+    """The reference copies the online network into the target every 10 updates (no Polyak averaging)."""
+    dqn = make_model(env, hyperparameters("dqn"), seed=0)
+    assert dqn.tau == 1.0 and dqn.gradient_steps == 1 and dqn.train_freq.frequency == 1
+
+
+def test_overridden_settings_reach_the_sb3_model(env) -> None:
+    ppo = make_model(env, hyperparameters("ppo", {"clip_range": 0.1, "n_epochs": 3, "n_steps": 100, "batch_size": 50,
+                                                  "gae_lambda": 0.9, "ent_coef": 0.01, "gamma": 0.9, "hidden": 32,
+                                                  "normalize_advantage": True, "max_grad_norm": 1.0,
+                                                  "actor_lr": 3e-4, "critic_lr": 3e-3}), seed=0)
+    assert ppo.clip_range(1.0) == 0.1 and ppo.n_epochs == 3 and ppo.n_steps == 100 and ppo.batch_size == 50
+    assert ppo.gae_lambda == 0.9 and ppo.ent_coef == 0.01 and ppo.gamma == 0.9 and ppo.normalize_advantage
+    assert ppo.max_grad_norm == 1.0 and ppo.policy.mlp_extractor.policy_net[0].out_features == 32
+    assert rates(ppo) == {"actor": 3e-4, "critic": 3e-3}
+    a2c = make_model(env, hyperparameters("a2c", {"n_steps": 100, "ent_coef": 0.0, "clip_per_network": False}), seed=0)
+    assert a2c.n_steps == 100 and a2c.ent_coef == 0.0 and a2c.max_grad_norm == 0.5  # SB3's joint clip
+    assert all("max_grad_norm" not in g for g in a2c.policy.optimizer.param_groups)
+    rms = make_model(env, hyperparameters("a2c", {"optimizer": "rmsprop"}), seed=0)
+    assert isinstance(rms.policy.optimizer, th.optim.RMSprop) and rates(rms) == {"actor": 1e-3, "critic": 1e-2}
+    dqn = make_model(env, hyperparameters("dqn", {"learning_rate": 1e-3, "epsilon": 0.1, "buffer_size": 1000,
+                                                  "learning_starts": 50, "batch_size": 32, "target_update_interval": 5,
+                                                  "train_freq": 2, "max_grad_norm": 1.0}), seed=0)
+    assert dqn.learning_rate == 1e-3 and dqn.exploration_schedule(0.5) == 0.1 and dqn.buffer_size == 1000
+    assert dqn.learning_starts == 50 and dqn.batch_size == 32 and dqn.target_update_interval == 5
+    assert dqn.train_freq.frequency == 2 and dqn.max_grad_norm == 1.0
+
+
+@pytest.mark.parametrize("algo", ["ppo", "a2c"])
+def test_the_rate_groups_split_the_policy_into_actor_and_critic(env, algo) -> None:
+    """The value head learns at the critic's rate, the softmax head at the actor's; every parameter in one group."""
+    policy = make_model(env, hyperparameters(algo), seed=0).policy
+    groups = {g["name"]: {id(p) for p in g["params"]} for g in policy.optimizer.param_groups}
+    critic = {id(p) for m in (policy.mlp_extractor.value_net, policy.value_net) for p in m.parameters()}
+    actor = {id(p) for m in (policy.mlp_extractor.policy_net, policy.action_net) for p in m.parameters()}
+    assert groups == {"actor": actor, "critic": critic}
+    assert actor | critic == {id(p) for p in policy.parameters()}
