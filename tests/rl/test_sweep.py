@@ -6,6 +6,7 @@ import csv
 import json
 import signal
 
+import numpy as np
 import pytest
 
 from services.cli.main import main
@@ -129,3 +130,31 @@ def test_table_rows_do_not_depend_on_the_order_cells_finished_in() -> None:
 
     results = [cell(0, 0.1), cell(1, 0.2), cell(2, 0.3)]  # (0.1 + 0.2) + 0.3 != (0.3 + 0.2) + 0.1
     assert table.learned_rows(results) == table.learned_rows(results[::-1])
+
+
+def test_table_rows_are_mean_and_spread_of_the_cells_means() -> None:
+    """Each cell first averages its test episodes; the row is the mean +- population std of those cell means."""
+    def cell(seed: int, rates: list[float], rmse: float) -> dict:
+        runs = [{"return": -100.0 * r, "trigger_rate": r, "rmse_mm": rmse, "decision_time_s": r / 10} for r in rates]
+        mean = {k: float(np.mean([run[k] for run in runs])) for k in runs[0]}
+        return {"algo": "a2c", "rho": 0.5, "seed": seed, "fast": {"mean": mean, "runs": runs, "seeds": [0, 1]},
+                "clarabel": {"mean": {"decision_time_s": 2.0 + seed}}}
+
+    (row,) = table.learned_rows([cell(1, [0.5, 0.5], 0.3), cell(0, [0.2, 0.4], 0.1)])
+    assert (row["method"], row["rho"], row["n"], row["note"]) == ("A2C", 0.5, 2, "seeds [0, 1]")
+    assert row["trigger_pct"] == pytest.approx([40.0, 10.0])  # cell means 30 % and 50 %, not the four episodes
+    assert row["return"] == pytest.approx([-40.0, 10.0]) and row["rmse_mm"] == pytest.approx([0.2, 0.1])
+    assert row["time_fast_s"] == pytest.approx([0.04, 0.01]) and row["time_clarabel_s"] == pytest.approx([2.5, 0.5])
+    assert table.mean_std([1.0, 3.0]) == (2.0, 1.0)
+    assert row["paper_trigger_pct"] == [88.1, 2.0]
+
+
+def test_a_cell_is_evaluated_at_its_own_rho() -> None:
+    """Table I's return pays rho per solve at the cell's rho; only the price differs between two rhos."""
+    from shared.rl.sweep import evaluate_policy
+    from shared.trigger.policies import ThresholdPolicy
+
+    cheap, dear = (evaluate_policy(ThresholdPolicy(0.3), rho, [0]) for rho in (0.5, 2.0))
+    assert cheap["mean"]["solves"] == dear["mean"]["solves"] > 0
+    assert dear["mean"]["return"] - cheap["mean"]["return"] == pytest.approx(-1.5 * cheap["mean"]["solves"])
+    assert set(cheap["mean"]) == {"return", "trigger_rate", "rmse_mm", "rmse_full_mm", "decision_time_s", "solves"}
