@@ -226,3 +226,20 @@ def test_validation_scores_returns_with_the_environments_weight(small_controller
     assert doubled["solves"] == nominal["solves"] > 0
     tracking = [run["return"] + rho * run["solves"] for run in (nominal, doubled)]
     assert tracking[1] == pytest.approx(2 * tracking[0])
+
+
+def test_an_a2c_policy_file_is_tested_by_sampling_at_its_temperature(tmp_path) -> None:
+    """The reference tests A2C on softmax(logits / 0.5): the temperature travels in the policy file."""
+    config = TrainConfig(algo="a2c", rho=1.0, steps=200, episode_steps=50, selection="last")
+    path = run_training(config, tmp_path)
+    for name in ("policy.zip", "final.zip"):
+        with zipfile.ZipFile(tmp_path / name) as archive:
+            assert json.loads(archive.read("etdeepc.json"))["eval_temperature"] == 0.5
+    policy, observation = load_policy(path), np.zeros(6)
+
+    def actions(seed: int) -> list[int]:
+        policy.reset(seed)
+        return [int(policy.propose(observation)) for _ in range(100)]
+
+    assert actions(1) == actions(1) != actions(2)  # sampled, reproducibly per episode seed
+    assert 0 < sum(actions(1)) < 100
