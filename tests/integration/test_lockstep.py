@@ -72,3 +72,16 @@ def test_wall_clock_episode_runs_on_the_clock(services, bus, bus_config, dataset
     assert sorted(set(steps)) == list(range(-1, 20)) and steps == sorted(steps)  # each command answered, in order
     held = tips.recv(2.0)  # no more commands: the plant keeps sampling the held command
     assert held is not None and held.step == 19 and abs(held.x_mm - frames[-1].x_mm) < 0.2
+
+
+def test_the_requested_rho_prices_the_episodes_solves(services, bus, bus_config, dataset_file, controller):
+    start_loop_services(services, bus_config, dataset_file)
+    bus.wait_alive(["plant", "mocap", "solver", "agent"], 60)
+    run = bus.client(RUN, 60)
+    summary = run.call(EpisodeRequest(policy="threshold:0.3", steps=30, seed=2, rho=2.0))
+    local = run_episode(SimArm(ArmParams(), seed=2), controller.loop(), parse_policy("threshold:0.3"),
+                        circle(ArmParams(), 30), rho=2.0, seed=2).metrics()
+    assert summary.rho == 2.0 and summary.solves == local["solves"] > 0
+    assert summary.return_ == pytest.approx(local["return"], abs=1e-9)
+    default = run.call(EpisodeRequest(steps=30, seed=2))  # unset: the agent's own rho, 0.5
+    assert default.rho == 0.5 and default.policy == "threshold:0.3"
