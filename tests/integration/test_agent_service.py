@@ -245,3 +245,20 @@ def test_a_stop_request_ends_a_running_episode_at_the_next_step(services, bus: B
     assert time.monotonic() - start < 2.0
     caller.join(5)
     assert outcome["error"].reply.kind == "cancelled" and "the agent is stopping" in outcome["error"].reply.message
+
+
+def test_an_accepted_policy_is_named_as_the_one_in_use_and_runs_the_next_episode(loop_without_solver, bus: Bus):
+    from pathlib import Path
+
+    from shared.policy_swap import sha256_of
+
+    committed = Path(__file__).parents[2] / "models" / "ppo_rho1_seed0" / "policy.zip"
+    statuses = bus.fifo(POLICY_STATUS)
+    announce = bus.publisher(POLICY)
+    assert announce.wait_for_subscribers(5)
+    announce.put(PolicyAnnouncement(job_id="j", path=str(committed), sha256=sha256_of(committed), algorithm="ppo",
+                                    rho=1.0, seed=0, steps=50_000))
+    verdict = statuses.recv(30)
+    assert verdict.accepted and verdict.reason is None
+    assert verdict.active_policy == "ppo:ppo_rho1_seed0"  # in use from the next step on
+    assert loop_without_solver.call(EpisodeRequest(steps=2)).policy == "ppo:ppo_rho1_seed0"
