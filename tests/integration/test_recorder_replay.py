@@ -246,3 +246,24 @@ def test_a_step_is_rebuilt_from_its_first_pose(recorded_episode, tmp_path):
     writer.close()
     log, _ = rebuild_episode(read_recording(resampled), summary.episode)
     assert log.metrics()["rmse_mm"] == summary.rmse_mm
+
+
+def test_replay_speed_divides_the_recorded_time_span(services, bus: Bus, bus_config, tmp_path):
+    """Two poses recorded 60 s apart, replayed at speed 600: both arrive, about 0.1 s apart, not a minute."""
+    from shared.codec import encode
+    from shared.recording import RecordingWriter
+
+    path = tmp_path / "slow.mcap"
+    writer = RecordingWriter(path)
+    poses = [TipPose(frame=k, x_mm=float(k), y_mm=0.0, z_mm=-93.0) for k in range(2)]
+    for k, pose in enumerate(poses):
+        writer.write(TIP.key(), encode(pose), 1_000_000_000 + k * 60_000_000_000)
+    writer.close()
+    tips = bus.fifo(TIP)
+    bus.declare_alive()  # the test's session stands in for the agent replay waits for
+    replay = services(run_replay, settings_for(ReplaySettings, bus_config, file=path, speed=600.0,
+                                               wait_for=["agent"]))
+    replay.thread.join(20)
+    assert not replay.thread.is_alive(), "the replay kept the recorded minute"
+    assert replay.stop() == 0
+    assert [tips.recv(5), tips.recv(5)] == poses
