@@ -96,3 +96,34 @@ def test_a_remote_solver_job_whose_solver_dies_fails_and_announces_nothing(tmp_p
     last = progress.messages[-1]
     assert last.done and (last.error or "").startswith("SolverLostError: ") and last.step < 1000, last
     assert not policies.messages  # a policy trained without DeePC is never offered to an agent
+
+
+def test_a_remote_solver_job_rides_out_solves_that_fail_now_and_then(tmp_path):
+    """Only failures in a row mean the solver is gone: one every other solve is a flaky link, and the job goes on."""
+    from shared.remote_solve import answer
+    from shared.rl.env import default_controller
+    from shared.rl.training import TrainConfig
+
+    solver = default_controller().solver
+
+    class FlakySolver:  # every other solve times out; the loop solves again at the next step
+        calls = 0
+
+        def call(self, request):
+            self.calls += 1
+            if self.calls % 2:
+                raise TimeoutError("solver/solve: no reply within 1 s")
+            return answer(solver, request, "solver-a")
+
+    progress, policies, flaky = _Sink(), _Sink(), FlakySolver()
+    trainer = Trainer(TrainerSettings(out_dir=tmp_path, max_solve_failures=2), progress, policies, flaky)
+    job = TrainRequest(algorithm="ppo", rho=0.5, seed=1, steps=200, remote_solver=True)
+    config = TrainConfig(algo="ppo", rho=0.5, seed=1, steps=200, episode_steps=50, selection="last")
+    trainer.train("job-1", job, config, tmp_path / "job-1")
+    last = progress.messages[-1]
+    assert last.done and last.error is None and last.step == 200, last
+    assert flaky.calls > 100  # half of them failed, never two in a row
+    (announcement,) = policies.messages
+    assert (announcement.job_id, announcement.algorithm, announcement.rho) == ("job-1", "ppo", 0.5)
+    assert announcement.seed == 1 and announcement.steps == 200
+    assert announcement.sha256 == sha256_of(announcement.path)
