@@ -243,3 +243,22 @@ def test_an_a2c_policy_file_is_tested_by_sampling_at_its_temperature(tmp_path) -
 
     assert actions(1) == actions(1) != actions(2)  # sampled, reproducibly per episode seed
     assert 0 < sum(actions(1)) < 100
+
+
+def test_a_normalised_run_selects_on_the_return_it_trains_on(tmp_path) -> None:
+    """The validation score of the kept checkpoint is the scaled return the training env pays for its episodes."""
+    from shared.rl.curriculum import VALIDATION_SEED_BASE, validation_references
+
+    config = TrainConfig(algo="ppo", rho=1.0, steps=200, validate_every=1, normalisation={"enabled": True})
+    policy_path = run_training(config, tmp_path)
+    selected = json.loads((tmp_path / "config.json").read_text())["selected"]
+    policy = load_policy(policy_path)
+    env = SoftArmTriggerEnv(config.env_config())
+    returns = []
+    for reference in validation_references(env.params, 200).values():
+        env.reset(seed=0, options={"reference": reference, "plant_seed": VALIDATION_SEED_BASE})
+        policy.reset(VALIDATION_SEED_BASE)
+        for _ in range(200):
+            env.step(int(policy.propose(env.loop.observation)))
+        returns.append(env.episode_stats()["return"])
+    assert selected["val_score"] == pytest.approx(np.mean(returns), rel=1e-9)
