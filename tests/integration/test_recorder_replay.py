@@ -267,3 +267,60 @@ def test_replay_speed_divides_the_recorded_time_span(services, bus: Bus, bus_con
     assert not replay.thread.is_alive(), "the replay kept the recorded minute"
     assert replay.stop() == 0
     assert [tips.recv(5), tips.recv(5)] == poses
+
+
+def test_keys_that_share_a_model_get_a_channel_each(services, bus: Bus, bus_config, tmp_path):
+    """Every service's error key carries a ServiceError: each is its own channel, with its own messages."""
+    from shared.messages import ServiceError
+    from shared.topics import ERRORS
+
+    out = tmp_path / "errors.mcap"
+    recorder = services(run_recorder, settings_for(RecorderSettings, bus_config, out=out), "recorder")
+    bus.wait_alive(["recorder"], 30)
+    with Bus(bus_config, "replay") as other:
+        plant, solver = other.publisher(ERRORS["plant"]), other.publisher(ERRORS["solver"])
+        assert plant.wait_for_subscribers(5) and solver.wait_for_subscribers(5)
+        for k in range(2):
+            plant.put(ServiceError(service="plant", key="softarm/arm0/plant/command", kind="input", message=f"p{k}"))
+            solver.put(ServiceError(service="solver", key="softarm/arm0/solver/solve", kind="input", message=f"s{k}"))
+        assert wait_recorded(bus, 4) == {"softarm/arm0/plant/error": 2, "softarm/arm0/solver/error": 2}
+    recorder.stop()
+    recording = read_recording(out)
+    assert summarize(recording)["per_key"] == {"softarm/arm0/plant/error": 2, "softarm/arm0/solver/error": 2}
+    for message in recording.messages:
+        assert ServiceError.model_validate_json(message.data).service == message.key.split("/")[2]
+        assert message.schema == "ServiceError"
+
+
+def test_a_stopping_recorder_writes_what_it_had_received(services, bus: Bus, bus_config, tmp_path, monkeypatch):
+    """Messages still queued when the stop request comes are written before the file is finished."""
+    from services.recorder import service as recorder_service
+
+    inboxes, write = [], recorder_service.Recorder.write
+
+    class Inbox(recorder_service.FifoChannel):
+        def __init__(self, *args, **kwargs) -> None:
+            super().__init__(*args, **kwargs)
+            inboxes.append(self)
+
+    def slow_write(self, item) -> None:  # a busy disk: the queue fills faster than it drains
+        time.sleep(0.05)
+        write(self, item)
+
+    monkeypatch.setattr(recorder_service, "FifoChannel", Inbox)
+    monkeypatch.setattr(recorder_service.Recorder, "write", slow_write)
+    out = tmp_path / "queued.mcap"
+    recorder = services(run_recorder, settings_for(RecorderSettings, bus_config, out=out), "recorder")
+    bus.wait_alive(["recorder"], 30)
+    tips = bus.publisher(TIP, express=False)
+    assert tips.wait_for_subscribers(5)
+    for frame in range(40):
+        tips.put(TipPose(frame=frame, x_mm=0.0, y_mm=0.0, z_mm=-93.0))
+    deadline = time.monotonic() + 10
+    while inboxes[0].received < 40:
+        assert time.monotonic() < deadline, f"the recorder received {inboxes[0].received} of 40 poses"
+        time.sleep(0.01)
+    assert recorder.stop() == 0
+    recording = read_recording(out)
+    assert recording.complete
+    assert [TipPose.model_validate_json(m.data).frame for m in recording.messages] == list(range(40))
