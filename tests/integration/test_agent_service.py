@@ -262,3 +262,21 @@ def test_an_accepted_policy_is_named_as_the_one_in_use_and_runs_the_next_episode
     assert verdict.accepted and verdict.reason is None
     assert verdict.active_policy == "ppo:ppo_rho1_seed0"  # in use from the next step on
     assert loop_without_solver.call(EpisodeRequest(steps=2)).policy == "ppo:ppo_rho1_seed0"
+
+
+def test_a_malformed_solver_reply_keeps_the_buffer(services, bus: Bus, bus_config, controller):
+    """A reply that is no SolveReply is a failed solve like any other, not the end of the episode."""
+    from shared.bus_query import zenoh_encoding
+    from shared.messages import SolveReply
+
+    def serve(count, request, reply) -> None:  # the second reply is not a valid SolveReply
+        if count == 2:
+            with request._query as query:  # noqa: SLF001 - below the typed reply, on purpose
+                query.reply(request.key, b'{"request_id": "two"}', encoding=zenoh_encoding(SolveReply))
+        else:
+            request.reply(reply)
+
+    summary, got = episode_with_solver(services, bus, bus_config, controller, serve, 4)
+    assert "invalid SolveReply payload" in got[1].solve_error and got[1].buffer_left == got[0].buffer_left - 1
+    assert got[2].reason == "failed" and got[2].solve_error is None
+    assert summary.steps == 4 and summary.solve_failures == 1
