@@ -280,3 +280,28 @@ def test_a_malformed_solver_reply_keeps_the_buffer(services, bus: Bus, bus_confi
     assert "invalid SolveReply payload" in got[1].solve_error and got[1].buffer_left == got[0].buffer_left - 1
     assert got[2].reason == "failed" and got[2].solve_error is None
     assert summary.steps == 4 and summary.solve_failures == 1
+
+
+def test_the_plant_serves_the_twin_with_its_configured_effects(services, bus: Bus, bus_config):
+    import numpy as np
+
+    from shared.arm.effects import NonIdealEffects
+    from shared.arm.params import ArmParams
+    from shared.arm.twin import SimArm
+    from shared.messages import ResetRequest
+
+    effects = NonIdealEffects(payload_offset_mm=(1.5, -0.5, 0.0), backlash_steps=12.0)
+    services(run_plant, settings_for(PlantSettings, bus_config, effects=effects), "plant")
+    bus.wait_alive(["plant"], 30)
+    states, commands = bus.fifo(STATE), bus.publisher(COMMAND)
+    assert commands.wait_for_subscribers(5)
+    bus.client(RESET, 10).call(ResetRequest(episode=1, seed=4))
+    assert states.recv(5).step == -1
+    commands.put(ArmCommand(episode=1, step=0, motor_steps=(300.0, 0.0, 0.0)))
+    state = states.recv(5)
+    twin, nominal = SimArm(ArmParams(), effects, seed=4), SimArm(ArmParams(), seed=4)
+    twin.reset(4), nominal.reset(4)
+    expected = twin.step(np.array([300.0, 0.0, 0.0])).tip_mm
+    assert (state.step, state.motor_steps) == (0, (300.0, 0.0, 0.0))
+    np.testing.assert_array_equal(state.sim_tip_mm, expected)
+    assert not np.allclose(expected, nominal.step(np.array([300.0, 0.0, 0.0])).tip_mm, atol=0.5)
