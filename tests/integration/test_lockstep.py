@@ -75,13 +75,20 @@ def test_wall_clock_episode_runs_on_the_clock(services, bus, bus_config, dataset
 
 
 def test_the_requested_rho_prices_the_episodes_solves(services, bus, bus_config, dataset_file, controller):
+    """Solves forced by the supervisor are paid for too, and the decisions tell them from proposed ones."""
     start_loop_services(services, bus_config, dataset_file)
+    decisions = bus.fifo(DECISION)
     bus.wait_alive(["plant", "mocap", "solver", "agent"], 60)
     run = bus.client(RUN, 60)
-    summary = run.call(EpisodeRequest(policy="threshold:0.3", steps=30, seed=2, rho=2.0))
-    local = run_episode(SimArm(ArmParams(), seed=2), controller.loop(), parse_policy("threshold:0.3"),
-                        circle(ArmParams(), 30), rho=2.0, seed=2).metrics()
-    assert summary.rho == 2.0 and summary.solves == local["solves"] > 0
-    assert summary.return_ == pytest.approx(local["return"], abs=1e-9)
+    summary = run.call(EpisodeRequest(policy="threshold:10", steps=60, seed=2, rho=2.0))
+    local = run_episode(SimArm(ArmParams(), seed=2), controller.loop(), parse_policy("threshold:10"),
+                        circle(ArmParams(), 60), rho=2.0, seed=2)
+    metrics = local.metrics()
+    assert summary.rho == 2.0 and summary.solves == metrics["solves"]
+    assert summary.return_ == pytest.approx(metrics["return"], abs=1e-9)
+    sent = [decisions.recv(5) for _ in range(60)]
+    assert [(d.proposed, d.solve, d.reason) for d in sent] == list(zip(local.proposed, local.solved, local.reasons,
+                                                                       strict=True))
+    assert any(d.solve and not d.proposed for d in sent)  # the supervisor's horizon override
     default = run.call(EpisodeRequest(steps=30, seed=2))  # unset: the agent's own rho, 0.5
-    assert default.rho == 0.5 and default.policy == "threshold:0.3"
+    assert default.rho == 0.5 and default.policy == "threshold:10"
