@@ -158,3 +158,11 @@ def test_a_cell_is_evaluated_at_its_own_rho() -> None:
     assert cheap["mean"]["solves"] == dear["mean"]["solves"] > 0
     assert dear["mean"]["return"] - cheap["mean"]["return"] == pytest.approx(-1.5 * cheap["mean"]["solves"])
     assert set(cheap["mean"]) == {"return", "trigger_rate", "rmse_mm", "rmse_full_mm", "decision_time_s", "solves"}
+
+
+@pytest.mark.parametrize("trigger, rmse, passed", [(36.0, 0.28, True), (40.0, 0.35, True), (45.0, 0.28, False),
+                                                   (36.0, 0.36, False)])
+def test_ppo_at_rho_one_must_trigger_at_most_40_percent_within_035_mm(trigger, rmse, passed) -> None:
+    found = table.checks([_row("PPO", 0.5, 50.0, 0.2), _row("PPO", 1.0, trigger, rmse)])
+    check = found["PPO rho=1.0 <= 40 % triggers, RMSE <= 0.35 mm"]
+    assert check["passed"] is passed and (check["trigger_pct"], check["rmse_mm"]) == (trigger, rmse)
