@@ -34,16 +34,16 @@ class SimArm:
         self.reset(seed)
 
     def reset(self, seed: int | None = None) -> TipMeasurement:
-        """Return to the straight pose with zero steps; the first measurement is noise-free."""
+        """Return to the straight pose with zero steps; the first measurement is noise-free, payload offset included."""
         if seed is not None or not hasattr(self, "rng"):
             self.rng = np.random.default_rng(seed)
         self._dynamics = ActuatorDynamics(self.effects)
         self._channel = MeasurementChannel(self.effects, self.rng)
         self._warm: FKSolution | None = None
         self.branch_counts.clear()
-        straight = np.array([0.0, 0.0, -self.params.module.length_mm])
-        self._channel.reset(straight)
-        return TipMeasurement(straight, fresh=True, fk_branch=None)
+        start = np.array([0.0, 0.0, -self.params.module.length_mm]) + np.asarray(self.effects.payload_offset_mm)
+        self._channel.reset(start)
+        return TipMeasurement(start, fresh=True, fk_branch=None)
 
     def true_tip(self, steps: np.ndarray) -> tuple[np.ndarray, FKSolution]:
         """Noise-free tip (mm) for effective tendon steps (3,), warm-starting FK; no effects applied."""

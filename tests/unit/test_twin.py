@@ -102,3 +102,11 @@ def test_dropout_holds_the_last_measurement_and_flags_it():
 def test_payload_offset():
     offset, ideal = _quiet(payload_offset_mm=(0.0, 1.0, -2.0)), _quiet()
     assert offset.step(COMMAND).tip_mm - ideal.step(COMMAND).tip_mm == pytest.approx([0.0, 1.0, -2.0])
+
+
+def test_the_start_pose_carries_the_payload_offset_as_every_later_measurement_does():
+    arm = _quiet(payload_offset_mm=(0.0, 1.0, -2.0), latency_samples=1)
+    start = arm.reset(0).tip_mm
+    assert start == pytest.approx([0.0, 1.0, -95.0])
+    assert arm.step(np.zeros(3)).tip_mm == pytest.approx(start)  # delayed: the start pose again
+    assert arm.step(np.zeros(3)).tip_mm == pytest.approx(start)  # the zero command, measured
