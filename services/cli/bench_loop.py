@@ -173,6 +173,7 @@ def bench_loop(steps: int = 1000, policy: str = "periodic", backend: str = "fast
             "policy": policy, "backend": backend, "trigger_rate": float(np.mean([s.trigger_rate for s in summaries])),
             "cpus": sorted(os.sched_getaffinity(0)),
             "solve_round_trip_mean_ms": 1e3 * sum(s.decision_time_s for s in summaries) / max(solves, 1),
+            "solve_failures": sum(s.solve_failures for s in summaries),
             "links": "tcp loopback, " + ("client sessions through one router" if mode == "client"
                                          else "peers introduced by one router")}
 

@@ -25,7 +25,7 @@ def test_bench_loop_reports_latency_percentiles():
     runs = record["runs"]
     assert len(runs) == 2 and all(0 < run["p50_ms"] <= run["p99_ms"] for run in runs)
     assert min(run["p50_ms"] for run in runs) <= record["p50_ms"] <= max(run["p50_ms"] for run in runs)
-    assert record["trigger_rate"] == 1.0 and "git_revision" in record["provenance"]
+    assert record["trigger_rate"] == 1.0 and record["solve_failures"] == 0 and "git_revision" in record["provenance"]
     assert record["cpus"] == sorted(os.sched_getaffinity(0))
     assert record["solving_steps"]["steps"] == 80 and record["solving_steps"]["p50_ms"] == record["p50_ms"]
     assert record["skipping_steps"] == {"p50_ms": None, "p99_ms": None, "steps": 0}
