@@ -4,15 +4,17 @@ import numpy as np
 import pytest
 
 from shared.arm.params import ArmParams
+from shared.arm.plant import TipMeasurement
 from shared.arm.twin import SimArm
 from shared.controller import build_controller
-from shared.episode import run_episode
+from shared.deepc.plan import Plan
+from shared.episode import EpisodeLog, run_episode, twin_episode
 from shared.errors import InputError, SolverError
 from shared.metrics import rmse_mm, rmse_window, stage_reward
 from shared.policy_spec import parse_policy
 from shared.references import circle, multistep
 from shared.trigger.loop import EventTriggeredLoop
-from shared.trigger.policies import PeriodicPolicy, ThresholdPolicy
+from shared.trigger.policies import LearnedPolicy, PeriodicPolicy, ThresholdPolicy
 
 
 def _run(controller, policy, reference, seed=0, rho=0.5):
@@ -126,3 +128,66 @@ def test_a_bad_policy_spec_is_named_policy_whatever_part_is_wrong(tmp_path):
         with pytest.raises(InputError) as info:
             parse_policy(spec)
         assert info.value.field == "policy" and detail in str(info.value)
+
+
+def test_the_reward_charges_rho_only_for_steps_that_solved():
+    error = np.array([0.1, -0.2, 0.3])
+    assert stage_reward(error, False, 5.0) == pytest.approx(-3.33 * 0.14)
+    assert stage_reward(error, True, 5.0) == pytest.approx(-3.33 * 0.14 - 5.0)
+    assert stage_reward(error, True, 5.0, weight=1.0) == pytest.approx(-0.14 - 5.0)
+
+
+def test_episode_metrics_sum_times_and_rewards_and_count_effective_solves():
+    reference = np.zeros((200, 3))
+    log = EpisodeLog(reference=reference)
+    for t in range(200):
+        log.y_mm.append(np.array([1.0 if t < 56 else 0.0, 0.0, 0.0]))
+        log.proposed.append(False)
+        log.solved.append(t % 4 == 0)
+        log.solve_time_s.append(0.01 if t % 4 == 0 else 0.0)
+        log.rewards.append(-0.5)
+    m = log.metrics()
+    assert m["decision_time_s"] == pytest.approx(0.5) and m["return"] == pytest.approx(-100.0)
+    assert m["trigger_rate"] == 0.25 and m["solves"] == 50
+    assert m["rmse_mm"] == 0.0 and m["rmse_full_mm"] == pytest.approx(np.sqrt(56 / 200))
+
+
+class _StillPlant:
+    """A plant that never moves: the straight pose whatever the command."""
+
+    def reset(self, seed=None):
+        return TipMeasurement(np.array([0.0, 0.0, -93.0]), fresh=True, fk_branch=None)
+
+    def step(self, steps):
+        return self.reset()
+
+    def close(self):
+        pass
+
+
+def _rest_plan(config):
+    def solve(u_ini, y_ini, ref):
+        return Plan(np.zeros((config.horizon, 3)), np.tile([0.0, 0.0, -93.0], (config.horizon, 1)), 0, "rest", 0)
+    return solve
+
+
+def test_the_episode_seed_reseeds_the_policy(small_config):
+    seeds = []
+    policy = LearnedPolicy(lambda observation: 0, reseed=seeds.append)
+    loop = EventTriggeredLoop(_rest_plan(small_config), small_config)
+    run_episode(_StillPlant(), loop, policy, np.tile([0.0, 0.0, -90.0], (5, 1)), seed=17)
+    run_episode(_StillPlant(), loop, policy, np.tile([0.0, 0.0, -90.0], (5, 1)), seed=18)
+    assert seeds == [17, 18]
+
+
+def test_twin_episode_uses_the_given_solve_call_and_arm_parameters(controller):
+    calls = []
+
+    def rest(u_ini, y_ini, ref):
+        calls.append(len(ref))
+        return _rest_plan(controller.model.config)(u_ini, y_ini, ref)
+
+    quiet = ArmParams(noise_std_mm=0.0)
+    log = twin_episode(controller, PeriodicPolicy(), circle(quiet, 5), seed=3, rho=0.5, solve=rest, params=quiet)
+    assert calls == [25] * 5
+    assert all(y.tolist() == [0.0, 0.0, -93.0] for y in log.y_mm)  # noise-free straight pose
