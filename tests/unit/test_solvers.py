@@ -102,3 +102,36 @@ def test_a_failed_active_set_set_up_leaves_the_backend_usable(controller):
         solver.solve(np.tile([1200.0, -1200.0, 0.0], (20, 1)), REST_Y, _far_target(62.0))
     plan = solver.solve(REST_U, REST_Y, _far_target(62.0))  # set up afresh, not a RuntimeError
     assert plan.active_bounds > 0 and plan.iterations > 0
+
+
+def test_a_lower_input_bound_binds_when_the_target_asks_for_it(controller, reference_solver):
+    target = np.tile(tip_from_pose(math.radians(62.0), math.pi, 93.0), (25, 1))  # pulls tendon 1 out
+    fast = controller.solver.solve(REST_U, REST_Y, target, want_g=True)
+    assert fast.active_bounds > 0 and np.min(fast.u_steps) == pytest.approx(-1200.0, abs=1e-6)
+    assert np.max(fast.u_steps) < 1200.0
+    inst = controller.problem.instance(REST_U, REST_Y, target)
+    assert controller.problem.feasibility(fast.g, inst) <= 1e-8
+    slow = reference_solver.solve(REST_U, REST_Y, target, want_g=True)
+    assert controller.problem.cost(fast.g, inst) <= controller.problem.cost(slow.g, inst) * (1 + 1e-6)
+
+
+def test_predicted_outputs_are_in_mm_and_agree_across_backends(controller, reference_solver, params):
+    u_ini, y_ini, ref = _instances(params)["start"]
+    fast = controller.solver.solve(u_ini, y_ini, ref)
+    slow = reference_solver.solve(u_ini, y_ini, ref)
+    assert np.max(np.abs(fast.y_mm - slow.y_mm)) < 1e-3
+    assert np.max(np.abs(fast.y_mm[2:] - ref[2:])) < 0.5  # Q = 800 keeps the prediction on the circle
+
+
+def test_plain_lists_are_solved_like_arrays(controller, params):
+    u_ini, y_ini, ref = _instances(params)["second"]
+    arrays = controller.solver.solve(u_ini, y_ini, ref)
+    lists = controller.solver.solve(u_ini.tolist(), y_ini.tolist(), ref.tolist())
+    assert np.allclose(lists.u_steps, arrays.u_steps, rtol=0, atol=1e-9)
+    assert np.allclose(lists.y_mm, arrays.y_mm, rtol=0, atol=1e-9)
+
+
+def test_another_backend_shares_the_data_model(controller):
+    other = controller.with_backend("clarabel")
+    assert other.solver.name == "clarabel" and other.model is controller.model
+    assert controller.solver.name == "fast"
