@@ -5,7 +5,7 @@ import pytest
 
 from shared.deepc.config import DeePCConfig
 from shared.deepc.hankel import block_hankel, excitation_report
-from shared.deepc.model import build_model
+from shared.deepc.model import build_model, choose_rank
 from shared.deepc.problem import DeePCProblem
 from shared.errors import InputError
 
@@ -100,3 +100,16 @@ def test_data_must_be_finite_numbers(dataset):
         build_model(dataset.u_steps, y, DeePCConfig())
     model = build_model(dataset.u_steps.tolist(), dataset.y_mm.tolist(), DeePCConfig(rank=100))  # lists are arrays
     assert model.r == 100
+
+
+def test_energy_fraction_keeps_the_fewest_directions_that_hold_it():
+    sv = np.array([3.0, 2.0, 1.0, 1.0])  # cumulative energy 9/15, 13/15, 14/15, 1
+    for fraction, r in ((0.5, 1), (0.6, 1), (0.85, 2), (0.9, 3), (0.95, 4), (1.0, 4)):
+        assert choose_rank(sv, 4, DeePCConfig(energy_fraction=fraction), 0) == r
+
+
+def test_an_explicit_rank_up_to_the_numerical_rank_is_kept():
+    sv = np.array([3.0, 2.0, 1.0, 1.0])
+    assert choose_rank(sv, 4, DeePCConfig(rank=4), 2) == 4
+    with pytest.raises(InputError, match="exceeds the numerical rank 4"):
+        choose_rank(sv, 4, DeePCConfig(rank=5), 2)
