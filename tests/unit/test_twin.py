@@ -110,3 +110,14 @@ def test_the_start_pose_carries_the_payload_offset_as_every_later_measurement_do
     assert start == pytest.approx([0.0, 1.0, -95.0])
     assert arm.step(np.zeros(3)).tip_mm == pytest.approx(start)  # delayed: the start pose again
     assert arm.step(np.zeros(3)).tip_mm == pytest.approx(start)  # the zero command, measured
+
+
+def test_reset_with_a_seed_restarts_the_noise_stream():
+    arm = SimArm(seed=0)
+    first = [arm.step(COMMAND).tip_mm for _ in range(3)]
+    arm.reset(0)
+    again = [arm.step(COMMAND).tip_mm for _ in range(3)]
+    arm.reset(1)
+    other = arm.step(COMMAND).tip_mm
+    assert all(np.array_equal(a, b) for a, b in zip(first, again, strict=True))
+    assert not np.array_equal(other, first[0])
