@@ -5,7 +5,8 @@ import json
 import numpy as np
 import pytest
 
-from shared.dataset import Dataset, ramp_and_hold_steps
+from shared import dataset as dataset_module
+from shared.dataset import Dataset, collect, ramp_and_hold_steps
 from shared.errors import DatasetError
 
 
@@ -53,3 +54,18 @@ def test_unreadable_data_sets(tmp_path, dataset):
     np.savez(words, u_steps=np.full((10, 3), "a"), y_mm=np.zeros((10, 3)), meta=meta)
     with pytest.raises(DatasetError, match="must be numeric"):
         Dataset.load(words)
+
+
+def test_the_seed_sets_the_measurement_noise_not_the_commands(params, monkeypatch):
+    commands = np.tile([917.0, -468.0, -399.0], (6, 1))
+    monkeypatch.setattr(dataset_module, "ramp_and_hold_steps", lambda _params: commands)
+    first, again, other = collect(params, seed=4), collect(params, seed=4), collect(params, seed=5)
+    assert np.array_equal(first.y_mm, again.y_mm) and not np.array_equal(first.y_mm, other.y_mm)
+    assert np.array_equal(first.u_steps, other.u_steps) and (first.meta["seed"], other.meta["seed"]) == (4, 5)
+
+
+def test_outputs_of_another_length_than_the_inputs_are_refused(tmp_path):
+    path = tmp_path / "short.npz"
+    np.savez(path, u_steps=np.zeros((10, 3)), y_mm=np.zeros((9, 3)), meta=json.dumps({"format": "etdeepc-dataset/1"}))
+    with pytest.raises(DatasetError, match=r"must both be \(T, 3\)"):
+        Dataset.load(path)
