@@ -139,3 +139,9 @@ def test_workspace_check_takes_lists_and_refuses_other_shapes(params):
 def test_rmse_window_must_hold_a_step(window):
     with pytest.raises(InputError, match="window"):
         rmse_mm(np.zeros((10, 3)), np.ones((10, 3)), window)
+
+
+def test_multistep_holds_its_last_level_past_200_steps(params):
+    ref = multistep(params, 260)
+    assert np.array_equal(ref[:200], multistep(params))
+    assert np.ptp(ref[160:], axis=0).max() == 0.0  # (15, 20) deg from step 160 on, not round again
