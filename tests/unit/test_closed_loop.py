@@ -13,6 +13,7 @@ from shared.errors import InputError, SolverError
 from shared.metrics import rmse_mm, rmse_window, stage_reward
 from shared.policy_spec import parse_policy
 from shared.references import circle, multistep
+from shared.trigger import tuning
 from shared.trigger.loop import EventTriggeredLoop
 from shared.trigger.policies import LearnedPolicy, PeriodicPolicy, ThresholdPolicy
 
@@ -191,3 +192,16 @@ def test_twin_episode_uses_the_given_solve_call_and_arm_parameters(controller):
     log = twin_episode(controller, PeriodicPolicy(), circle(quiet, 5), seed=3, rho=0.5, solve=rest, params=quiet)
     assert calls == [25] * 5
     assert all(y.tolist() == [0.0, 0.0, -93.0] for y in log.y_mm)  # noise-free straight pose
+
+
+def test_threshold_tuning_reports_the_rmse_over_the_last_period(monkeypatch):
+    def episode(controller, policy, reference, seed, rho):
+        log = EpisodeLog(reference=reference)
+        for t in range(200):  # a 1 mm start transient, then 0.1 mm
+            log.y_mm.append(np.array([1.0 if t < 56 else 0.1, 0.0, 0.0]))
+            log.solved.append(t % 4 == 0)
+        return log
+
+    monkeypatch.setattr(tuning, "twin_episode", episode)
+    rate, rmse = tuning.mean_rate(None, 0.2, np.zeros((200, 3)), [0, 1])
+    assert rate == 0.25 and rmse == pytest.approx(0.1)  # the transient is outside the 144-step window
