@@ -145,3 +145,10 @@ def test_multistep_holds_its_last_level_past_200_steps(params):
     ref = multistep(params, 260)
     assert np.array_equal(ref[:200], multistep(params))
     assert np.ptp(ref[160:], axis=0).max() == 0.0  # (15, 20) deg from step 160 on, not round again
+
+
+def test_references_beyond_the_bending_limit_are_refused(params):
+    check_workspace(circle(params, 10, theta_rad=math.radians(59.0)), params)
+    with pytest.raises(InputError, match=r"bending 65\.0 deg, max 60") as info:
+        check_workspace(circle(params, 10, theta_rad=math.radians(65.0)), params)
+    assert info.value.field == "reference row 0"
