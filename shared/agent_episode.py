@@ -59,6 +59,7 @@ class AgentPorts:
     plant: PlantPorts
     solve: Callable[[SolveRequest], SolveReply]
     publish_decision: Callable[[TriggerDecision], None]
+    solve_deadline_s: float | None = None  # how long ``solve`` waits for a reply, s (sent with each request)
 
 
 def run_remote_episode(ports: AgentPorts, policy: TriggerPolicy, plan: EpisodePlan, episode: int,
@@ -75,7 +76,8 @@ def run_remote_episode(ports: AgentPorts, policy: TriggerPolicy, plan: EpisodePl
     params = ArmParams()
     if reference is None:
         reference = by_name(plan.reference, params, plan.steps)
-    loop = EventTriggeredLoop(RemoteSolve(ports.solve, config.horizon, params.actuator.max_abs_steps), config)
+    remote = RemoteSolve(ports.solve, config.horizon, params.actuator.max_abs_steps, ports.solve_deadline_s)
+    loop = EventTriggeredLoop(remote, config)
     decided: list[tuple[int, StepOutcome]] = []  # the step whose command goes out next
 
     def hold(t: int, outcome: StepOutcome) -> None:

@@ -50,9 +50,15 @@ def wait_matched(entity: zenoh.Publisher | zenoh.Querier, timeout_s: float) -> b
 class Request(Generic[Q, R]):
     """One decoded query, to be answered once with :meth:`reply` or :meth:`fail`."""
 
-    def __init__(self, query: zenoh.Query, key: zenoh.KeyExpr, message: Q, reply_model: type[R]) -> None:
+    def __init__(self, query: zenoh.Query, key: zenoh.KeyExpr, message: Q, reply_model: type[R],
+                 received_s: float | None = None) -> None:
         self._query, self.key, self.message, self._reply_model = query, key, message, reply_model
+        self.received_s = time.monotonic() if received_s is None else received_s
         self.answered = False
+
+    def waited_s(self) -> float:
+        """Seconds since the query reached this process (``time.monotonic``), queueing included."""
+        return time.monotonic() - self.received_s
 
     def reply(self, reply: R) -> None:
         """Answer with the reply model."""
@@ -84,17 +90,21 @@ class Server(Generic[Q, R]):
     def __init__(self, bus: Bus, topic: QueryTopic[Q, R]) -> None:
         self.bus, self.topic, self.key = bus, topic, topic.key(bus.arm_id)
         self._key_expr = zenoh.KeyExpr(self.key)
-        self.channel: FifoChannel[zenoh.Query] = FifoChannel()
-        self._queryable = bus.session.declare_queryable(self.key, self.channel.put)
+        self.channel: FifoChannel[tuple[zenoh.Query, float]] = FifoChannel()  # (query, arrival, monotonic s)
+        self._queryable = bus.session.declare_queryable(self.key, self._arrived)
+
+    def _arrived(self, query: zenoh.Query) -> None:
+        self.channel.put((query, time.monotonic()))
 
     def next(self, timeout_s: float | None) -> Request[Q, R] | None:
         """The next well-formed request within ``timeout_s``; malformed ones get an error reply."""
         deadline = None if timeout_s is None else time.monotonic() + timeout_s
         while True:
             remaining = None if deadline is None else max(0.0, deadline - time.monotonic())
-            query = self.channel.get(remaining)
-            if query is None:
+            item = self.channel.get(remaining)
+            if item is None:
                 return None
+            query, received_s = item
             payload = query.payload
             encoding = str(query.encoding) if query.encoding is not None else None
             try:
@@ -103,7 +113,7 @@ class Server(Generic[Q, R]):
                 self.bus.report(exc, self.key, "invalid_request")
                 reply_error(query, ErrorReply(kind="invalid_request", field=exc.field, message=str(exc)))
                 continue
-            return Request(query, self._key_expr, message, self.topic.reply)
+            return Request(query, self._key_expr, message, self.topic.reply, received_s)
 
 
 class Client(Generic[Q, R]):

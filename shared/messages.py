@@ -80,6 +80,9 @@ class SolveRequest(Message):
     u_ini_steps: list[Vec3] = Field(description="past inputs u_{t-T_ini}..u_{t-1} (T_ini rows), steps")
     y_ini_mm: list[Vec3] = Field(description="past outputs y_{t-T_ini}..y_{t-1} (T_ini rows), mm")
     ref_mm: list[Vec3] = Field(description="reference r_t..r_{t+N-1} (N rows), mm")
+    deadline_s: float | None = Field(None, gt=0,
+                                     description="how long the caller waits for the reply, s; a replica drops a "
+                                     "request that has waited that long in its queue")
 
 
 class SolveReply(Message):

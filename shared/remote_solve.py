@@ -49,15 +49,19 @@ class RemoteSolve:
         horizon: N; a reply whose plan has another length is a solver error.
         max_abs_steps: actuator range; a plan with an input beyond it (rounded) is a solver error,
             so a wrong plan keeps the buffer instead of becoming a command the plant rejects.
+        deadline_s: how long ``call`` waits for a reply, s; sent with each request so that a replica
+            does not work a request its caller has given up on.
 
     Every failure reaches the loop as :class:`SolverError` or ``TimeoutError``, the two it handles
     by keeping its buffer.
     """
 
     def __init__(
-        self, call: Callable[[SolveRequest], SolveReply], horizon: int, max_abs_steps: float | None = None
+        self, call: Callable[[SolveRequest], SolveReply], horizon: int, max_abs_steps: float | None = None,
+        deadline_s: float | None = None,
     ) -> None:
         self.call = call
+        self.deadline_s = deadline_s
         self.horizon = horizon
         self.max_abs_steps = max_abs_steps
         self.requests = 0
@@ -66,7 +70,7 @@ class RemoteSolve:
     def __call__(self, u_ini: np.ndarray, y_ini: np.ndarray, ref: np.ndarray) -> Plan:
         """Plan for (T_ini, 3) steps, (T_ini, 3) mm and (N, 3) mm; see the class docstring."""
         self.requests += 1
-        request = solve_request(u_ini, y_ini, ref, self.requests)
+        request = solve_request(u_ini, y_ini, ref, self.requests, self.deadline_s)
         try:
             reply = self.call(request)
         except (RemoteError, MessageError) as exc:

@@ -24,9 +24,12 @@ def rows(values: np.ndarray) -> list[Vec3]:
     return np.asarray(values, dtype=float).tolist()
 
 
-def solve_request(u_ini: np.ndarray, y_ini: np.ndarray, ref: np.ndarray, request_id: int) -> SolveRequest:
-    """The wire form of one solve call of the loop: u_ini (T_ini, 3) steps, y_ini (T_ini, 3) mm, ref (N, 3) mm."""
-    return SolveRequest(request_id=request_id, u_ini_steps=rows(u_ini), y_ini_mm=rows(y_ini), ref_mm=rows(ref))
+def solve_request(u_ini: np.ndarray, y_ini: np.ndarray, ref: np.ndarray, request_id: int,
+                  deadline_s: float | None = None) -> SolveRequest:
+    """The wire form of one solve call of the loop: u_ini (T_ini, 3) steps, y_ini (T_ini, 3) mm, ref (N, 3) mm,
+    and how long the caller waits for the reply (s)."""
+    return SolveRequest(request_id=request_id, u_ini_steps=rows(u_ini), y_ini_mm=rows(y_ini), ref_mm=rows(ref),
+                        deadline_s=deadline_s)
 
 
 def request_arrays(request: SolveRequest) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

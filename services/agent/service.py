@@ -88,7 +88,8 @@ class Agent:
         reset = bus.client(RESET, settings.pose_timeout_s)
         self.solver = bus.client(SOLVE, settings.solve_deadline_s)
         self.ports = AgentPorts(plant=PlantPorts(reset=reset.call, send=commands.put, wait_pose=tips.recv_where),
-                                solve=self.solver.call, publish_decision=decisions.put)
+                                solve=self.solver.call, publish_decision=decisions.put,
+                                solve_deadline_s=settings.solve_deadline_s)
         self.summaries = bus.publisher(EPISODE, express=False)
         self.statuses = bus.publisher(POLICY_STATUS, express=False)
         self.announcements: Subscription[PolicyAnnouncement] = bus.fifo(POLICY)

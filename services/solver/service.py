@@ -2,7 +2,9 @@
 
 Stateless per request (the reply depends only on the request and the data set), so several
 replicas can serve the same key; each reply names its replica, backend and solve time. Bad
-requests get a typed error reply (``input`` names the field, ``solver`` for a failed solve).
+requests get a typed error reply (``input`` names the field, ``solver`` for a failed solve). A request
+that waited here longer than its ``deadline_s`` is answered ``busy`` without being solved: its caller
+has stopped waiting, and solving it would delay the requests queued behind it.
 """
 
 from __future__ import annotations
@@ -48,6 +50,14 @@ def run(settings: SolverSettings, stop: threading.Event) -> int:
     solver = controller.solver
 
     def handle(request: Request[SolveRequest, SolveReply]) -> None:
+        deadline_s = request.message.deadline_s
+        if deadline_s is not None and (waited_s := request.waited_s()) > deadline_s:
+            # its caller has stopped waiting: solving it would only delay the requests behind it
+            log.warning("request %d dropped: it waited %.3f s here, past its %g s deadline",
+                        request.message.request_id, waited_s, deadline_s)
+            request.fail("busy", f"not solved: it waited {waited_s:.3f} s in {settings.replica}'s queue, "
+                                 f"past its {deadline_s:g} s deadline")
+            return
         request.reply(answer(solver, request.message, settings.replica))
 
     with open_bus(settings, "solver") as bus:

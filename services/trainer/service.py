@@ -112,7 +112,7 @@ class Trainer:
             return self.solver.call(request)
 
         max_abs_steps = ArmParams().actuator.max_abs_steps
-        remote = RemoteSolve(call_solver, self.settings.horizon, max_abs_steps)
+        remote = RemoteSolve(call_solver, self.settings.horizon, max_abs_steps, self.settings.solve_deadline_s)
         failed = 0  # remote solves in a row without a plan
 
         def solve_remotely(u_ini, y_ini, ref):  # the loop's SolveFn

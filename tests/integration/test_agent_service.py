@@ -72,8 +72,10 @@ def episode_with_solver(services, bus: Bus, bus_config, controller, serve, steps
 
 def test_a_late_solve_keeps_the_buffer(services, bus: Bus, bus_config, controller):
     late: list[threading.Timer] = []
+    deadlines = []
 
     def serve(count, request, reply) -> None:  # the third request is answered too late
+        deadlines.append(request.message.deadline_s)  # the agent says how long it waits
         if count == 3:
             late.append(threading.Timer(0.6, request.reply, (reply,)))
             late[-1].start()
@@ -89,7 +91,7 @@ def test_a_late_solve_keeps_the_buffer(services, bus: Bus, bus_config, controlle
     assert "no reply within 0.25 s" in got[2].solve_error
     assert got[2].buffer_left == got[1].buffer_left - 1  # the buffered input was used
     assert got[3].reason == "failed"  # the supervisor forces the next solve
-    assert summary.solve_failures == 1
+    assert summary.solve_failures == 1 and deadlines == [0.25] * 5
 
 
 def test_a_plan_beyond_the_actuator_range_keeps_the_buffer(services, bus: Bus, bus_config, controller):

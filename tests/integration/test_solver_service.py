@@ -74,6 +74,48 @@ def test_an_oversized_request_is_refused_and_the_solver_keeps_serving(solver, pa
     assert solver.call(solve_request(u_ini, y_ini, ref, request_id=2)).request_id == 2
 
 
+def test_requests_that_waited_past_their_deadline_are_dropped_unsolved(services, bus, bus_config, dataset_file,
+                                                                      params, monkeypatch):
+    """A replica busy with a slow solve drops the requests whose callers stopped waiting meanwhile."""
+    import shared.remote_solve
+
+    solved, answer = [], shared.remote_solve.answer
+
+    def slow_answer(solver, request, solver_id):
+        solved.append(request.request_id)
+        time.sleep(0.6)
+        return answer(solver, request, solver_id)
+
+    monkeypatch.setattr(shared.remote_solve, "answer", slow_answer)
+    services(run_solver, settings_for(SolverSettings, bus_config, dataset=dataset_file, replica="slow"))
+    bus.wait_alive(["solver"], 30)
+    hasty = bus.client(SOLVE, 0.2)
+    assert hasty.wait_for_server(5)
+    u_ini, y_ini, ref = instance(params)
+
+    outcomes = {}
+
+    def ask(request_id: int) -> None:
+        try:
+            outcomes[request_id] = hasty.call(solve_request(u_ini, y_ini, ref, request_id, deadline_s=0.2))
+        except TimeoutError as exc:
+            outcomes[request_id] = exc
+
+    first = threading.Thread(target=ask, args=(1,))
+    first.start()
+    while not solved:  # request 1 is being solved; 2 and 3 queue behind it for 0.5 s
+        time.sleep(0.01)
+    later = [threading.Thread(target=ask, args=(k,)) for k in (2, 3)]
+    for thread in later:
+        thread.start()
+    for thread in (first, *later):
+        thread.join(10)
+    assert sorted(outcomes) == [1, 2, 3] and all(isinstance(o, TimeoutError) for o in outcomes.values())
+    patient = bus.client(SOLVE, 10)
+    assert patient.call(solve_request(u_ini, y_ini, ref, 4, deadline_s=10)).request_id == 4
+    assert solved == [1, 4]
+
+
 def test_values_too_large_to_solve_get_a_solver_error_not_an_internal_one(solver, params):
     u_ini, y_ini, ref = instance(params)
     for request in (solve_request(u_ini, np.full_like(y_ini, 1e308), ref, request_id=1),

@@ -26,6 +26,10 @@ def test_remote_solve_returns_the_in_process_plan(controller, params):
     local = controller.solver.solve(u_ini, y_ini, ref)
     assert np.array_equal(plan.u_steps, local.u_steps) and np.array_equal(plan.y_mm, local.y_mm)
     assert remote.last_reply.solver_id == "here" and remote.requests == 1
+    sent = []
+    RemoteSolve(lambda request: sent.append(request) or answer(controller.solver, request, "here"), 25,
+                deadline_s=0.3)(u_ini, y_ini, ref)
+    assert sent[0].deadline_s == 0.3  # so that a replica drops it once the caller has given up
 
 
 def test_remote_failures_reach_the_loop_as_the_two_errors_it_handles(controller, params):
