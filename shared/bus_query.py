@@ -51,13 +51,13 @@ class Request(Generic[Q, R]):
     """One decoded query, to be answered once with :meth:`reply` or :meth:`fail`."""
 
     def __init__(self, query: zenoh.Query, key: zenoh.KeyExpr, message: Q, reply_model: type[R],
-                 received_s: float | None = None) -> None:
+                 received_s: float) -> None:
         self._query, self.key, self.message, self._reply_model = query, key, message, reply_model
-        self.received_s = time.monotonic() if received_s is None else received_s
+        self.received_s = received_s  # when the query reached this process, time.monotonic() s
         self.answered = False
 
     def waited_s(self) -> float:
-        """Seconds since the query reached this process (``time.monotonic``), queueing included."""
+        """Seconds since the query reached this process, queueing included."""
         return time.monotonic() - self.received_s
 
     def reply(self, reply: R) -> None:
