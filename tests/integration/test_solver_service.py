@@ -79,39 +79,45 @@ def test_requests_that_waited_past_their_deadline_are_dropped_unsolved(services,
     """A replica busy with a slow solve drops the requests whose callers stopped waiting meanwhile."""
     import shared.remote_solve
 
-    solved, answer = [], shared.remote_solve.answer
+    solved, answer, release = [], shared.remote_solve.answer, threading.Event()
 
     def slow_answer(solver, request, solver_id):
         solved.append(request.request_id)
-        time.sleep(0.6)
+        if request.request_id == 1:  # held until the hasty callers have given up
+            release.wait(10)
         return answer(solver, request, solver_id)
 
     monkeypatch.setattr(shared.remote_solve, "answer", slow_answer)
     services(run_solver, settings_for(SolverSettings, bus_config, dataset=dataset_file, replica="slow"))
     bus.wait_alive(["solver"], 30)
-    hasty = bus.client(SOLVE, 0.2)
-    assert hasty.wait_for_server(5)
+    hasty, patient = bus.client(SOLVE, 0.2), bus.client(SOLVE, 10)
+    assert hasty.wait_for_server(5) and patient.wait_for_server(5)
     u_ini, y_ini, ref = instance(params)
 
     outcomes = {}
 
-    def ask(request_id: int) -> None:
+    def ask(client, request_id: int, deadline_s: float) -> None:
         try:
-            outcomes[request_id] = hasty.call(solve_request(u_ini, y_ini, ref, request_id, deadline_s=0.2))
-        except TimeoutError as exc:
+            outcomes[request_id] = client.call(solve_request(u_ini, y_ini, ref, request_id, deadline_s=deadline_s))
+        except (TimeoutError, RemoteError) as exc:
             outcomes[request_id] = exc
 
-    first = threading.Thread(target=ask, args=(1,))
+    first = threading.Thread(target=ask, args=(patient, 1, 10.0))  # a deadline no wait here can pass
     first.start()
-    while not solved:  # request 1 is being solved; 2 and 3 queue behind it for 0.5 s
+    deadline = time.monotonic() + 10
+    while not solved:  # request 1 is being solved; 2 and 3 queue behind it
+        assert time.monotonic() < deadline, "the solver never took request 1"
         time.sleep(0.01)
-    later = [threading.Thread(target=ask, args=(k,)) for k in (2, 3)]
+    later = [threading.Thread(target=ask, args=(hasty, k, 0.2)) for k in (2, 3)]
     for thread in later:
         thread.start()
-    for thread in (first, *later):
+    for thread in later:
         thread.join(10)
-    assert sorted(outcomes) == [1, 2, 3] and all(isinstance(o, TimeoutError) for o in outcomes.values())
-    patient = bus.client(SOLVE, 10)
+    time.sleep(0.3)  # 2 and 3 have now waited well past their 0.2 s in the replica's queue
+    release.set()
+    first.join(10)
+    assert isinstance(outcomes[1], SolveReply) and outcomes[1].request_id == 1
+    assert isinstance(outcomes[2], TimeoutError) and isinstance(outcomes[3], TimeoutError)
     assert patient.call(solve_request(u_ini, y_ini, ref, 4, deadline_s=10)).request_id == 4
     assert solved == [1, 4]
 
