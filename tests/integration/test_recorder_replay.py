@@ -249,7 +249,7 @@ def test_a_step_is_rebuilt_from_its_first_pose(recorded_episode, tmp_path):
 
 
 def test_replay_speed_divides_the_recorded_time_span(services, bus: Bus, bus_config, tmp_path):
-    """Two poses recorded 60 s apart, replayed at speed 600: both arrive, about 0.1 s apart, not a minute."""
+    """Two poses recorded 60 s apart, replayed at speed 600: both arrive, at least 0.1 s apart, not a minute."""
     from shared.codec import encode
     from shared.recording import RecordingWriter
 
@@ -260,13 +260,23 @@ def test_replay_speed_divides_the_recorded_time_span(services, bus: Bus, bus_con
         writer.write(TIP.key(), encode(pose), 1_000_000_000 + k * 60_000_000_000)
     writer.close()
     tips = bus.fifo(TIP)
+    arrivals = []
+
+    def receive() -> None:
+        for _ in poses:
+            arrivals.append((tips.recv(20), time.monotonic()))
+
+    receiver = threading.Thread(target=receive)
+    receiver.start()
     bus.declare_alive()  # the test's session stands in for the agent replay waits for
     replay = services(run_replay, settings_for(ReplaySettings, bus_config, file=path, speed=600.0,
                                                wait_for=["agent"]))
     replay.thread.join(20)
+    receiver.join(20)
     assert not replay.thread.is_alive(), "the replay kept the recorded minute"
     assert replay.stop() == 0
-    assert [tips.recv(5), tips.recv(5)] == poses
+    assert [pose for pose, _ in arrivals] == poses
+    assert arrivals[1][1] - arrivals[0][1] >= 0.09  # 60 s / 600, not as fast as possible
 
 
 def test_keys_that_share_a_model_get_a_channel_each(services, bus: Bus, bus_config, tmp_path):
