@@ -249,7 +249,7 @@ def test_a_step_is_rebuilt_from_its_first_pose(recorded_episode, tmp_path):
 
 
 def test_replay_speed_divides_the_recorded_time_span(services, bus: Bus, bus_config, tmp_path):
-    """Two poses recorded 60 s apart, replayed at speed 600: both arrive, at least 0.1 s apart, not a minute."""
+    """Two poses recorded 60 s apart, replayed at speed 600: both arrive 0.1 s apart, not a minute, nor at once."""
     from shared.codec import encode
     from shared.recording import RecordingWriter
 
