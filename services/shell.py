@@ -7,13 +7,15 @@ its liveliness token, then loop until ``stop`` is set (SIGTERM or SIGINT). Tests
 
 from __future__ import annotations
 
+import difflib
 import faulthandler
 import gc
 import logging
+import os
 import signal
 import sys
 import threading
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from typing import Literal, TypeVar
 
 from pydantic import Field, ValidationError
@@ -52,8 +54,32 @@ class SingleWorkerSettings(ServiceSettings):
 
 
 def parse_settings(cls: type[S], argv: list[str] | None = None) -> S:
-    """Settings from the command line (``argv``, default sys.argv[1:]) over the environment."""
+    """Settings from the command line (``argv``, default sys.argv[1:]) over the environment.
+
+    Raises:
+        SettingsError: an environment variable with the service's prefix names no setting (a typo
+            would otherwise leave the default in force without a word).
+    """
+    check_environment(cls, os.environ)
     return CliApp.run(cls, cli_args=sys.argv[1:] if argv is None else argv)
+
+
+def check_environment(cls: type[ServiceSettings], environ: Mapping[str, str]) -> None:
+    """Refuse a variable ``<env_prefix><NAME>`` (or ``<env_prefix><NAME>__<field>``) whose NAME is
+    no field of ``cls``, suggesting the closest one. Names compare case-insensitively, as the
+    settings read them; a group's fields are checked by the group's own model."""
+    prefix = cls.model_config.get("env_prefix", "").upper()
+    if not prefix:
+        return
+    fields = {name.upper() for name in cls.model_fields}
+    for var in sorted(environ):
+        if not var.upper().startswith(prefix) or len(var) == len(prefix):
+            continue
+        name = var[len(prefix):].upper().split("__", 1)[0]
+        if name not in fields:
+            close = difflib.get_close_matches(name, fields, n=1)
+            hint = f" (did you mean {prefix}{close[0]}?)" if close else ""
+            raise SettingsError(f"{var}: {cls.__name__} has no setting {name.lower()!r}{hint}")
 
 
 def install_stop_signals(stop: threading.Event) -> None:

@@ -54,6 +54,28 @@ def test_compose_file_validates(profile):
         assert services["plant-hw"]["restart"] == services["mocap-hw"]["restart"] == "no"
 
 
+def test_every_compose_service_command_and_environment_are_valid_settings(monkeypatch):
+    """What compose would start parses as the service's settings: no misspelt option or variable."""
+    from services.shell import ServiceSettings, parse_settings
+
+    done = compose("--profile", "sim", "--profile", "hw", "config", "--format", "json")
+    assert done.returncode == 0, done.stderr
+    checked = set()
+    for name, spec in json.loads(done.stdout)["services"].items():
+        if name == "router":
+            continue
+        module, *argv = spec["command"]
+        service = importlib.import_module(f"{module}.service")
+        settings = next(v for v in vars(service).values() if isinstance(v, type) and issubclass(v, ServiceSettings)
+                        and v.__module__ == service.__name__)
+        with monkeypatch.context() as env:
+            for var, value in (spec.get("environment") or {}).items():
+                env.setenv(var, value)
+            parse_settings(settings, argv)
+        checked.add(module)
+    assert checked == {f"services.{s}" for s in SERVICES} - {"services.router", "services.replay"}
+
+
 def test_compose_rejects_a_broken_file(tmp_path):
     broken = tmp_path / "docker-compose.yml"
     broken.write_text((ROOT / "docker-compose.yml").read_text().replace("condition: service_healthy",

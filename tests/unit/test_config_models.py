@@ -6,6 +6,7 @@ import math
 
 import pytest
 from pydantic import ValidationError
+from pydantic_settings import SettingsError
 
 from services.agent.service import AgentSettings
 from services.plant.service import PlantSettings
@@ -86,3 +87,23 @@ def test_one_field_of_a_settings_group_can_come_from_its_own_environment_variabl
     monkeypatch.setenv("ETDEEPC_PLANT_EFFECTS__LATENCY_SAMPLES", "-1")
     with pytest.raises(ValidationError, match="latency_samples"):
         PlantSettings()
+
+
+def test_a_misspelt_environment_variable_is_refused_naming_it_and_the_setting_meant(monkeypatch, capsys) -> None:
+    """A typo in a variable's name would otherwise leave the default in force without a word."""
+    monkeypatch.setenv("ETDEEPC_PLANT_RAT_HZ", "2")
+    assert main(PlantSettings, lambda _settings, _stop: 0, []) == 2
+    err = capsys.readouterr().err
+    assert "ETDEEPC_PLANT_RAT_HZ" in err and "did you mean ETDEEPC_PLANT_RATE_HZ?" in err
+
+
+def test_environment_variables_of_known_settings_and_of_other_services_pass(monkeypatch) -> None:
+    from services.shell import check_environment
+
+    environ = {"etdeepc_plant_rate_hz": "2", "ETDEEPC_PLANT_EFFECTS__LATENCY_SAMPLES": "1",
+               "ETDEEPC_AGENT_POLICY": "periodic", "ETDEEPC_PLANT_": "x", "PATH": "/bin"}
+    check_environment(PlantSettings, environ)  # names compare case-insensitively, as the settings read them
+    monkeypatch.setenv("etdeepc_plant_rate_hz", "2")
+    assert main(PlantSettings, lambda settings, _stop: 0 if settings.rate_hz == 2 else 1, []) == 0
+    with pytest.raises(SettingsError, match="ETDEEPC_AGENT_POLICIES: AgentSettings has no setting 'policies'"):
+        check_environment(AgentSettings, environ | {"ETDEEPC_AGENT_POLICIES": "periodic"})
