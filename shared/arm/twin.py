@@ -22,7 +22,7 @@ class SimArm:
     Args:
         params: module, actuator and noise constants.
         effects: opt-in non-ideal effects (all off by default).
-        seed: seed of the measurement noise and dropout.
+        seed: seed of the measurement noise and of the dropout (two independent streams).
     """
 
     def __init__(self, params: ArmParams | None = None, effects: NonIdealEffects | None = None,
@@ -36,9 +36,13 @@ class SimArm:
     def reset(self, seed: int | None = None) -> TipMeasurement:
         """Return to the straight pose with zero steps; the first measurement is noise-free, payload offset included."""
         if seed is not None or not hasattr(self, "rng"):
-            self.rng = np.random.default_rng(seed)
+            # Noise and dropout draw from separate streams, so switching dropout on leaves the noise
+            # as it was (the noise stream is default_rng(seed)'s, with or without dropout).
+            sequence = np.random.SeedSequence(seed)
+            self.rng = np.random.default_rng(sequence)
+            self._dropout_rng = np.random.default_rng(sequence.spawn(1)[0])
         self._dynamics = ActuatorDynamics(self.effects)
-        self._channel = MeasurementChannel(self.effects, self.rng)
+        self._channel = MeasurementChannel(self.effects, self._dropout_rng)
         self._warm: FKSolution | None = None
         self.branch_counts.clear()
         start = np.array([0.0, 0.0, -self.params.module.length_mm]) + np.asarray(self.effects.payload_offset_mm)

@@ -99,6 +99,19 @@ def test_dropout_holds_the_last_measurement_and_flags_it():
         assert np.array_equal(results[k].tip_mm, results[k - 1].tip_mm) or k == 0
 
 
+def test_switching_dropout_on_leaves_the_measurement_noise_as_it_was():
+    """Noise and dropout draw from separate streams: a robustness run with dropout sees the noise
+    the run without it saw, on every sample that gets through, and the noise is default_rng(seed)'s."""
+    commands = [COMMAND * (k % 4) / 3 for k in range(80)]
+    clean, lossy = SimArm(seed=3), SimArm(effects=NonIdealEffects(dropout_prob=0.3), seed=3)
+    through = [(c.tip_mm, d.tip_mm) for c, d in ((clean.step(u), lossy.step(u)) for u in commands) if d.fresh]
+    assert 40 < len(through) < 75
+    assert all(np.array_equal(c, d) for c, d in through)
+    ideal = _quiet()
+    expected = ideal.step(commands[0]).tip_mm + np.random.default_rng(3).normal(0.0, ArmParams().noise_std_mm, 3)
+    assert SimArm(seed=3).step(commands[0]).tip_mm == pytest.approx(expected, abs=1e-12)
+
+
 def test_payload_offset():
     offset, ideal = _quiet(payload_offset_mm=(0.0, 1.0, -2.0)), _quiet()
     assert offset.step(COMMAND).tip_mm - ideal.step(COMMAND).tip_mm == pytest.approx([0.0, 1.0, -2.0])
