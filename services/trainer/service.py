@@ -1,34 +1,47 @@
 """The trainer: RL training jobs on request, progress and finished policies on the bus.
 
 ``trainer/train`` takes (algorithm, rho, seed, steps, remote_solver) and answers at once with the
-job id; the job runs in a worker thread (:func:`shared.rl.training.run_training`), optionally
-solving DeePC through the solver service, publishes ``trainer/progress`` as it goes and, when it
-ends, announces the policy file on ``trainer/policy`` with its SHA-256, so running agents can
-switch to it. More jobs than ``max_jobs`` at once are refused with a ``busy`` error reply. A
-remote-solver job whose solves keep failing (``max_solve_failures`` in a row: the solver is gone)
-fails instead of training on held commands, and announces nothing.
+job id; the job runs :func:`shared.rl.training.run_training` in a spawned process of its own
+(:mod:`services.trainer.job`), so its seed gives the same run whatever else runs. The trainer
+keeps the bus: a thread per job publishes the process's ``trainer/progress``, makes its remote
+solves through the solver service when it asks, and, when it ends, announces the policy file on
+``trainer/policy`` with its SHA-256, so running agents can switch to it. More jobs than
+``max_jobs`` at once are refused with a ``busy`` error reply. A remote-solver job whose solves
+keep failing (``max_solve_failures`` in a row: the solver is gone) fails instead of training on
+held commands, and announces nothing; so does a job whose process dies (its exit code is the error).
 """
 
 from __future__ import annotations
 
+import contextlib
 import logging
+import multiprocessing
+import signal
 import threading
 import time
+import traceback
+from collections.abc import Callable
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from pydantic import Field, ValidationError
 from pydantic_settings import SettingsConfigDict
 
 from services.shell import ServiceSettings, answer_requests, declare_ready
-from shared.arm.params import ArmParams
+from services.trainer.job import JobCancelledError, JobSpec, run_job
 from shared.bus import Client, Publisher, Request, open_bus
-from shared.errors import EtdeepcError, SolverError
+from shared.errors import EtdeepcError
 from shared.messages import PolicyAnnouncement, SolveReply, SolveRequest, TrainAccepted, TrainProgress, TrainRequest
 from shared.policy_swap import sha256_of
 from shared.topics import POLICY, PROGRESS, SOLVE, TRAIN
 
+if TYPE_CHECKING:
+    from shared.rl.training import TrainConfig
+
 log = logging.getLogger(__name__)
 _REQUEST_FIELD = {"algo": "algorithm"}  # TrainConfig's names of TrainRequest's fields, where they differ
+_SPAWN = multiprocessing.get_context("spawn")  # a fresh interpreter: nothing of the trainer's threads or generators
+_EXIT_GRACE_S = 30.0  # how long a job's process may take to exit after its last message, s
 
 
 class TrainerSettings(ServiceSettings):
@@ -37,32 +50,28 @@ class TrainerSettings(ServiceSettings):
     model_config = SettingsConfigDict(env_prefix="ETDEEPC_TRAINER_", cli_prog_name="python -m services.trainer")
 
     out_dir: Path = Field(Path("runs/training"), description="each job writes into <out_dir>/<job id>/")
-    max_jobs: int = Field(1, ge=1, description="jobs running at once; more are refused as busy (jobs share "
-                                               "the process's random generators: beyond 1, a seed no longer "
-                                               "gives the same run)")
+    max_jobs: int = Field(1, ge=1, description="jobs running at once, each in a process of its own (a seed "
+                                               "gives the same run however many run; a process adds 5-10 s of "
+                                               "start-up to its job); more are refused as busy")
     solve_deadline_s: float = Field(1.0, gt=0, description="deadline of a remote solve during training, s")
     horizon: int = Field(25, ge=2, description="prediction horizon N of the solver's data model")
     max_solve_failures: int = Field(
         200, ge=1, description="remote solves failing in a row (200: a whole episode) after which a job fails")
 
 
-class JobCancelledError(EtdeepcError):
-    """The trainer is stopping: the job ends at its next progress report."""
-
-
-class SolverLostError(EtdeepcError):
-    """A remote-solver job's solves kept failing: whatever it learned, it learned without DeePC."""
+class JobProcessError(EtdeepcError):
+    """A job's process ended without telling its outcome (killed, crashed)."""
 
 
 class Trainer:
-    """Accepts jobs and runs them in worker threads."""
+    """Accepts jobs and runs each in a process of its own, watched from a thread of the trainer's."""
 
     def __init__(self, settings: TrainerSettings, progress: Publisher[TrainProgress],
                  policies: Publisher[PolicyAnnouncement], solver: Client[SolveRequest, SolveReply]) -> None:
         self.settings, self.progress, self.policies, self.solver = settings, progress, policies, solver
         self.running: set[str] = set()
         self.threads: list[threading.Thread] = []
-        self.cancel = threading.Event()
+        self.cancel = _SPAWN.Event()  # seen by every job's process
         self.lock = threading.Lock()
         self.jobs = 0
 
@@ -92,65 +101,103 @@ class Trainer:
         self.threads.append(thread)
         thread.start()
 
-    def train(self, job_id: str, job: TrainRequest, config, out_dir: Path) -> None:
-        """Run one job to the end; its outcome goes on the bus either way."""
-        from shared.remote_solve import RemoteSolve
-        from shared.rl.training import run_training
-
+    def train(self, job_id: str, job: TrainRequest, config: TrainConfig, out_dir: Path) -> None:
+        """Run one job in its own process to the end; its outcome goes on the bus either way."""
         reached = 0  # steps done at the last progress report
 
         def on_progress(done: int, total: int) -> None:
             nonlocal reached
             reached = done
-            if self.cancel.is_set():
-                raise JobCancelledError(f"job {job_id} cancelled at step {done}: the trainer is stopping")
             self.progress.put(TrainProgress(job_id=job_id, step=done, total_steps=total))
 
-        def call_solver(request: SolveRequest) -> SolveReply:
-            if self.cancel.is_set():  # with the solver gone too, every step would wait out the deadline
-                raise JobCancelledError(f"job {job_id} cancelled: the trainer is stopping")
-            return self.solver.call(request)
-
-        max_abs_steps = ArmParams().actuator.max_abs_steps
-        remote = RemoteSolve(call_solver, self.settings.horizon, max_abs_steps, self.settings.solve_deadline_s)
-        failed = 0  # remote solves in a row without a plan
-
-        def solve_remotely(u_ini, y_ini, ref):  # the loop's SolveFn
-            # A failed solve forces the next step's, so a dead solver fails every step: the plant then
-            # holds its last command for the rest of the job and the policy learns nothing of DeePC.
-            nonlocal failed
-            try:
-                plan = remote(u_ini, y_ini, ref)
-            except (SolverError, TimeoutError) as exc:
-                failed += 1
-                if failed >= self.settings.max_solve_failures:
-                    raise SolverLostError(f"job {job_id}: {failed} remote solves in a row failed (last: {exc}); "
-                                          "no policy is announced") from None
-                raise
-            failed = 0
-            return plan
-
-        solve = solve_remotely if job.remote_solver else None
+        spec = JobSpec(job_id, config, out_dir, job.remote_solver, self.settings.horizon,
+                       self.settings.solve_deadline_s, self.settings.max_solve_failures)
         log.info("job %s: %s rho %g seed %d, %d steps%s", job_id, config.algo, config.rho, config.seed,
-                 config.steps, " (remote solver)" if solve else "")
+                 config.steps, " (remote solver)" if job.remote_solver else "")
         try:
-            path = run_training(config, out_dir, on_progress=on_progress, solve=solve)
-            self.policies.put(PolicyAnnouncement(job_id=job_id, path=str(path.resolve()), sha256=sha256_of(path),
-                                                 algorithm=config.algo, rho=config.rho, seed=config.seed,
-                                                 steps=config.steps))
-            self.progress.put(TrainProgress(job_id=job_id, step=config.steps, total_steps=config.steps, done=True))
-            log.info("job %s: policy %s announced", job_id, path)
-        except JobCancelledError as exc:
-            log.info("%s", exc)
-            self.progress.put(TrainProgress(job_id=job_id, step=reached, total_steps=config.steps, done=True,
-                                            error=f"cancelled: {exc}"))
-        except Exception as exc:  # a failed job is reported, the trainer keeps serving
-            log.exception("job %s failed", job_id)
-            self.progress.put(TrainProgress(job_id=job_id, step=reached, total_steps=config.steps, done=True,
-                                            error=f"{type(exc).__name__}: {exc}"))
+            outcome = self._run_process(spec, on_progress)
+            if outcome[0] == "done":
+                self._announce(spec, Path(outcome[1]))
+                return
+        except Exception as exc:  # the trainer's side failed (the bus, the policy file); the process is ended
+            outcome = ("error", type(exc).__name__, str(exc), traceback.format_exc())
         finally:
             with self.lock:
                 self.running.discard(job_id)
+        _, kind, message, trace = outcome
+        self._report_failure(spec, kind, message, trace, reached)
+
+    def _run_process(self, spec: JobSpec, on_progress: Callable[[int, int], None]) -> tuple:
+        """Start the job's process and serve it (progress, solves) until its last message, which is returned:
+        ``("done", path)`` or ``("error", type name, message, traceback)`` (see :mod:`services.trainer.job`)."""
+        ours, theirs = _SPAWN.Pipe()
+        process = _SPAWN.Process(target=run_job, name=spec.job_id, daemon=True,
+                                 args=(spec, theirs, self.cancel, logging.getLogger().getEffectiveLevel()))
+        process.start()
+        theirs.close()  # the child holds the only other end now: its death is an EOF here
+        try:
+            while True:
+                try:
+                    message = ours.recv()
+                except (EOFError, OSError):  # OSError: it died in the middle of a message
+                    process.join(_EXIT_GRACE_S)
+                    return ("error", JobProcessError.__name__, _describe_exit(process.exitcode), None)
+                if message[0] == "progress":
+                    on_progress(message[1], message[2])
+                elif message[0] == "solve":
+                    answer = self._solve(message[1])
+                    with contextlib.suppress(OSError):  # it died while we solved: the next recv says how
+                        ours.send(answer)
+                else:
+                    return message
+        except BaseException:
+            process.kill()
+            raise
+        finally:
+            ours.close()
+            process.join(_EXIT_GRACE_S)  # it has sent its outcome and is on its way out
+            if process.exitcode is None:
+                log.warning("job %s: its process did not exit after its outcome: killing it", spec.job_id)
+                process.kill()
+                process.join()
+
+    def _solve(self, request: SolveRequest) -> tuple[str, SolveReply | str]:
+        """One remote solve for a job's process: the reply, or the failure as the job's loop takes it."""
+        try:
+            return "reply", self.solver.call(request)
+        except TimeoutError as exc:
+            return "timeout", str(exc)
+        except EtdeepcError as exc:  # an error reply or a malformed one: a SolverError to the loop
+            return "solver_error", str(exc)
+
+    def _announce(self, spec: JobSpec, path: Path) -> None:
+        """Offer a finished job's policy file to the agents and report the job done."""
+        config = spec.config
+        self.policies.put(PolicyAnnouncement(job_id=spec.job_id, path=str(path.resolve()), sha256=sha256_of(path),
+                                             algorithm=config.algo, rho=config.rho, seed=config.seed,
+                                             steps=config.steps))
+        self.progress.put(TrainProgress(job_id=spec.job_id, step=config.steps, total_steps=config.steps, done=True))
+        log.info("job %s: policy %s announced", spec.job_id, path)
+
+    def _report_failure(self, spec: JobSpec, kind: str, message: str, trace: str | None, reached: int) -> None:
+        """Publish how a job ended without a policy: ``kind`` is the error's type name, ``reached`` the
+        steps done at its last progress report."""
+        if kind == JobCancelledError.__name__:
+            log.info("%s", message)
+            error = f"cancelled: {message}"
+        else:  # with the child's traceback, if any: the cause stays in the trainer's log
+            log.error("job %s failed: %s: %s%s", spec.job_id, kind, message, f"\n{trace.rstrip()}" if trace else "")
+            error = f"{kind}: {message}"
+        self.progress.put(TrainProgress(job_id=spec.job_id, step=reached, total_steps=spec.config.steps, done=True,
+                                        error=error))
+
+
+def _describe_exit(code: int | None) -> str:
+    """Why a job's process ended without an outcome, from its exit code (negative: the signal)."""
+    if code is not None and code < 0:
+        with contextlib.suppress(ValueError):
+            return f"the job's process was killed by {signal.Signals(-code).name} (exit code {code})"
+    return f"the job's process exited with code {code} before it finished"
 
 
 def run(settings: TrainerSettings, stop: threading.Event) -> int:

@@ -2,6 +2,11 @@
 
 from __future__ import annotations
 
+import multiprocessing
+import os
+import signal
+from pathlib import Path
+
 import pytest
 
 pytest.importorskip("shared.rl.training")
@@ -60,6 +65,65 @@ def test_stopping_the_trainer_cancels_a_job_and_reports_how_far_it_got(services,
     last = reports[-1]
     assert last.done and last.error.startswith("cancelled: ") and last.step >= first.step > 0
     assert not [r for r in caplog.records if r.levelname == "ERROR"]  # a cancel is not a failure
+
+
+def _finished(progress, job_id: str, timeout_s: float):
+    """The last report of job ``job_id`` (``done`` set), skipping every other report."""
+    report = progress.recv_where(lambda r: r.job_id == job_id and r.done, timeout_s)
+    assert report is not None, f"{job_id} did not finish within {timeout_s} s"
+    return report
+
+
+def _weights(policy: Path) -> dict:
+    from shared.rl.policy_io import load_model
+
+    return load_model(policy)[0].policy.state_dict()
+
+
+def test_a_seed_gives_the_same_policy_alone_and_beside_another_job(services, bus, bus_config, tmp_path):
+    """Each job has its own process: another job training beside it draws on its own random generators."""
+    import torch
+
+    settings = settings_for(TrainerSettings, bus_config, out_dir=tmp_path / "jobs", max_jobs=2)
+    services(run_trainer, settings, "trainer")
+    progress = bus.fifo(PROGRESS)
+    bus.wait_alive(["trainer"], 60)
+    train = bus.client(TRAIN, 30)
+    job = TrainRequest(algorithm="ppo", rho=0.5, seed=0, steps=400)
+    alone = train.call(job)
+    assert _finished(progress, alone.job_id, 180).error is None
+    other = train.call(TrainRequest(algorithm="ppo", rho=0.5, seed=1, steps=50_000))  # runs past the next job
+    assert progress.recv_where(lambda r: r.job_id == other.job_id and not r.done, 120) is not None
+    beside = train.call(job)
+    assert _finished(progress, beside.job_id, 180).error is None
+    assert progress.recv_where(lambda r: r.job_id == other.job_id and not r.done, 60) is not None  # still training
+
+    runs = [Path(alone.out_dir), Path(beside.out_dir)]
+    assert (runs[0] / "curve.csv").read_text() == (runs[1] / "curve.csv").read_text()
+    first, second = (_weights(run / "policy.zip") for run in runs)
+    assert first.keys() == second.keys()
+    assert all(torch.equal(first[name], second[name]) for name in first)
+
+
+def test_a_job_whose_process_dies_fails_with_its_exit_code_and_the_trainer_keeps_serving(services, bus, bus_config,
+                                                                                          tmp_path):
+    services(run_trainer, settings_for(TrainerSettings, bus_config, out_dir=tmp_path / "jobs"), "trainer")
+    progress, announced = bus.fifo(PROGRESS), bus.fifo(POLICY)
+    bus.wait_alive(["trainer"], 60)
+    train = bus.client(TRAIN, 30)
+    doomed = train.call(TrainRequest(algorithm="ppo", rho=0.5, seed=0, steps=50_000))
+    first = progress.recv_where(lambda r: r.job_id == doomed.job_id, 120)
+    assert first is not None and not first.done and first.step > 0
+    (process,) = [p for p in multiprocessing.active_children() if p.name == doomed.job_id]
+    os.kill(process.pid, signal.SIGKILL)
+    last = _finished(progress, doomed.job_id, 60)
+    assert last.error == "JobProcessError: the job's process was killed by SIGKILL (exit code -9)", last
+    assert last.step >= first.step
+
+    after = train.call(TrainRequest(algorithm="ppo", rho=0.5, seed=0, steps=200))  # the trainer still serves
+    assert _finished(progress, after.job_id, 180).error is None
+    announcement = announced.recv(10)
+    assert announcement is not None and announcement.job_id == after.job_id  # nothing for the killed job
 
 
 class _Sink:
