@@ -32,6 +32,7 @@ if TYPE_CHECKING:
     from multiprocessing.connection import Connection
     from multiprocessing.synchronize import Event
 
+    from shared.controller import Controller
     from shared.messages import SolveReply, SolveRequest
     from shared.rl.training import TrainConfig
     from shared.trigger.loop import SolveFn
@@ -57,6 +58,9 @@ class JobSpec:
         horizon: prediction horizon N of the solver's data model.
         solve_deadline_s: deadline of one remote solve, s (sent with each request).
         max_solve_failures: remote solves failing in a row after which the job fails.
+        controller: the DeePC stack of ``config.data_seed``, built by the trainer once per data seed
+            (it crosses pickled, and cold: see ``FastSolver.__getstate__``), so that a job's
+            process does not spend seconds building it again.
     """
 
     job_id: str
@@ -66,6 +70,7 @@ class JobSpec:
     horizon: int
     solve_deadline_s: float
     max_solve_failures: int
+    controller: Controller
 
 
 def run_job(spec: JobSpec, conn: Connection, cancel: Event, log_level: int) -> None:
@@ -98,7 +103,7 @@ def _train(spec: JobSpec, conn: Connection, cancel: Event) -> Path:
         conn.send(("progress", done, total))
 
     solve = _remote_solve(spec, conn, cancel) if spec.remote_solver else None
-    return run_training(spec.config, spec.out_dir, on_progress=on_progress, solve=solve)
+    return run_training(spec.config, spec.out_dir, on_progress=on_progress, solve=solve, controller=spec.controller)
 
 
 def _remote_solve(spec: JobSpec, conn: Connection, cancel: Event) -> SolveFn:

@@ -51,8 +51,8 @@ class TrainerSettings(ServiceSettings):
 
     out_dir: Path = Field(Path("runs/training"), description="each job writes into <out_dir>/<job id>/")
     max_jobs: int = Field(1, ge=1, description="jobs running at once, each in a process of its own (a seed "
-                                               "gives the same run however many run; a process adds 5-10 s of "
-                                               "start-up to its job); more are refused as busy")
+                                               "gives the same run however many run; a process adds about 4 s "
+                                               "of start-up to its job); more are refused as busy")
     solve_deadline_s: float = Field(1.0, gt=0, description="deadline of a remote solve during training, s")
     horizon: int = Field(25, ge=2, description="prediction horizon N of the solver's data model")
     max_solve_failures: int = Field(
@@ -103,6 +103,8 @@ class Trainer:
 
     def train(self, job_id: str, job: TrainRequest, config: TrainConfig, out_dir: Path) -> None:
         """Run one job in its own process to the end; its outcome goes on the bus either way."""
+        from shared.rl.env import default_controller
+
         reached = 0  # steps done at the last progress report
 
         def on_progress(done: int, total: int) -> None:
@@ -110,11 +112,12 @@ class Trainer:
             reached = done
             self.progress.put(TrainProgress(job_id=job_id, step=done, total_steps=total))
 
-        spec = JobSpec(job_id, config, out_dir, job.remote_solver, self.settings.horizon,
-                       self.settings.solve_deadline_s, self.settings.max_solve_failures)
         log.info("job %s: %s rho %g seed %d, %d steps%s", job_id, config.algo, config.rho, config.seed,
                  config.steps, " (remote solver)" if job.remote_solver else "")
         try:
+            spec = JobSpec(job_id, config, out_dir, job.remote_solver, self.settings.horizon,
+                           self.settings.solve_deadline_s, self.settings.max_solve_failures,
+                           default_controller(config.data_seed))
             outcome = self._run_process(spec, on_progress)
             if outcome[0] == "done":
                 self._announce(spec, Path(outcome[1]))
@@ -125,7 +128,7 @@ class Trainer:
             with self.lock:
                 self.running.discard(job_id)
         _, kind, message, trace = outcome
-        self._report_failure(spec, kind, message, trace, reached)
+        self._report_failure(job_id, config, kind, message, trace, reached)
 
     def _run_process(self, spec: JobSpec, on_progress: Callable[[int, int], None]) -> tuple:
         """Start the job's process and serve it (progress, solves) until its last message, which is returned:
@@ -133,8 +136,13 @@ class Trainer:
         ours, theirs = _SPAWN.Pipe()
         process = _SPAWN.Process(target=run_job, name=spec.job_id, daemon=True,
                                  args=(spec, theirs, self.cancel, logging.getLogger().getEffectiveLevel()))
-        process.start()
-        theirs.close()  # the child holds the only other end now: its death is an EOF here
+        try:
+            process.start()
+        except BaseException:
+            ours.close()
+            raise
+        finally:
+            theirs.close()  # the child holds the only other end now: its death is an EOF here
         try:
             while True:
                 try:
@@ -179,16 +187,17 @@ class Trainer:
         self.progress.put(TrainProgress(job_id=spec.job_id, step=config.steps, total_steps=config.steps, done=True))
         log.info("job %s: policy %s announced", spec.job_id, path)
 
-    def _report_failure(self, spec: JobSpec, kind: str, message: str, trace: str | None, reached: int) -> None:
+    def _report_failure(self, job_id: str, config: TrainConfig, kind: str, message: str, trace: str | None,
+                        reached: int) -> None:
         """Publish how a job ended without a policy: ``kind`` is the error's type name, ``reached`` the
         steps done at its last progress report."""
         if kind == JobCancelledError.__name__:
             log.info("%s", message)
             error = f"cancelled: {message}"
         else:  # with the child's traceback, if any: the cause stays in the trainer's log
-            log.error("job %s failed: %s: %s%s", spec.job_id, kind, message, f"\n{trace.rstrip()}" if trace else "")
+            log.error("job %s failed: %s: %s%s", job_id, kind, message, f"\n{trace.rstrip()}" if trace else "")
             error = f"{kind}: {message}"
-        self.progress.put(TrainProgress(job_id=spec.job_id, step=reached, total_steps=spec.config.steps, done=True,
+        self.progress.put(TrainProgress(job_id=job_id, step=reached, total_steps=config.steps, done=True,
                                         error=error))
 
 

@@ -60,6 +60,11 @@ class FastSolver:
         self._qp: daqp.Model | None = None
         self._shape = (cfg.horizon, model.m, model.p)
 
+    def __getstate__(self) -> dict:
+        """A copy (pickled, e.g. for a training job's process) starts cold: DAQP's workspace, the
+        warm start, stays behind (it cannot be pickled, and a copy must not depend on past solves)."""
+        return self.__dict__ | {"_qp": None}
+
     def solve(self, u_ini: np.ndarray, y_ini: np.ndarray, ref: np.ndarray, *, want_g: bool = False) -> Plan:
         """Exact solution of eq. (7); see the module docstring. Shapes as :class:`shared.deepc.plan.Solver`."""
         inst = self.problem.instance(u_ini, y_ini, ref)

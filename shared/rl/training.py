@@ -27,6 +27,7 @@ import torch as th
 from pydantic import BaseModel, ConfigDict, Field
 from stable_baselines3.common.callbacks import CallbackList
 
+from shared.controller import Controller
 from shared.errors import InputError
 from shared.provenance import provenance
 from shared.rl.agents import Algo, hyperparameters, make_model
@@ -117,7 +118,8 @@ class _Validator:
 
 
 def run_training(config: TrainConfig, out_dir: Path, on_progress: Callable[[int, int], None] | None = None,
-                 solve: SolveFn | None = None, *, timings: Timings | None = None) -> Path:
+                 solve: SolveFn | None = None, *, timings: Timings | None = None,
+                 controller: Controller | None = None) -> Path:
     """Train as ``config`` says and write the run's files (module docstring); returns the policy file.
 
     Args:
@@ -127,6 +129,8 @@ def run_training(config: TrainConfig, out_dir: Path, on_progress: Callable[[int,
         solve: replaces the in-process DeePC solver call (``Solver.solve`` without ``want_g``) in the
             training and validation episodes (normalisation calibration stays in-process).
         timings: filled with where the wall time went (env, rollouts, updates, validation).
+        controller: the DeePC stack built from ``config.data_seed``'s data set (default: built here,
+            once per process), e.g. one built ahead and handed to a job's process.
     """
     out_dir = Path(out_dir)
     if out_dir.exists() and not out_dir.is_dir():
@@ -135,7 +139,8 @@ def run_training(config: TrainConfig, out_dir: Path, on_progress: Callable[[int,
     timings = timings if timings is not None else Timings()
     th.set_num_threads(config.torch_threads)
     hyper = hyperparameters(config.algo, config.hyper)
-    env = SoftArmTriggerEnv(config.env_config(), controller=default_controller(config.data_seed), solve=solve)
+    env = SoftArmTriggerEnv(config.env_config(), controller=controller or default_controller(config.data_seed),
+                            solve=solve)
     model = make_model(TimedEnv(env, timings), hyper, config.seed)
     scales = env.nominal_scales()
     meta = {"algo": config.algo, "rho": config.rho, "seed": config.seed, "env": config.env_config().model_dump(),

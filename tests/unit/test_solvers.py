@@ -69,6 +69,20 @@ def test_active_set_warm_start_reuses_the_previous_active_set(controller):
     assert again.iterations < first.iterations
 
 
+def test_a_pickled_fast_solver_starts_cold_and_solves_as_a_fresh_one(controller):
+    """A copy for another process (a training job's) carries no warm start: DAQP's workspace cannot
+    be pickled, and what a copy solves must not depend on what the original solved before."""
+    import pickle
+
+    warm = make_solver("fast", controller.problem)
+    warm.solve(REST_U, REST_Y, _far_target(62.0))
+    copy = pickle.loads(pickle.dumps(warm))
+    fresh = make_solver("fast", controller.problem)
+    plan, expected = copy.solve(REST_U, REST_Y, _far_target(61.5)), fresh.solve(REST_U, REST_Y, _far_target(61.5))
+    assert plan.iterations == expected.iterations > warm.solve(REST_U, REST_Y, _far_target(61.5)).iterations
+    assert np.array_equal(plan.u_steps, expected.u_steps)
+
+
 def test_backends_agree_on_a_small_problem(small_dataset, small_config, params):
     backend = "clarabel"
     ctrl = build_controller(small_dataset, small_config, backend)
