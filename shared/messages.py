@@ -13,6 +13,8 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
+from shared.metrics import MAX_RHO
+
 Vec3 = tuple[float, float, float]
 Reason = Literal["skip", "policy", "empty", "horizon", "failed"]
 MAX_EPISODE_STEPS = 100_000  # longest episode (7 h at 4 Hz): its reference and its log are held in memory
@@ -134,7 +136,7 @@ class EpisodeRequest(Message):
     reference: str | None = Field(None, description="circle | multistep | file:<path.csv>")
     steps: int | None = Field(None, ge=1, le=MAX_EPISODE_STEPS)
     seed: int | None = Field(None, ge=0)
-    rho: float | None = Field(None, ge=0)
+    rho: float | None = Field(None, ge=0, le=MAX_RHO)
 
 
 class EpisodeSummary(Message):
@@ -182,7 +184,7 @@ class TrainRequest(Message):
     """Start a training job (``trainer/train``)."""
 
     algorithm: str = Field("ppo", description="dqn | a2c | ppo")
-    rho: float = Field(0.5, ge=0)
+    rho: float = Field(0.5, ge=0, le=MAX_RHO)
     seed: int = Field(0, ge=0)
     steps: int = Field(50_000, ge=1, description="environment steps")
     remote_solver: bool = Field(False, description="solve DeePC through the solver service")

@@ -11,7 +11,6 @@ rule) and the decision message says why.
 from __future__ import annotations
 
 import logging
-import math
 import threading
 import time
 from typing import Literal
@@ -27,6 +26,7 @@ from shared.codec import RemoteError
 from shared.deepc.config import DeePCConfig
 from shared.errors import EtdeepcError, InputError
 from shared.messages import MAX_EPISODE_STEPS, EpisodeRequest, EpisodeSummary, PolicyAnnouncement, PolicyStatus
+from shared.metrics import MAX_RHO
 from shared.policy_spec import parse_policy
 from shared.policy_swap import SwitchablePolicy
 from shared.references import check_spec
@@ -48,7 +48,7 @@ class AgentSettings(SingleWorkerSettings):
     reference: str = Field("circle", description="circle | multistep | file:<path.csv>")
     steps: int = Field(200, ge=1, le=MAX_EPISODE_STEPS, description="episode length, samples")
     seed: int = Field(0, ge=0, description="measurement-noise seed of the plant for an episode")
-    rho: float = Field(0.5, ge=0, description="trigger penalty of the reported return")
+    rho: float = Field(0.5, ge=0, le=MAX_RHO, description="trigger penalty of the reported return")
     clock: Literal["lockstep", "wallclock"] = Field("lockstep", description="must match the plant's clock")
     rate_hz: float = Field(4.0, gt=0, description="control rate of the wall clock, Hz")
     settle_s: float | None = Field(None, ge=0, description="wall clock: wait after a command before reading the "
@@ -106,7 +106,6 @@ class Agent:
                            settle_s=s.settle_s, pose_timeout_s=s.pose_timeout_s)
         policy = parse_policy(request.policy) if request.policy is not None else None
         reference = check_spec(plan.reference, ArmParams(), plan.steps)
-        check_rho(plan.rho, len(reference))
         if policy is not None:
             self.policy.set(policy)
         episode, self.next_episode = self.next_episode, self.next_episode + 1
@@ -173,16 +172,10 @@ class Agent:
 
 def checked_start(settings: AgentSettings) -> TriggerPolicy:
     """The start-up policy, once it and the default reference are known to be good (else an
-    :class:`InputError` naming ``policy``, ``reference`` or ``rho``)."""
+    :class:`InputError` naming ``policy`` or ``reference``)."""
     policy = parse_policy(settings.policy)
-    check_rho(settings.rho, len(check_spec(settings.reference, ArmParams(), settings.steps)))
+    check_spec(settings.reference, ArmParams(), settings.steps)
     return policy
-
-
-def check_rho(rho: float, steps: int) -> None:
-    """Refuse a ``rho`` whose return, -sum(3.33 ||e||^2 + rho delta_t) over ``steps``, would overflow."""
-    if not math.isfinite(rho * steps):
-        raise InputError("rho", f"{rho:g} is too large for an episode of {steps} steps")
 
 
 def run(settings: AgentSettings, stop: threading.Event) -> int:

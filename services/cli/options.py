@@ -14,6 +14,7 @@ from shared.controller import Controller, build_controller, load_dataset
 from shared.deepc.config import DeePCConfig
 from shared.deepc.solvers import BACKENDS
 from shared.errors import InputError
+from shared.metrics import MAX_RHO
 
 MAX_SEEDS = 10_000
 PLOT_SUFFIXES = (".png", ".pdf", ".svg")
@@ -67,9 +68,9 @@ def positive_float(text: str) -> float:
 
 
 def check_reward_rho(value: float, field: str = "rho") -> float:
-    """rho of a reported return: finite and >= 0 (0: tracking only)."""
-    if not math.isfinite(value) or value < 0:
-        raise InputError(field, f"must be a finite number >= 0, got {value}")
+    """rho of a reported return: finite, >= 0 (0: tracking only) and <= MAX_RHO."""
+    if not math.isfinite(value) or not 0 <= value <= MAX_RHO:
+        raise InputError(field, f"must be a number in [0, {MAX_RHO:g}], got {value}")
     return value
 
 

@@ -11,13 +11,14 @@ from tqdm import tqdm
 
 from services.cli.options import output_dir, seed_arg
 from shared.errors import InputError
+from shared.metrics import MAX_RHO
 from shared.rl.config import check_algo, validated
 
 
 def check_rho(rho: float) -> float:
-    """``rho`` when it is a finite number > 0, else a one-line :class:`InputError`."""
-    if not rho > 0 or rho == float("inf"):
-        raise InputError("rho", f"must be a finite number > 0, got {rho}")
+    """``rho`` when it is a number in (0, MAX_RHO], else a one-line :class:`InputError`."""
+    if not 0 < rho <= MAX_RHO:
+        raise InputError("rho", f"must be a number in (0, {MAX_RHO:g}], got {rho}")
     return rho
 
 

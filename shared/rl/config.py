@@ -10,7 +10,7 @@ from typing import Literal, TypeVar
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from shared.errors import InputError
-from shared.metrics import REWARD_WEIGHT
+from shared.metrics import MAX_RHO, REWARD_WEIGHT
 from shared.references import EPISODE_STEPS
 from shared.validate import first_problem
 
@@ -109,7 +109,7 @@ class NormalisationConfig(_Frozen):
 class EnvConfig(_Frozen):
     """The MDP of ``SoftArmTrigger-v0``."""
 
-    rho: float = Field(0.5, gt=0, description="price of one solve in the reward")
+    rho: float = Field(0.5, gt=0, le=MAX_RHO, description="price of one solve in the reward")
     weight: float = Field(REWARD_WEIGHT, gt=0, description="W = weight * I of the tracking term (1/mm^2)")
     episode_steps: int = Field(EPISODE_STEPS, ge=2, le=10_000, description="steps per episode (truncation)")
     reference: ReferenceConfig = ReferenceConfig()

@@ -16,7 +16,7 @@ import json
 import logging
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
@@ -25,6 +25,7 @@ from shared.arm.params import ArmParams
 from shared.controller import Controller
 from shared.episode import twin_episode
 from shared.errors import InputError
+from shared.metrics import MAX_RHO
 from shared.provenance import provenance
 from shared.references import circle
 from shared.rl.agents import Algo
@@ -45,7 +46,8 @@ class SweepConfig(BaseModel):
     model_config = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False)
 
     algos: list[Algo] = Field(["dqn", "a2c", "ppo"], min_length=1, description="algorithms")
-    rhos: list[float] = Field([0.1, 0.5, 1.0], min_length=1, description="trigger prices (> 0)")
+    rhos: list[Annotated[float, Field(gt=0, le=MAX_RHO)]] = Field([0.1, 0.5, 1.0], min_length=1,
+                                                                  description="trigger prices (> 0)")
     seeds: list[int] = Field([0, 1, 2, 3, 4], min_length=1, description="training seeds")
     steps: int = Field(50_000, ge=1, description="environment steps per run")
     eval_seeds: list[int] = Field([0, 1, 2, 3, 4], min_length=1, description="noise seeds of test episodes")

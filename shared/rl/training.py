@@ -29,6 +29,7 @@ from stable_baselines3.common.callbacks import CallbackList
 
 from shared.controller import Controller
 from shared.errors import InputError
+from shared.metrics import MAX_RHO
 from shared.provenance import provenance
 from shared.rl.agents import Algo, hyperparameters, make_model
 from shared.rl.callbacks import CurveRecorder, PhaseTimer, ProgressReporter, TimedEnv, Timings
@@ -48,7 +49,7 @@ class TrainConfig(BaseModel):
     model_config = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False)
 
     algo: Algo = Field(description="dqn | a2c | ppo")
-    rho: float = Field(gt=0, description="price of one solve in the reward")
+    rho: float = Field(gt=0, le=MAX_RHO, description="price of one solve in the reward")
     seed: int = Field(0, ge=0, description="seed of the networks, exploration, references and noise")
     steps: int = Field(50_000, ge=1, description="environment steps (250 episodes of 200 by default); PPO and "
                        "A2C train whole n_steps rollouts, so they round up (config.json: steps_run)")

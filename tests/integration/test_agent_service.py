@@ -122,10 +122,8 @@ def test_bad_episode_request_and_bad_commands_leave_services_running(services, b
     assert info.value.reply.field == "reference" and "does-not-exist.csv" in info.value.reply.message
     with pytest.raises(RemoteError) as info:  # a good policy in a bad request is not taken up
         run.call(EpisodeRequest(policy="threshold:5", reference="square"))
-    with pytest.raises(RemoteError) as info:  # the return would overflow
-        run.call(EpisodeRequest(steps=3, rho=1e308))
-    assert info.value.reply.kind == "input" and info.value.reply.field == "rho"
     for key, body, field in ((bus.key(RUN), b'{"steps": 1000000000}', "steps"),  # its reference alone: 10^9 rows
+                             (bus.key(RUN), b'{"steps": 3, "rho": 1e308}', "rho"),  # the return would overflow
                              (bus.key(RUN), b'{"steps": 3, "seed": -1}', "seed"),
                              (bus.key(RESET), b'{"seed": -1}', "seed")):
         replies = list(bus.session.get(key, payload=body, timeout=10))

@@ -100,8 +100,9 @@ def test_cli_train_then_evaluate(tmp_path, capsys) -> None:
 
 @pytest.mark.parametrize("argv, needle", [
     (["train", "--algo", "sac", "--rho", "1", "--out", "x"], "algo: unknown algorithm 'sac'"),
-    (["train", "--algo", "ppo", "--rho", "0", "--out", "x"], "rho: must be a finite number > 0"),
-    (["train", "--algo", "ppo", "--rho", "-0.5", "--out", "x"], "rho: must be a finite number > 0"),
+    (["train", "--algo", "ppo", "--rho", "0", "--out", "x"], "rho: must be a number in (0, 1e+06]"),
+    (["train", "--algo", "ppo", "--rho", "-0.5", "--out", "x"], "rho: must be a number in (0, 1e+06]"),
+    (["train", "--algo", "ppo", "--rho", "1e39", "--out", "x"], "rho: must be a number in (0, 1e+06]"),  # float32 inf
     (["evaluate", "--policy", "missing/policy.zip"], "missing/policy.zip"),
 ])
 def test_cli_bad_input_is_one_line_naming_it(argv, needle, capsys) -> None:

@@ -73,12 +73,15 @@ def test_agent_refuses_a_settle_time_beyond_the_wall_clock_period_at_start(capsy
     assert AgentSettings(clock="lockstep", settle_s=0.3).settle_s == 0.3  # unused in lockstep
 
 
-def test_agent_refuses_a_rho_whose_return_would_overflow_at_start() -> None:
-    from services.agent.service import checked_start
-
-    with pytest.raises(InputError) as info:
-        checked_start(AgentSettings(rho=1e308))
-    assert info.value.field == "rho"
+def test_a_rho_beyond_the_largest_is_refused_everywhere_naming_it() -> None:
+    """Past 1e6 a solve outweighs any tracking error; by 1e39 rewards overflow torch's float32 and
+    returns overflow at 1e308: every configuration that takes a rho refuses it."""
+    for build in (lambda: AgentSettings(rho=1e308), lambda: TrainConfig(algo="ppo", rho=2e6),
+                  lambda: EnvConfig(rho=1e39), lambda: SweepConfig(rhos=[0.5, 1e7])):
+        with pytest.raises(ValidationError, match="rho") as info:
+            build()
+        assert "less than or equal to 1000000" in str(info.value)
+    assert TrainConfig(algo="ppo", rho=1e6).rho == 1e6
 
 
 def test_one_field_of_a_settings_group_can_come_from_its_own_environment_variable(monkeypatch) -> None:
