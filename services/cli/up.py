@@ -117,8 +117,9 @@ def check_args(args: argparse.Namespace) -> None:
     check_reward_rho(args.rho)
     if args.plot is not None:
         output_file(args.plot, "plot", PLOT_SUFFIXES)
-    if args.out_dir is not None:
-        output_dir(args.out_dir, "out_dir")
+    if args.out_dir is not None and any(output_dir(args.out_dir, "out_dir").glob("*")):
+        # its logs, services.json and recording would be overwritten before the recorder refused
+        raise InputError("out_dir", f"{args.out_dir} is not empty (an earlier run?); name a new directory")
     if args.dataset is not None and not args.dataset.is_file():
         raise InputError("dataset", f"{args.dataset}: no such file")
     check_data_source(args.dataset, args.data_seed)
@@ -212,7 +213,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--solve-deadline-s", type=positive_float, default=2.0,
                    help="the agent's deadline per solve, s (default 2; generous so lockstep stays exact)")
     p.add_argument("--no-trainer", dest="trainer", action="store_false", help="do not start the trainer")
-    p.add_argument("--out-dir", type=Path, default=None, help="run directory (default runs/up-<UTC time>)")
+    p.add_argument("--out-dir", type=Path, default=None,
+                   help="run directory, new or empty (default runs/up-<UTC time>)")
     p.add_argument("--plot", type=Path, default=None, help="tracking plot (default <run dir>/up.png)")
     p.add_argument("--start-timeout-s", type=positive_float, default=120.0, help="how long services may take to start")
     p.add_argument("--episode-timeout-s", type=positive_float, default=600.0, help="how long the episode may take")

@@ -103,6 +103,15 @@ def test_bad_input_is_refused_before_any_work(capsys, tmp_path, argv, needle):
     assert not (tmp_path / "d.npz").exists() and not list(tmp_path.glob("*/*"))
 
 
+def test_up_refuses_the_directory_of_an_earlier_run_before_starting_anything(capsys, tmp_path):
+    (tmp_path / "logs").mkdir()
+    (tmp_path / "logs" / "agent.log").write_text("the earlier run's log")
+    assert main(["up", "--out-dir", str(tmp_path)]) == 2
+    assert "out_dir: " in capsys.readouterr().err
+    assert (tmp_path / "logs" / "agent.log").read_text() == "the earlier run's log"
+    assert sorted(p.name for p in tmp_path.rglob("*")) == ["agent.log", "logs"]
+
+
 def test_train_does_not_mix_a_new_run_into_an_old_one(capsys, tmp_path):
     (tmp_path / "config.json").write_text("{}")
     assert main(["train", "--algo", "ppo", "--rho", "1", "--steps", "200", "--out", str(tmp_path)]) == 2
