@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import re
 from dataclasses import dataclass
-from typing import Generic, TypeVar
+from typing import Generic, Literal, TypeVar, get_args
 
 from shared import messages as m
 from shared.errors import EtdeepcError
@@ -18,7 +18,8 @@ from shared.errors import EtdeepcError
 ROOT = "softarm"
 DEFAULT_ARM = "arm0"
 ALL_KEYS = f"{ROOT}/**"
-SERVICES = ("router", "plant", "mocap", "solver", "agent", "recorder", "replay", "trainer")
+ServiceName = Literal["router", "plant", "mocap", "solver", "agent", "recorder", "replay", "trainer"]
+SERVICES: tuple[ServiceName, ...] = get_args(ServiceName)
 _ARM_ID = re.compile(r"^[A-Za-z0-9_-]+$")
 
 M = TypeVar("M", bound=m.Message)

@@ -31,7 +31,7 @@ from shared.policy_spec import parse_policy
 from shared.policy_swap import SwitchablePolicy
 from shared.references import check_spec
 from shared.remote_plant import EpisodeCancelledError, PlantPorts, PlantTimeoutError, settle_time
-from shared.topics import COMMAND, DECISION, EPISODE, POLICY, POLICY_STATUS, RESET, RUN, SOLVE, TIP
+from shared.topics import COMMAND, DECISION, EPISODE, POLICY, POLICY_STATUS, RESET, RUN, SOLVE, TIP, ServiceName
 from shared.trigger.policies import TriggerPolicy
 
 log = logging.getLogger(__name__)
@@ -58,7 +58,7 @@ class AgentSettings(SingleWorkerSettings):
     t_ini: int = Field(20, ge=1, description="past window T_ini of the solver's data model")
     horizon: int = Field(25, ge=2, description="prediction horizon N of the solver's data model")
     autostart: int = Field(0, ge=0, description="episodes to run on start-up, once `require` are alive")
-    require: list[str] = Field(["plant", "mocap", "solver"], description="services awaited before autostart")
+    require: list[ServiceName] = Field(["plant", "mocap", "solver"], description="services awaited before autostart")
     peer_timeout_s: float = Field(60.0, gt=0, description="how long to wait for `require`, s")
     exit_when_done: bool = Field(False, description="exit after the autostart episodes")
 

@@ -21,7 +21,7 @@ from shared.bus import open_bus
 from shared.codec import encoding_of
 from shared.errors import EtdeepcError
 from shared.recording import RecordedMessage, read_recording
-from shared.topics import UnknownKeyError, key_matches, model_for_key
+from shared.topics import ServiceName, UnknownKeyError, key_matches, model_for_key
 
 log = logging.getLogger(__name__)
 
@@ -34,7 +34,7 @@ class ReplaySettings(ServiceSettings):
     file: Path = Field(description="MCAP recording to replay")
     speed: float = Field(1.0, ge=0, description="1 = real time, >1 faster, 0 = as fast as possible")
     keys: list[str] = Field([], description="key expressions to replay (default: every known key)")
-    wait_for: list[str] = Field([], description="services whose liveliness tokens must be present first")
+    wait_for: list[ServiceName] = Field([], description="services whose liveliness tokens must be present first")
     peer_timeout_s: float = Field(60.0, gt=0, description="how long to wait for `wait_for`, s")
 
 

@@ -110,3 +110,13 @@ def test_environment_variables_of_known_settings_and_of_other_services_pass(monk
     assert main(PlantSettings, lambda settings, _stop: 0 if settings.rate_hz == 2 else 1, []) == 0
     with pytest.raises(SettingsError, match="ETDEEPC_AGENT_POLICIES: AgentSettings has no setting 'policies'"):
         check_environment(AgentSettings, environ | {"ETDEEPC_AGENT_POLICIES": "periodic"})
+
+
+def test_a_misspelt_service_to_wait_for_is_refused_at_start_not_after_the_timeout(capsys) -> None:
+    from services.replay.service import ReplaySettings
+
+    assert main(AgentSettings, lambda _settings, _stop: 0, ["--autostart", "1", "--require", "plnt"]) == 2
+    err = capsys.readouterr().err
+    assert "invalid settings: require.0:" in err and "'plnt'" in err
+    assert main(ReplaySettings, lambda _settings, _stop: 0, ["--file", "x.mcap", "--wait-for", "solvr"]) == 2
+    assert "wait_for.0:" in capsys.readouterr().err
