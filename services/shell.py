@@ -16,6 +16,7 @@ import signal
 import sys
 import threading
 from collections.abc import Callable, Mapping
+from pathlib import Path
 from typing import Literal, TypeVar
 
 from pydantic import Field, ValidationError
@@ -118,6 +119,17 @@ def main(cls: type[S], run: Callable[[S, threading.Event], int], argv: list[str]
     except (EtdeepcError, OSError) as exc:  # OSError: e.g. an output path it may not write
         log.error("%s", exc)
         return 2
+
+
+def make_dir(path: Path, field: str) -> None:
+    """Create the directory ``path`` (and its parents) a service writes into, or raise an
+    :class:`InputError` naming ``field``: it is a file, or it may not be created."""
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except FileExistsError:
+        raise InputError(field, f"{path}: a file is in the way of this directory") from None
+    except OSError as exc:
+        raise InputError(field, f"{path}: cannot create this directory ({exc.strerror or exc})") from None
 
 
 def settle_heap() -> None:

@@ -22,7 +22,7 @@ from pathlib import Path
 from pydantic import Field
 from pydantic_settings import SettingsConfigDict
 
-from services.shell import ServiceSettings, declare_ready, serve_in_thread
+from services.shell import ServiceSettings, declare_ready, make_dir, serve_in_thread
 from shared.bus import Bus, Raw, Request, open_bus
 from shared.channels import FifoChannel
 from shared.codec import MessageError, decode
@@ -91,8 +91,11 @@ class Recorder:
 
 def run(settings: RecorderSettings, stop: threading.Event) -> int:
     """Record until ``stop``, then drain the queue and finish the file (never over an existing one)."""
+    if settings.out.suffix.lower() != ".mcap":
+        raise InputError("out", f"{settings.out}: the file name must end in .mcap")
     if settings.out.exists():
         raise InputError("out", f"{settings.out} exists; the recorder does not overwrite a recording")
+    make_dir(settings.out.parent, "out")
     with open_bus(settings, "recorder") as bus:
         recorder = Recorder(settings, bus)
         inbox: FifoChannel[Raw] = FifoChannel()

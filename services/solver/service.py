@@ -45,6 +45,9 @@ def run(settings: SolverSettings, stop: threading.Event) -> int:
     from shared.deepc.config import DeePCConfig
     from shared.remote_solve import answer
 
+    if settings.dataset is not None and "data_seed" in settings.model_fields_set:
+        log.warning("data_seed %d ignored: %s was collected with its own noise seed", settings.data_seed,
+                    settings.dataset)
     controller = build_controller(load_dataset(settings.dataset, settings.data_seed),
                                   DeePCConfig(rank=settings.rank), settings.backend)
     solver = controller.solver

@@ -27,7 +27,7 @@ from typing import TYPE_CHECKING
 from pydantic import Field, ValidationError
 from pydantic_settings import SettingsConfigDict
 
-from services.shell import ServiceSettings, answer_requests, declare_ready
+from services.shell import ServiceSettings, answer_requests, declare_ready, make_dir
 from services.trainer.job import JobCancelledError, JobSpec, run_job
 from shared.bus import Client, Publisher, Request, open_bus
 from shared.errors import EtdeepcError
@@ -211,6 +211,7 @@ def _describe_exit(code: int | None) -> str:
 
 def run(settings: TrainerSettings, stop: threading.Event) -> int:
     """Serve training requests until ``stop``; running jobs are cancelled and reported as such."""
+    make_dir(settings.out_dir, "out_dir")  # a bad directory is named at start, not at the first job
     with open_bus(settings, "trainer") as bus:
         trainer = Trainer(settings, bus.publisher(PROGRESS, express=False), bus.publisher(POLICY, express=False),
                           bus.client(SOLVE, settings.solve_deadline_s))

@@ -225,3 +225,9 @@ def test_the_first_replica_to_answer_wins(bus, params):
         stop.set()
         for thread in threads:
             thread.join(5)
+
+
+def test_a_data_seed_beside_a_data_set_file_is_named_as_ignored(services, bus, bus_config, dataset_file, caplog):
+    services(run_solver, settings_for(SolverSettings, bus_config, dataset=dataset_file, data_seed=3))
+    bus.wait_alive(["solver"], 30)
+    assert [r for r in caplog.records if r.levelname == "WARNING" and "data_seed 3 ignored" in r.getMessage()]

@@ -120,3 +120,26 @@ def test_a_misspelt_service_to_wait_for_is_refused_at_start_not_after_the_timeou
     assert "invalid settings: require.0:" in err and "'plnt'" in err
     assert main(ReplaySettings, lambda _settings, _stop: 0, ["--file", "x.mcap", "--wait-for", "solvr"]) == 2
     assert "wait_for.0:" in capsys.readouterr().err
+
+
+def test_output_paths_that_cannot_be_written_are_named_at_start(tmp_path) -> None:
+    """A recorder or trainer whose output is in the way of a file says so at start, naming the setting,
+    instead of declaring itself ready and failing at its first recording or job."""
+    import threading
+
+    from services.recorder.service import RecorderSettings
+    from services.recorder.service import run as run_recorder
+    from services.trainer.service import TrainerSettings
+    from services.trainer.service import run as run_trainer
+
+    blocker = tmp_path / "a-file"
+    blocker.write_text("")
+    nowhere = ["tcp/127.0.0.1:9"]  # never reached: the check comes before the session
+    for run, settings, field in ((run_recorder, RecorderSettings(out=blocker / "x.mcap", connect=nowhere), "out"),
+                                 (run_recorder, RecorderSettings(out=tmp_path / "x.txt", connect=nowhere), "out"),
+                                 (run_trainer, TrainerSettings(out_dir=blocker, connect=nowhere), "out_dir"),
+                                 (run_trainer, TrainerSettings(out_dir=blocker / "jobs", connect=nowhere), "out_dir")):
+        with pytest.raises(InputError) as info:
+            run(settings, threading.Event())
+        assert info.value.field == field
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a-file"]
