@@ -13,11 +13,13 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
-from shared.metrics import MAX_RHO
-
 Vec3 = tuple[float, float, float]
 Reason = Literal["skip", "policy", "empty", "horizon", "failed"]
 MAX_EPISODE_STEPS = 100_000  # longest episode (7 h at 4 Hz): its reference and its log are held in memory
+# The largest price of a solve that rho may take anywhere (training, evaluation, the agent). It is
+# far above any step's tracking cost (at most ~1.3e5: 3.33 x (200 mm)^2 across the workspace), so
+# no useful rho is refused, and it keeps returns and rewards finite, also in torch's float32.
+MAX_RHO = 1e6
 
 
 def now_ns() -> int:

@@ -8,10 +8,6 @@ from shared.errors import InputError
 
 RMSE_WINDOW = 144  # one period of the circle; excludes the start transient
 REWARD_WEIGHT = 3.33  # W = 3.33 I
-# The largest price of a solve that rho may take anywhere (training, evaluation, the agent). It is
-# far above any step's tracking cost (at most ~1.3e5: 3.33 x (200 mm)^2 across the workspace), so
-# no useful rho is refused, and it keeps returns and rewards finite, also in torch's float32.
-MAX_RHO = 1e6
 
 
 def stage_reward(error_mm: np.ndarray, solved: bool, rho: float, weight: float = REWARD_WEIGHT) -> float:

@@ -25,8 +25,7 @@ from shared.bus import Bus, Request, Subscription, open_bus
 from shared.codec import RemoteError
 from shared.deepc.config import DeePCConfig
 from shared.errors import EtdeepcError, InputError
-from shared.messages import MAX_EPISODE_STEPS, EpisodeRequest, EpisodeSummary, PolicyAnnouncement, PolicyStatus
-from shared.metrics import MAX_RHO
+from shared.messages import MAX_EPISODE_STEPS, MAX_RHO, EpisodeRequest, EpisodeSummary, PolicyAnnouncement, PolicyStatus
 from shared.policy_spec import parse_policy
 from shared.policy_swap import SwitchablePolicy
 from shared.references import check_spec

@@ -10,7 +10,8 @@ from typing import Literal, TypeVar
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from shared.errors import InputError
-from shared.metrics import MAX_RHO, REWARD_WEIGHT
+from shared.messages import MAX_RHO
+from shared.metrics import REWARD_WEIGHT
 from shared.references import EPISODE_STEPS
 from shared.validate import first_problem
 

@@ -25,7 +25,7 @@ from shared.arm.params import ArmParams
 from shared.controller import Controller
 from shared.episode import twin_episode
 from shared.errors import InputError
-from shared.metrics import MAX_RHO
+from shared.messages import MAX_RHO
 from shared.provenance import provenance
 from shared.references import circle
 from shared.rl.agents import Algo

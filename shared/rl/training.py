@@ -29,7 +29,7 @@ from stable_baselines3.common.callbacks import CallbackList
 
 from shared.controller import Controller
 from shared.errors import InputError
-from shared.metrics import MAX_RHO
+from shared.messages import MAX_RHO
 from shared.provenance import provenance
 from shared.rl.agents import Algo, hyperparameters, make_model
 from shared.rl.callbacks import CurveRecorder, PhaseTimer, ProgressReporter, TimedEnv, Timings
