@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import logging
 import os
+import re
 import threading
 import time
 from collections.abc import Callable, Iterable
@@ -48,6 +49,11 @@ class BusError(EtdeepcError):
         self.reason = reason
 
 
+def _plain(exc: zenoh.ZError) -> str:
+    """Zenoh's message without the places in its Rust sources (`` at .../file.rs:123``)."""
+    return _RUST_LOCATION.sub("", str(exc))
+
+
 def zenoh_config(config: BusConfig) -> zenoh.Config:
     """The Zenoh configuration of ``config`` (file first, then the typed options)."""
     zconf = zenoh.Config.from_file(str(config.zenoh_config)) if config.zenoh_config else zenoh.Config()
@@ -69,6 +75,7 @@ def _raw(sample: zenoh.Sample) -> Raw:
     return str(sample.key_expr), sample.payload.to_bytes(), str(sample.encoding), time.time_ns()
 
 
+_RUST_LOCATION = re.compile(r" at [^ ]+\.rs:\d+\.?")
 _runtime_started = False  # Zenoh reads ZENOH_RUNTIME once, when the first session of the process starts
 
 
@@ -172,7 +179,7 @@ class Bus:
         try:
             self.session = _open_session(zenoh_config(config), config.runtime_spec())
         except zenoh.ZError as exc:
-            raise BusError(service, f"cannot open a {config.mode} session {_where(config)}: {exc}") from None
+            raise BusError(service, f"cannot open a {config.mode} session {_where(config)}: {_plain(exc)}") from None
         self._error_key = ERRORS[service].key(self.arm_id)
         self._errors = Publisher(self.session, ERRORS[service], self._error_key, express=False, block=False)
         self._tokens: list[zenoh.LivelinessToken] = []

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 from pathlib import Path
 from typing import Literal
 
@@ -12,6 +13,7 @@ from shared.topics import DEFAULT_ARM, check_arm_id
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 RUNTIME_ENV = "ZENOH_RUNTIME"
+_ENDPOINT = re.compile(r"^[a-z][a-z0-9-]*/\S+$")  # <protocol>/<address>[?<metadata>][#<config>]
 # Zenoh's runtimes handed over to "app". Sending ("tx") keeps its own pool: a routing task that
 # blocks on a full send queue must not sit on the only thread that can drain that queue.
 _HANDED_OVER = ("rx", "acc", "net")
@@ -47,6 +49,14 @@ class BusConfig(BaseModel):
     @classmethod
     def _arm(cls, value: str) -> str:
         return check_arm_id(value)
+
+    @field_validator("connect", "listen")
+    @classmethod
+    def _endpoints(cls, value: list[str]) -> list[str]:
+        for endpoint in value:
+            if not _ENDPOINT.match(endpoint):
+                raise ValueError(f"{endpoint!r} is not an endpoint <protocol>/<address>, e.g. tcp/host:7447")
+        return value
 
     def bus_config(self) -> BusConfig:
         """Just the bus fields (settings classes carry more)."""

@@ -14,7 +14,7 @@ from shared.topics import DEFAULT_ARM, SERVICES
 
 
 def cmd_alive(args: argparse.Namespace) -> int:
-    """Wait up to --timeout-s for the tokens; exit 1 naming the missing ones."""
+    """Wait up to --timeout-s for the tokens; exit 1 naming the missing ones (2 when no router answers)."""
     fields: dict[str, object] = {"arm_id": args.arm_id, "connect_timeout_s": args.timeout_s}
     if args.zenoh_config is not None:
         fields["zenoh_config"] = args.zenoh_config

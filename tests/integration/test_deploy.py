@@ -170,3 +170,5 @@ def test_no_router_is_one_line_naming_the_endpoints_tried(tmp_path):
                            capture_output=True, text=True, timeout=60)
     assert mocap.returncode == 2 and f"with the connect endpoints of {config}" in mocap.stderr
     assert "Traceback" not in mocap.stderr + alive.stderr
+    assert ".rs:" not in mocap.stderr + alive.stderr  # Zenoh's places in its Rust sources are left out
+    assert alive.stderr.strip().endswith("Timeout!")

@@ -143,3 +143,10 @@ def test_output_paths_that_cannot_be_written_are_named_at_start(tmp_path) -> Non
             run(settings, threading.Event())
         assert info.value.field == field
     assert sorted(p.name for p in tmp_path.iterdir()) == ["a-file"]
+
+
+@pytest.mark.parametrize("field", ["connect", "listen"])
+def test_an_endpoint_without_a_protocol_is_refused_naming_the_setting(field) -> None:
+    with pytest.raises(ValidationError, match=f"(?s){field}.*'garbage' is not an endpoint <protocol>/<address>"):
+        PlantSettings(**{field: ["tcp/10.0.0.1:7447", "garbage"]})
+    assert PlantSettings(**{field: ["tcp/[::1]:7447", "unixsock-stream//tmp/z.sock", "udp/10.0.0.1:7447#iface=eth0"]})
