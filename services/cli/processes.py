@@ -39,12 +39,16 @@ def _die_with_parent() -> None:  # runs in the child between fork and exec
     _PRCTL(_PR_SET_PDEATHSIG, int(signal.SIGTERM))
 
 
+class Terminated(KeyboardInterrupt):
+    """SIGTERM, unwinding like Ctrl-C; the command line exits with 143 (128 + SIGTERM) for it."""
+
+
 def sigterm_as_interrupt(_signum: int, _frame: object) -> None:
-    """SIGTERM handler for the parent of a group: a KeyboardInterrupt, which stops the children, except
-    while a group is stopping them already (it would only cut their grace short, e.g. the
-    recorder's finishing of its file)."""
+    """SIGTERM handler for the parent of a group: a :class:`Terminated` (a KeyboardInterrupt), which
+    stops the children, except while a group is stopping them already (it would only cut their
+    grace short, e.g. the recorder's finishing of its file)."""
     if not _stopping:
-        raise KeyboardInterrupt
+        raise Terminated
 
 
 @contextlib.contextmanager

@@ -88,3 +88,22 @@ def test_sigterm_interrupts_except_while_a_group_stops(tmp_path, monkeypatch):
 
     monkeypatch.setattr(ProcessGroup, "stop", stop_with_a_sigterm)
     assert group.stop_all() == {"recorder": -15} and seen == ["recorder"]
+
+
+@pytest.mark.parametrize("by_sigterm, status, word", [(False, 130, "interrupted"), (True, 143, "terminated")])
+def test_the_command_line_exits_128_plus_the_signal_that_stopped_it(monkeypatch, capsys, by_sigterm, status, word):
+    import signal
+
+    from services.cli import up
+    from services.cli.main import main
+    from services.cli.processes import sigterm_interrupts
+
+    def stopped(_args):
+        if not by_sigterm:
+            raise KeyboardInterrupt  # Ctrl-C
+        with sigterm_interrupts():
+            signal.raise_signal(signal.SIGTERM)
+
+    monkeypatch.setattr(up, "cmd_up", stopped)
+    assert main(["up"]) == status
+    assert capsys.readouterr().err.strip() == f"etdeepc: {word}"
