@@ -49,6 +49,9 @@ class BusError(EtdeepcError):
         self.reason = reason
 
 
+_RUST_LOCATION = re.compile(r" at [^ ]+\.rs:\d+\.?")
+
+
 def _plain(exc: zenoh.ZError) -> str:
     """Zenoh's message without the places in its Rust sources (`` at .../file.rs:123``)."""
     return _RUST_LOCATION.sub("", str(exc))
@@ -75,7 +78,6 @@ def _raw(sample: zenoh.Sample) -> Raw:
     return str(sample.key_expr), sample.payload.to_bytes(), str(sample.encoding), time.time_ns()
 
 
-_RUST_LOCATION = re.compile(r" at [^ ]+\.rs:\d+\.?")
 _runtime_started = False  # Zenoh reads ZENOH_RUNTIME once, when the first session of the process starts
 
 
