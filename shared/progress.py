@@ -15,3 +15,8 @@ def progress(items: Iterable[T], desc: str, unit: str = "it", total: int | None 
     """Wrap ``items`` in a tqdm bar on stderr when stderr is a terminal."""
     return iter(tqdm(items, desc=desc, unit=unit, total=total, disable=not sys.stderr.isatty(),
                      leave=False, dynamic_ncols=True))
+
+
+def progress_bar(total: int | None, desc: str, unit: str = "it") -> tqdm:
+    """A tqdm bar on stderr, moved by hand (``bar.update(n)``), when stderr is a terminal."""
+    return tqdm(total=total, desc=desc, unit=unit, disable=not sys.stderr.isatty(), leave=False, dynamic_ncols=True)
