@@ -9,7 +9,7 @@ import sys
 
 from pydantic import ValidationError
 
-from services.cli import alive, bench, collect, evaluate, figures, mcap_cmd, sweep, train, up
+from services.cli import alive, bench, collect, evaluate, figures, mcap_cmd, run_episode, sweep, train, train_job, up
 from services.cli.processes import Terminated
 from shared.errors import EtdeepcError
 from shared.validate import first_problem
@@ -29,7 +29,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("-v", "--verbose", action="store_true", help="log debug messages")
     parser.add_argument("-q", "--quiet", action="store_true", help="log warnings and errors only")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
-    for module in (collect, evaluate, bench, train, sweep, figures, up, mcap_cmd, alive):
+    for module in (collect, evaluate, bench, train, sweep, figures, up, mcap_cmd, alive, run_episode, train_job):
         module.register(sub)
     return parser
 

@@ -92,6 +92,10 @@ def test_bad_input_gives_one_clear_line(capsys, dataset_file, args, needle):
     (["up", "--dataset", "pyproject.toml", "--data-seed", "5"], "data_seed: pyproject.toml was collected"),
     (["bench", "loop", "--policy", "foo"], "policy: 'foo' is neither"),
     (["bench", "train", "--ablation", "-5"], "--ablation: must be >= 0"),
+    (["run", "--rho", "nan"], "rho: Input should be a finite number"),
+    (["run", "--require", "plant,bogus"], "--require: unknown service 'bogus'"),
+    (["train-job", "--steps", "0"], "--steps: must be >= 1"),
+    (["train-job", "--rho", "-1"], "rho: Input should be greater than or equal to 0"),
 ])
 def test_bad_input_is_refused_before_any_work(capsys, tmp_path, argv, needle):
     out = {"collect": ["--out", str(tmp_path / "d.npz")], "sweep": ["--out", str(tmp_path / "sweep")],

@@ -1,0 +1,113 @@
+"""`etdeepc run` and `etdeepc train-job` against services on a real router: what they print, the
+errors they name and their exit statuses."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from services.cli.main import main
+from services.trainer.service import TrainerSettings
+from services.trainer.service import run as run_trainer
+from shared.bus import Bus
+from shared.messages import EpisodeSummary
+from shared.policy_swap import sha256_of
+from shared.topics import EPISODE, POLICY
+from tests.integration.conftest import free_port, settings_for, start_loop_services
+
+LOOP = ["plant", "mocap", "solver", "agent"]
+
+
+def _out_lines(capsys) -> tuple[list[str], str]:
+    captured = capsys.readouterr()
+    return captured.out.strip().splitlines(), captured.err.strip()
+
+
+def _one_error_line(err: str, *needles: str) -> None:
+    assert len(err.splitlines()) == 1 and "Traceback" not in err, err
+    assert err.startswith("etdeepc: error: ") and all(needle in err for needle in needles), err
+
+
+def test_run_prints_the_summary_the_agent_publishes(services, bus, bus_config, endpoint, dataset_file, capsys):
+    start_loop_services(services, bus_config, dataset_file)
+    episodes = bus.fifo(EPISODE)
+    bus.wait_alive(LOOP, 30)
+    assert main(["run", "--connect", endpoint, "--steps", "30", "--seed", "1", "--rho", "1", "--json"]) == 0
+    out, _ = _out_lines(capsys)
+    record = json.loads(out[-1])
+    published = episodes.recv(10)
+    assert published is not None and record["rmse_mm"] == published.rmse_mm > 0
+    assert EpisodeSummary.model_validate(record) == published  # every field, "return" spelt as the model spells it
+    assert (record["steps"], record["seed"], record["rho"], record["policy"]) == (30, 1, 1.0, "periodic")
+
+    assert main(["run", "--connect", endpoint, "--steps", "3"]) == 0  # unset fields: the agent's settings
+    out, _ = _out_lines(capsys)
+    summary = episodes.recv(10)
+    assert len(out) == 1 and out[0].startswith(f"episode {summary.episode}: periodic on circle (lockstep, seed 0")
+    assert f"rmse_mm={summary.rmse_mm:.4g}" in out[0] and "steps=3" in out[0] and "return=" in out[0]
+
+
+def test_run_names_the_field_the_agent_refuses(services, bus, bus_config, endpoint, dataset_file, capsys):
+    start_loop_services(services, bus_config, dataset_file)
+    bus.wait_alive(LOOP, 30)
+    assert main(["run", "--connect", endpoint, "--policy", "sometimes"]) == 2
+    _one_error_line(capsys.readouterr().err, "run: the agent answered with an input error: policy: ")
+    assert main(["run", "--connect", endpoint, "--reference", "square"]) == 2
+    _one_error_line(capsys.readouterr().err, "input error: reference: ")
+    assert main(["run", "--connect", endpoint, "--steps", "100001"]) == 2  # refused here, before the bus
+    _one_error_line(capsys.readouterr().err, "steps: ", "100000")
+    assert main(["run", "--connect", endpoint, "--steps", "4", "--json"]) == 0  # the agent is still serving
+    assert json.loads(capsys.readouterr().out.strip().splitlines()[-1])["steps"] == 4
+
+
+def test_run_without_an_agent_or_a_router_says_so(endpoint, capsys):
+    assert main(["run", "--connect", endpoint, "--wait-s", "0.5"]) == 3
+    _one_error_line(capsys.readouterr().err, "run: the agent is not alive after 0.5 s", "alive/agent")
+    nowhere = f"tcp/127.0.0.1:{free_port()}"
+    assert main(["run", "--connect", nowhere, "--wait-s", "0.5"]) == 2
+    _one_error_line(capsys.readouterr().err, "run: cannot open a client session connecting to", nowhere)
+
+
+def test_train_job_follows_its_progress_to_the_announced_policy(services, bus, bus_config, endpoint, tmp_path,
+                                                                 capsys):
+    pytest.importorskip("shared.rl.training")
+    trainer = services(run_trainer, settings_for(TrainerSettings, bus_config, out_dir=tmp_path / "jobs"), "trainer")
+    announced = bus.fifo(POLICY)
+    assert main(["train-job", "--connect", endpoint, "--algorithm", "sac", "--steps", "200"]) == 2
+    _one_error_line(capsys.readouterr().err, "train-job: the trainer answered with an input error: algorithm: ")
+
+    assert main(["train-job", "--connect", endpoint, "--algo", "ppo", "--rho", "1", "--steps", "200", "--json"]) == 0
+    out, _ = _out_lines(capsys)
+    record = json.loads(out[-1])
+    assert out[0] == f"job {record['job_id']}: writing to {record['out_dir']}"
+    assert record["sha256"] == sha256_of(record["path"]) and Path(record["path"]).parent == Path(record["out_dir"])
+    assert (record["algorithm"], record["rho"], record["seed"], record["steps"]) == ("ppo", 1.0, 0, 200)
+    announcement = announced.recv(10)
+    assert announcement is not None and (announcement.job_id, announcement.path) == (record["job_id"], record["path"])
+
+    assert main(["train-job", "--connect", endpoint, "--steps", "50000", "--no-wait"]) == 0
+    out, _ = _out_lines(capsys)
+    assert len(out) == 1 and out[0].startswith("job ppo-rho0.5-seed0-")
+    assert main(["train-job", "--connect", endpoint, "--steps", "200"]) == 2  # one job at a time (max_jobs 1)
+    _one_error_line(capsys.readouterr().err, "the trainer answered with a busy error: 1 job(s) running: ")
+    trainer.stop(60)  # cancels the long job
+
+
+def test_a_failing_training_job_ends_the_command_with_its_error(services, bus, bus_config, endpoint, tmp_path,
+                                                                capsys):
+    pytest.importorskip("shared.rl.training")
+    settings = settings_for(TrainerSettings, bus_config, out_dir=tmp_path / "jobs", max_solve_failures=1)
+    services(run_trainer, settings, "trainer")
+    bus.wait_alive(["trainer"], 30)
+    assert main(["train-job", "--connect", endpoint, "--steps", "200", "--remote-solver", "--wait-s", "2"]) == 3
+    _one_error_line(capsys.readouterr().err, "the trainer is alive, but these services it needs are not alive "
+                                             "after 2 s: solver")
+    with Bus(bus_config, "solver") as silent:  # a solver's token, and nothing that answers: the first solve fails
+        silent.declare_alive()
+        assert main(["train-job", "--connect", endpoint, "--steps", "200", "--remote-solver"]) == 2
+    out, err = _out_lines(capsys)
+    job_id = out[0].split()[1].rstrip(":")
+    _one_error_line(err, f"train-job: job {job_id} ended at step 0 of 200: SolverLostError: ", "no policy")
+
