@@ -3,9 +3,12 @@
 from __future__ import annotations
 
 import argparse
+import importlib.metadata
 import logging
 import signal
 import sys
+import tomllib
+from pathlib import Path
 
 from pydantic import ValidationError
 
@@ -22,12 +25,25 @@ class _Parser(argparse.ArgumentParser):
         self.exit(2, f"{self.prog}: error: {message}\n")
 
 
+def package_version() -> str:
+    """The installed package's version; from a source tree that is not installed, its pyproject.toml's."""
+    try:
+        return importlib.metadata.version("etdeepc")
+    except importlib.metadata.PackageNotFoundError:
+        pyproject = Path(__file__).resolve().parents[2] / "pyproject.toml"
+        try:
+            return tomllib.loads(pyproject.read_text())["project"]["version"]
+        except (OSError, KeyError, tomllib.TOMLDecodeError):
+            return "unknown"
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The top-level parser with every subcommand."""
     parser = _Parser(
         prog="etdeepc", description="RL-based event-triggered SVD-DeePC for a cable-driven soft arm.")
     parser.add_argument("-v", "--verbose", action="store_true", help="log debug messages")
     parser.add_argument("-q", "--quiet", action="store_true", help="log warnings and errors only")
+    parser.add_argument("--version", action="version", version=f"%(prog)s {package_version()}")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for module in (collect, evaluate, bench, train, sweep, figures, up, mcap_cmd, alive, run_episode, train_job):
         module.register(sub)

@@ -1,9 +1,11 @@
 """`etdeepc run` and `etdeepc train-job` against services on a real router: what they print, the
-errors they name and their exit statuses."""
+errors they name and their exit statuses; and `etdeepc --version`."""
 
 from __future__ import annotations
 
+import importlib.metadata
 import json
+import tomllib
 from pathlib import Path
 
 import pytest
@@ -111,3 +113,8 @@ def test_a_failing_training_job_ends_the_command_with_its_error(services, bus, b
     job_id = out[0].split()[1].rstrip(":")
     _one_error_line(err, f"train-job: job {job_id} ended at step 0 of 200: SolverLostError: ", "no policy")
 
+
+def test_version_is_the_package_version(capsys):
+    assert main(["--version"]) == 0
+    version = tomllib.loads((Path(__file__).resolve().parents[2] / "pyproject.toml").read_text())["project"]["version"]
+    assert capsys.readouterr().out == f"etdeepc {version}\n" == f"etdeepc {importlib.metadata.version('etdeepc')}\n"
