@@ -2,9 +2,14 @@
 
 The rebuilt log gives the same metrics as the agent's own (the reward is recomputed from the
 recorded reference, pose and delta_t with the episode's rho), and feeds the tracking plot.
+What the recording lacks is said, not hidden: messages that do not decode are counted, and an
+episode whose log stops before its end says why (see :meth:`RebuiltEpisode.problems`).
 """
 
 from __future__ import annotations
+
+import collections
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -17,14 +22,22 @@ from shared.recording import Recording
 from shared.topics import DECISION, EPISODE, TIP, split_key
 
 
-def _decoded(recording: Recording, path: str, model: type) -> list:
+def _decoded(recording: Recording, path: str, model: type,
+             undecodable: collections.Counter[str] | None = None) -> list:
+    """The messages on keys ending in ``path`` that decode as ``model``; the others are counted
+    per key in ``undecodable``."""
     out = []
     for message in recording.messages:
         try:
-            if split_key(message.key)[1] == path:
-                out.append(decode(model, message.data, message.key, message.encoding))
+            if split_key(message.key)[1] != path:
+                continue
         except EtdeepcError:
-            continue  # a damaged or foreign message does not spoil the rest
+            continue  # a key outside softarm/<arm>/...: not one of the agent's
+        try:
+            out.append(decode(model, message.data, message.key, message.encoding))
+        except EtdeepcError:
+            if undecodable is not None:
+                undecodable[message.key] += 1  # a damaged message does not spoil the rest, but it is counted
     return out
 
 
@@ -33,35 +46,97 @@ def episodes_in(recording: Recording) -> list[int]:
     return list(dict.fromkeys(d.episode for d in _decoded(recording, DECISION.path, TriggerDecision)))
 
 
-def rebuild_episode(recording: Recording, episode: int | None = None,
-                    rho: float | None = None) -> tuple[EpisodeLog, EpisodeSummary | None]:
-    """The log of ``episode`` (default: the last one) and its summary message if recorded.
+@dataclass(frozen=True)
+class RebuiltEpisode:
+    """The log of one recorded episode and how much of the episode the recording held.
+
+    Attributes:
+        episode: the episode id.
+        log: steps 0 .. ``len(log.y_mm)`` - 1, each with its decision and tip pose.
+        summary: the episode's summary message, if recorded (it is sent after the last step).
+        last_step: the largest step any decision or pose of the episode names.
+        missing: what step ``len(log.y_mm)`` lacks ("decision" or "tip pose"), None if nothing
+            of a later step was recorded either.
+        undecodable: decision, tip pose and summary messages that do not decode, per key (of any
+            episode: a damaged message names no episode one can trust).
+        damaged: the recording's damage, as text (see :class:`shared.recording.Damage`).
+        finished: whether the recording is a finished file.
+    """
+
+    episode: int
+    log: EpisodeLog
+    summary: EpisodeSummary | None
+    last_step: int
+    missing: str | None
+    undecodable: dict[str, int] = field(default_factory=dict)
+    damaged: list[str] = field(default_factory=list)
+    finished: bool = True
+
+    @property
+    def steps(self) -> int:
+        """Steps in the log."""
+        return len(self.log.y_mm)
+
+    @property
+    def complete(self) -> bool:
+        """The episode's summary was recorded and the log holds every one of its steps."""
+        return self.summary is not None and self.steps == self.summary.steps
+
+    def problems(self) -> list[str]:
+        """What a reader of the plot and metrics must know beyond the file's damage (``damaged``), one
+        sentence each; empty for a whole episode."""
+        out = []
+        if self.undecodable:
+            counts = ", ".join(f"{n} on {key}" for key, n in self.undecodable.items())
+            total = sum(self.undecodable.values())
+            out.append(f"{total} {'message does' if total == 1 else 'messages do'} not decode ({counts})")
+        of = f" of {self.summary.steps}" if self.summary is not None else ""
+        cover = f"the log covers steps 0-{self.steps - 1}{of}"
+        if self.missing is not None:
+            cause = "damaged or lost messages" if self.undecodable or self.damaged else "lost messages"
+            out.append(f"episode {self.episode} is cut short: step {self.steps} has no {self.missing} although "
+                       f"step {self.last_step} was recorded ({cause}); {cover}")
+        elif self.summary is None:
+            end = "the recording ends" if self.finished else "the file ends (recorder killed?)"
+            out.append(f"episode {self.episode} has no summary: {end} during the episode; {cover}")
+        elif not self.complete:
+            out.append(f"episode {self.episode}: its last steps were not recorded; {cover}")
+        return out
+
+
+def rebuild(recording: Recording, episode: int | None = None, rho: float | None = None) -> RebuiltEpisode:
+    """Rebuild ``episode`` (default: the last one) and say what the recording lacks of it.
 
     ``rho`` defaults to the summary's, else 0.5. Each step takes its first recorded pose, the
     answer to its command (a wall-clock plant samples a held command again later, with the same
-    step). Steps without a recorded pose end the log there; a log without step 0 is an error.
+    step). The first step without a decodable decision or pose ends the log; a log without
+    step 0 is an error.
     """
     ids = episodes_in(recording)
     if not ids:
-        raise EtdeepcError(f"{recording.path}: no agent decisions recorded")
+        damaged = f" (the file is damaged: {recording.damage[0]})" if recording.damage else ""
+        raise EtdeepcError(f"{recording.path}: no agent decisions recorded{damaged}")
     episode = ids[-1] if episode is None else episode
     if episode not in ids:
         raise EtdeepcError(f"{recording.path}: no episode {episode}; recorded: {ids}")
-    decisions = {d.step: d for d in _decoded(recording, DECISION.path, TriggerDecision) if d.episode == episode}
+    undecodable: collections.Counter[str] = collections.Counter()
+    decisions = {d.step: d for d in _decoded(recording, DECISION.path, TriggerDecision, undecodable)
+                 if d.episode == episode}
     poses: dict[int, TipPose] = {}
-    for pose in _decoded(recording, TIP.path, TipPose):
+    for pose in _decoded(recording, TIP.path, TipPose, undecodable):
         if pose.episode == episode:
             poses.setdefault(pose.step, pose)
-    summaries = [s for s in _decoded(recording, EPISODE.path, EpisodeSummary) if s.episode == episode]
+    summaries = [s for s in _decoded(recording, EPISODE.path, EpisodeSummary, undecodable) if s.episode == episode]
     summary = summaries[-1] if summaries else None
     rho = rho if rho is not None else summary.rho if summary is not None else 0.5
     steps = 0
     while steps in decisions and steps in poses:
         steps += 1
+    lacks = "decision" if steps not in decisions else "tip pose"
     if steps == 0:
-        missing = "decision" if 0 not in decisions else "tip pose"
-        raise EtdeepcError(f"{recording.path}: episode {episode} has no {missing} of step 0 "
+        raise EtdeepcError(f"{recording.path}: episode {episode} has no {lacks} of step 0 "
                            "(was the recording started during the episode?)")
+    last_step = max(max(decisions), max(poses))
     reference = np.array([decisions[t].ref_mm for t in range(steps)]).reshape(-1, 3)
     log = EpisodeLog(reference=reference)
     for t in range(steps):
@@ -75,4 +150,13 @@ def rebuild_episode(recording: Recording, episode: int | None = None,
         log.solve_time_s.append(d.solve_time_s)
         log.rewards.append(stage_reward(np.asarray(d.ref_mm, dtype=float) - y, d.solve, rho))
         log.failures += d.solve_error is not None
-    return log, summary
+    return RebuiltEpisode(episode, log, summary, last_step, lacks if last_step > steps else None,
+                          dict(sorted(undecodable.items())), [str(d) for d in recording.damage], recording.finished)
+
+
+def rebuild_episode(recording: Recording, episode: int | None = None,
+                    rho: float | None = None) -> tuple[EpisodeLog, EpisodeSummary | None]:
+    """The log of ``episode`` (default: the last one) and its summary message if recorded; see
+    :func:`rebuild`, which also says what the recording lacks of the episode."""
+    rebuilt = rebuild(recording, episode, rho)
+    return rebuilt.log, rebuilt.summary

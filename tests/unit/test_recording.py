@@ -1,6 +1,10 @@
-"""MCAP recordings: written and read back, unfinished files, episodes rebuilt with the same metrics."""
+"""MCAP recordings: written and read back, unfinished and damaged files, episodes rebuilt with the same metrics."""
 
 from __future__ import annotations
+
+import io
+import json
+import random
 
 import numpy as np
 import pytest
@@ -8,9 +12,10 @@ import pytest
 from shared.arm.twin import SimArm
 from shared.codec import encode
 from shared.episode import run_episode
+from shared.errors import EtdeepcError
 from shared.messages import ArmState, EpisodeSummary, TipPose
 from shared.recorded_episode import rebuild_episode
-from shared.recording import RecordingWriter, read_recording, summarize
+from shared.recording import MAGIC, RecordingWriter, read_recording, summarize
 from shared.references import circle
 from shared.topics import DECISION, EPISODE, STATE, TIP, UnknownKeyError
 from shared.trigger.policies import ThresholdPolicy
@@ -87,3 +92,138 @@ def test_a_recorded_episode_gives_the_same_metrics(tmp_path, controller, params)
     for key in ("rmse_mm", "rmse_full_mm", "trigger_rate", "return", "steps", "solves"):
         assert again[key] == metrics[key], key
     assert np.array_equal(np.array(rebuilt.commands), np.array(log.commands))
+
+
+STEPS = 40
+
+
+@pytest.fixture(scope="module")
+def episode_bytes(tmp_path_factory, controller, params) -> bytes:
+    """A finished recording of a real 40-step episode (decisions, commands' poses, its summary) in
+    chunks of 2 KiB, as the recorder writes one; returns the file's bytes."""
+    reference = circle(params, STEPS)
+    decisions = []
+    log = run_episode(SimArm(params, seed=3), controller.loop(), ThresholdPolicy(0.3), reference, rho=1.0, seed=3,
+                      on_step=lambda t, outcome: decisions.append(decision(outcome, t, 5, "threshold:0.3",
+                                                                           reference[t])))
+    path = tmp_path_factory.mktemp("episode") / "e.mcap"
+    writer = RecordingWriter(path, chunk_size_bytes=2048, metadata={"arm_id": "arm0"})
+    for t, (message, y) in enumerate(zip(decisions, log.y_mm, strict=True)):
+        writer.write(DECISION.key(), encode(message), 10 * t)
+        writer.write(TIP.key(), encode(TipPose(episode=5, step=t, x_mm=y[0], y_mm=y[1], z_mm=y[2])), 10 * t + 1)
+        writer.write(STATE.key(), encode(ArmState(step=t, motor_steps=tuple(message.motor_steps))), 10 * t + 2)
+    metrics = log.metrics()
+    writer.write(EPISODE.key(), encode(EpisodeSummary(
+        episode=5, policy="threshold:0.3", reference="circle", seed=3, rho=1.0, clock="lockstep", steps=STEPS,
+        rmse_mm=metrics["rmse_mm"], rmse_full_mm=metrics["rmse_full_mm"], trigger_rate=metrics["trigger_rate"],
+        decision_time_s=metrics["decision_time_s"], return_=metrics["return"], solves=metrics["solves"],
+        solve_failures=0, wall_time_s=0.1)), 10 * STEPS)
+    writer.close()
+    return path.read_bytes()
+
+
+def _noise(data: bytes, seed: int, *, block: int = 0, scattered: int = 0, cut: bool = False) -> bytes:
+    """``data`` with a block of ``block`` random bytes, ``scattered`` single random bytes, or cut at a
+    random place (all after the magic), drawn from ``seed``."""
+    rng = random.Random(seed)
+    out = bytearray(data)
+    if block:
+        at = rng.randrange(len(MAGIC), len(out) - block)
+        out[at:at + block] = rng.randbytes(block)
+    for _ in range(scattered):
+        out[rng.randrange(len(MAGIC), len(out))] = rng.randrange(256)
+    return bytes(out[:rng.randrange(len(MAGIC), len(out))] if cut else out)
+
+
+def _chunk_offsets(data: bytes) -> list[int]:
+    from mcap.reader import make_reader
+
+    return sorted(c.chunk_start_offset for c in make_reader(io.BytesIO(data)).get_summary().chunk_indexes)
+
+
+def test_damage_never_raises_and_never_passes_for_complete(tmp_path, episode_bytes):
+    """Seeded noise of every kind (blocks, scattered bytes, cuts): the reader keeps what it can and a
+    recording is complete only when every message came back as written."""
+    written = read_recording(_write(tmp_path / "whole.mcap", episode_bytes)).messages
+    for seed in range(80):
+        kind = ({"block": 400}, {"scattered": 5}, {"scattered": 1}, {"cut": True})[seed % 4]
+        path = _write(tmp_path / f"noise{seed}.mcap", _noise(episode_bytes, seed, **kind))
+        recording = read_recording(path)
+        summary = summarize(recording)
+        if summary["complete"]:
+            assert recording.messages == written, (seed, kind)
+        else:
+            assert recording.damage or not recording.finished or summary["undecodable"], (seed, kind)
+        assert all(str(d).startswith("byte ~") for d in recording.damage)
+
+
+def _write(path, data: bytes):
+    path.write_bytes(data)
+    return path
+
+
+def test_a_block_of_noise_is_named_and_what_it_cost_is_counted(tmp_path, episode_bytes):
+    path = _write(tmp_path / "block.mcap", _noise(episode_bytes, 1, block=400))
+    recording = read_recording(path)
+    assert recording.finished and not recording.complete
+    assert recording.damage and str(recording.damage[0]).startswith(f"byte ~{recording.damage[0].offset}: chunk")
+    lost = sum(recording.missing().values())
+    assert lost > 0 and len(recording.messages) + lost == 3 * STEPS + 1  # the file's statistics say what is gone
+
+
+def test_a_broken_chunk_header_is_skipped_to_the_next_intact_chunk(tmp_path, episode_bytes):
+    second = _chunk_offsets(episode_bytes)[1]
+    data = bytearray(episode_bytes)
+    data[second + 1:second + 9] = b"\xff" * 8  # the chunk's length: the records after it are out of step
+    recording = read_recording(_write(tmp_path / "header.mcap", bytes(data)))
+    assert [d.offset for d in recording.damage] == [second]
+    assert "skipped" in recording.damage[0].what and "next intact chunk" in recording.damage[0].what
+    last_tip = [m for m in recording.messages if m.key == TIP.key()][-1]
+    assert TipPose.model_validate_json(last_tip.data).step == STEPS - 1  # the chunks after it are read
+    assert sum(recording.missing().values()) == 3 * STEPS + 1 - len(recording.messages)
+
+
+def test_a_damaged_payload_is_counted_and_the_episode_is_cut_short_there(tmp_path, episode_bytes):
+    from shared.recorded_episode import rebuild
+
+    at = episode_bytes.index(b'"episode":5,"step":12,"policy"')  # the decision of step 12
+    data = bytearray(episode_bytes)
+    data[at + len(b'"episode":5,"step":1')] = ord("x")  # "step":1x: not JSON; the MCAP framing is intact
+    recording = read_recording(_write(tmp_path / "payload.mcap", bytes(data)))
+    assert len(recording.messages) == 3 * STEPS + 1  # every message is read ...
+    summary = summarize(recording)
+    assert not summary["complete"] and summary["undecodable"] == {DECISION.key(): 1}  # ... and the bad one is named
+    assert "fails its CRC check" in summary["damaged"][0]
+    rebuilt = rebuild(recording)
+    assert rebuilt.steps == 12 and rebuilt.missing == "decision" and not rebuilt.complete
+    problems = " ".join(rebuilt.problems())
+    assert "1 message does not decode" in problems and "cut short: step 12 has no decision" in problems
+    assert "steps 0-11 of 40" in problems
+
+
+def test_a_cleanly_cut_file_is_unfinished_not_damaged(tmp_path, episode_bytes):
+    from shared.recorded_episode import rebuild
+
+    third = _chunk_offsets(episode_bytes)[2]
+    recording = read_recording(_write(tmp_path / "cut.mcap", episode_bytes[:third + 500]))  # inside a chunk
+    assert not recording.finished and recording.damage == [] and recording.missing() is None
+    rebuilt = rebuild(recording)
+    assert rebuilt.missing is None and rebuilt.summary is None and not rebuilt.complete
+    assert rebuilt.steps == max(TipPose.model_validate_json(m.data).step for m in recording.messages
+                                if m.key == TIP.key()) + 1
+    assert rebuilt.problems() == [f"episode 5 has no summary: the file ends (recorder killed?) during the episode; "
+                                  f"the log covers steps 0-{rebuilt.steps - 1}"]
+
+
+def test_a_directory_is_not_a_recording(tmp_path):
+    with pytest.raises(EtdeepcError, match=f"{tmp_path}: is a directory"):
+        read_recording(tmp_path)
+
+
+def test_metadata_values_holding_json_are_shown_decoded(tmp_path):
+    from shared.recording import decoded_metadata
+
+    path = tmp_path / "m.mcap"
+    RecordingWriter(path, metadata={"versions": json.dumps({"numpy": "2.4.6"}), "note": "[draft", "n": "3"}).close()
+    assert decoded_metadata(read_recording(path)) == {"etdeepc": {"versions": {"numpy": "2.4.6"}, "note": "[draft",
+                                                                  "n": "3"}}
