@@ -1,4 +1,9 @@
-"""`etdeepc mcap summary|plot FILE`: what a recording holds, and its tracking plot."""
+"""`etdeepc mcap summary|plot FILE`: what a recording holds, and its tracking plot.
+
+Both read a damaged file as far as its bytes allow and warn about what is damaged; neither
+refuses it (the replay service does). ``summary`` says ``complete: false`` and lists the
+damage; ``plot`` plots what could be rebuilt and says when the episode is cut short.
+"""
 
 from __future__ import annotations
 
@@ -16,49 +21,78 @@ def _recording(path: Path):
     from shared.recording import read_recording
 
     recording = read_recording(path)
-    if not recording.complete:
+    if recording.damage:
+        more = f" (and {len(recording.damage) - 1} more damaged places)" if len(recording.damage) > 1 else ""
+        log.warning("%s is damaged: %s%s; showing its %d readable messages", path, recording.damage[0], more,
+                    len(recording.messages))
+    elif not recording.finished:
         log.warning("%s is unfinished (recorder killed?): showing its %d readable messages", path,
                     len(recording.messages))
     return recording
 
 
+def _state(record: dict) -> str:
+    if record["damaged"]:
+        return " (damaged file)"
+    if not record["finished"]:
+        return " (unfinished file)"
+    return " (some messages do not decode)" if record["undecodable"] else ""
+
+
 def cmd_summary(args: argparse.Namespace) -> int:
     """Messages per key, duration and the episodes of a recording."""
     from shared.recorded_episode import episodes_in
-    from shared.recording import summarize
+    from shared.recording import decoded_metadata, summarize
 
     recording = _recording(args.file)
-    record = summarize(recording) | {"episodes": episodes_in(recording), "metadata": recording.metadata}
+    record = summarize(recording) | {"episodes": episodes_in(recording), "metadata": decoded_metadata(recording)}
+    if record["undecodable"]:
+        total = sum(record["undecodable"].values())
+        log.warning("%s: %d %s not decode (damaged payloads?): %s", args.file, total,
+                    "message does" if total == 1 else "messages do",
+                    ", ".join(f"{n} on {key}" for key, n in record["undecodable"].items()))
     if args.json:
         emit_json(record)
         return 0
-    print(f"{record['path']}: {record['messages']} messages over {record['duration_s']:.3f} s"
-          f"{'' if record['complete'] else ' (unfinished file)'}")
+    print(f"{record['path']}: {record['messages']} messages over {record['duration_s']:.3f} s{_state(record)}")
+    missing = record["missing"] or {}
     for key, count in record["per_key"].items():
-        print(f"  {count:8d}  {key}")
+        notes = [f"{n} {what}" for n, what in ((record["undecodable"].get(key, 0), "undecodable"),
+                                               (missing.get(key, 0), "missing")) if n]
+        print(f"  {count:8d}  {key}{'  (' + ', '.join(notes) + ')' if notes else ''}")
+    for key in sorted(set(missing) - set(record["per_key"])):
+        print(f"  {0:8d}  {key}  ({missing[key]} missing)")
     if record["episodes"]:
         print(f"episodes: {', '.join(str(e) for e in record['episodes'])}")
+    for damage in record["damaged"]:
+        print(f"damaged at {damage}")
     return 0
 
 
 def cmd_plot(args: argparse.Namespace) -> int:
     """Tracking plot of one recorded episode (default: the last), with its metrics."""
     from services.cli.plots import plot_episodes
-    from shared.recorded_episode import rebuild_episode
+    from shared.recorded_episode import rebuild
 
     if args.rho is not None:
         check_reward_rho(args.rho)
     out = output_file(args.out or args.file.with_suffix(".png"), "out", PLOT_SUFFIXES)
     recording = _recording(args.file)
-    log_, summary = rebuild_episode(recording, args.episode, args.rho)
-    name = summary.policy if summary is not None else "recorded"
-    plot_episodes({name: log_}, out, f"{args.file.name}: {name}")
-    metrics = log_.metrics()
+    rebuilt = rebuild(recording, args.episode, args.rho)
+    problems = rebuilt.problems()
+    for problem in problems:
+        log.warning("%s: %s", args.file, problem)
+    name = rebuilt.summary.policy if rebuilt.summary is not None else "recorded"
+    cut = "" if rebuilt.complete else f" (steps 0-{rebuilt.steps - 1} only)"
+    plot_episodes({name: rebuilt.log}, out, f"{args.file.name}: {name}{cut}")
+    metrics = rebuilt.log.metrics()
     if args.json:
-        emit_json({"plot": str(out), **metrics})
+        emit_json({"plot": str(out), **metrics, "episode": rebuilt.episode, "episode_complete": rebuilt.complete,
+                   "problems": problems, "damaged": rebuilt.damaged})
     else:
+        of = f" of {rebuilt.summary.steps}" if rebuilt.summary is not None and not rebuilt.complete else ""
         print(f"plot: {out} (RMSE {metrics['rmse_mm']:.4f} mm over the last {rmse_window(metrics['steps'])} steps, "
-              f"trigger rate {metrics['trigger_rate']:.3f}, {metrics['steps']} steps)")
+              f"trigger rate {metrics['trigger_rate']:.3f}, {metrics['steps']}{of} steps)")
     return 0
 
 

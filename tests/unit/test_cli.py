@@ -188,6 +188,94 @@ def test_a_file_that_is_not_a_recording_is_named(capsys, tmp_path):
     assert f"{fake}: not an MCAP file" in capsys.readouterr().err
 
 
+def _episode_recording(path, steps: int = 40, chunk_size_bytes: int = 1024):
+    """A finished recording of one lockstep episode (id 7): decisions, tip poses, summary."""
+    from shared.codec import encode
+    from shared.messages import EpisodeSummary, TipPose, TriggerDecision
+    from shared.recording import RecordingWriter
+    from shared.topics import DECISION, EPISODE, TIP
+
+    writer = RecordingWriter(path, chunk_size_bytes, metadata={"versions": json.dumps({"numpy": "2.4.6"})})
+    for t in range(steps):
+        writer.write(DECISION.key(), encode(TriggerDecision(
+            episode=7, step=t, policy="threshold:0.3", proposed=t % 3 == 0, solve=t % 3 == 0, reason="policy",
+            buffer_left=0, motor_steps=(t, 0.0, 0.0), ref_mm=(1.0, 0.0, -93.0))), 10 * t)
+        writer.write(TIP.key(), encode(TipPose(episode=7, step=t, x_mm=1.0 - 0.5 ** t, y_mm=0.0, z_mm=-93.0)),
+                     10 * t + 1)
+    writer.write(EPISODE.key(), encode(EpisodeSummary(
+        episode=7, policy="threshold:0.3", reference="circle", seed=0, rho=1.0, clock="lockstep", steps=steps,
+        rmse_mm=0.0, rmse_full_mm=0.0, trigger_rate=0.3, decision_time_s=0.0, return_=0.0, solves=14,
+        solve_failures=0, wall_time_s=1.0)), 10 * steps)
+    writer.close()
+    return path
+
+
+def _overwrite(path, at: int, noise: bytes):
+    data = bytearray(path.read_bytes())
+    data[at:at + len(noise)] = noise
+    path.write_bytes(bytes(data))
+    return path
+
+
+def test_mcap_summary_names_the_damage_and_reports_what_is_readable(capsys, caplog, tmp_path):
+    import random
+
+    path = _episode_recording(tmp_path / "r.mcap")
+    _overwrite(path, path.stat().st_size // 2, random.Random(4).randbytes(400))
+    assert main(["mcap", "summary", str(path), "--json"]) == 0
+    record = _json_tail(capsys)
+    assert not record["complete"] and record["finished"] and record["damaged"][0].startswith("byte ~")
+    assert record["messages"] + sum(record["missing"].values()) == 81
+    assert f"{path} is damaged: byte ~" in caplog.text
+    assert record["metadata"]["etdeepc"]["versions"] == {"numpy": "2.4.6"}  # decoded, not a string in a string
+
+
+def test_mcap_plot_says_an_episode_cut_short_by_a_damaged_message(capsys, caplog, tmp_path):
+    path = _episode_recording(tmp_path / "r.mcap")
+    at = path.read_bytes().index(b'"episode":7,"step":25,"policy"')
+    _overwrite(path, at + 8, b"?")  # one byte of the decision of step 25: still MCAP, no longer JSON
+    assert main(["mcap", "plot", str(path), "--json", "--out", str(tmp_path / "p.png")]) == 0
+    record = _json_tail(capsys)
+    assert record["steps"] == 25 and not record["episode_complete"] and record["damaged"]
+    assert any("cut short: step 25 has no decision" in p and "of 40" in p for p in record["problems"])
+    assert "1 message does not decode" in caplog.text and "cut short" in caplog.text
+    assert main(["mcap", "summary", str(path), "--json"]) == 0
+    record = _json_tail(capsys)
+    assert not record["complete"] and record["undecodable"] == {"softarm/arm0/agent/decision": 1}
+
+
+def test_mcap_plot_of_a_recording_stopped_during_its_episode(capsys, caplog, tmp_path):
+    path = _episode_recording(tmp_path / "r.mcap")
+    data = path.read_bytes()
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(data[:len(data) // 2])  # a killed recorder: no summary message, no footer
+    assert main(["mcap", "plot", str(cut), "--json", "--out", str(tmp_path / "p.png")]) == 0
+    record = _json_tail(capsys)
+    assert 0 < record["steps"] < 40 and not record["episode_complete"] and record["damaged"] == []
+    assert record["problems"] == [f"episode 7 has no summary: the file ends (recorder killed?) during the episode; "
+                                  f"the log covers steps 0-{record['steps'] - 1}"]
+    assert "is unfinished (recorder killed?)" in caplog.text and "damaged" not in caplog.text
+    assert main(["mcap", "plot", str(path), "--json", "--out", str(tmp_path / "p.png")]) == 0
+    whole = _json_tail(capsys)
+    assert whole["steps"] == 40 and whole["episode_complete"] and whole["problems"] == []
+
+
+def test_mcap_summary_of_a_directory_says_so(capsys, tmp_path):
+    assert main(["mcap", "summary", str(tmp_path)]) == 2
+    assert f"etdeepc: error: {tmp_path}: is a directory" in capsys.readouterr().err
+
+
+def test_mcap_commands_on_a_damaged_file_print_no_traceback(tmp_path):
+    import random
+
+    path = _episode_recording(tmp_path / "r.mcap", chunk_size_bytes=32 * 1024)  # one chunk, as the recorder's
+    _overwrite(path, path.stat().st_size // 2, random.Random(0).randbytes(400))  # a length inside it: ~2**63 bytes
+    exe = [sys.executable, "-m", "services.cli.main", "mcap"]
+    for action in (["summary"], ["plot", "--out", str(tmp_path / "p.png")]):
+        done = subprocess.run([*exe, *action, str(path)], capture_output=True, text=True)
+        assert done.returncode == 0 and "is damaged" in done.stderr and "Traceback" not in done.stderr, done.stderr
+
+
 def test_a_cached_baseline_matches_its_target_to_rounding(tmp_path):
     from services.cli.sweep import _cached
 
