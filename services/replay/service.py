@@ -3,7 +3,9 @@
 Pacing follows the recorded receive times divided by ``speed`` (1 = real time, 10 = ten times
 faster, 0 = as fast as possible, never dropping). Payloads go out byte for byte with their
 recorded encoding. ``keys`` selects what to replay (e.g. only ``softarm/arm0/mocap/tip``);
-``wait_for`` names the services to wait for (liveliness) before the first message.
+``wait_for`` names the services to wait for (liveliness) before the first message. A damaged
+recording is refused (services driven by it would act on damaged or missing messages); an
+unfinished one (recorder killed) is replayed as far as it goes.
 """
 
 from __future__ import annotations
@@ -57,13 +59,17 @@ def selected(messages: list[RecordedMessage], patterns: list[str]) -> tuple[list
 def run(settings: ReplaySettings, stop: threading.Event) -> int:
     """Publish the recording once, paced, then exit."""
     recording = read_recording(settings.file)
+    if recording.damage:
+        more = f" (and {len(recording.damage) - 1} more damaged places)" if len(recording.damage) > 1 else ""
+        raise EtdeepcError(f"{settings.file}: damaged MCAP data at {recording.damage[0]}{more}; not replayed "
+                           "(`etdeepc mcap summary` says what is readable)")
     messages, unknown = selected(recording.messages, settings.keys)
     if not messages:
         raise EtdeepcError(f"{settings.file}: none of its {len(recording.messages)} messages is on a key that "
                            f"matches {settings.keys} and has a model")
     for key in sorted(unknown):
         log.warning("%s: no model is bound to this key; its messages are not replayed", key)
-    if not recording.complete:
+    if not recording.finished:
         log.warning("%s is unfinished (recorder killed?): replaying the %d readable messages", settings.file,
                     len(recording.messages))
     with open_bus(settings, "replay") as bus:

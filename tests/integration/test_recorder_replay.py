@@ -334,3 +334,32 @@ def test_a_stopping_recorder_writes_what_it_had_received(services, bus: Bus, bus
     recording = read_recording(out)
     assert recording.complete
     assert [TipPose.model_validate_json(m.data).frame for m in recording.messages] == list(range(40))
+
+
+def _damaged_poses(path: Path) -> Path:
+    """A finished recording of 300 tip poses with 400 bytes of seeded noise in its middle."""
+    import random
+
+    from shared.codec import encode
+    from shared.recording import RecordingWriter
+
+    writer = RecordingWriter(path)  # chunks of 32 KiB, as the recorder's: the noise falls inside one
+    for frame in range(300):
+        writer.write(TIP.key(), encode(TipPose(frame=frame, x_mm=0.0, y_mm=0.0, z_mm=-93.0)), 1_000 * frame)
+    writer.close()
+    data = bytearray(path.read_bytes())
+    data[len(data) // 2:len(data) // 2 + 400] = random.Random(0).randbytes(400)
+    path.write_bytes(bytes(data))
+    return path
+
+
+def test_replay_refuses_a_damaged_recording(tmp_path):
+    path = _damaged_poses(tmp_path / "damaged.mcap")
+    with pytest.raises(EtdeepcError, match=f"{path}: damaged MCAP data at byte ~[0-9]+: .*not replayed"):
+        run_replay(ReplaySettings(file=path), threading.Event())
+    done = subprocess.run([sys.executable, "-m", "services.replay", "--file", str(path)], cwd=ROOT,
+                          capture_output=True, text=True, timeout=60)
+    assert done.returncode == 2 and "damaged MCAP data at byte ~" in done.stderr, done.stderr
+    assert "Traceback" not in done.stderr
+    with pytest.raises(EtdeepcError, match=f"{tmp_path}: is a directory"):
+        run_replay(ReplaySettings(file=tmp_path), threading.Event())
