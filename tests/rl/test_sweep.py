@@ -118,7 +118,7 @@ def test_an_interrupted_sweep_trains_no_further_cell(tmp_path, monkeypatch, how)
     monkeypatch.setattr(sweep_cli, "as_completed", interrupted)
     argv = ["-q", "sweep", "--algos", "ppo", "--rhos", "1.0", "--seeds", "0-5", "--steps", "200", "--eval-seeds", "0",
             "--clarabel-seeds", "none", "--jobs", "1", "--out", str(tmp_path)]
-    assert main(argv) == 130
+    assert main(argv) == (130 if how == "ctrl-c" else 143)
     assert len(list((tmp_path / "runs").glob("*/result.json"))) <= 2 and not (tmp_path / "table1.md").exists()
     assert signal.getsignal(signal.SIGTERM) == default
 
