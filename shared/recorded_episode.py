@@ -18,7 +18,7 @@ from shared.episode import EpisodeLog
 from shared.errors import EtdeepcError
 from shared.messages import EpisodeSummary, TipPose, TriggerDecision
 from shared.metrics import stage_reward
-from shared.recording import Recording
+from shared.recording_read import Recording
 from shared.topics import DECISION, EPISODE, TIP, split_key
 
 
@@ -59,7 +59,7 @@ class RebuiltEpisode:
             of a later step was recorded either.
         undecodable: decision, tip pose and summary messages that do not decode, per key (of any
             episode: a damaged message names no episode one can trust).
-        damaged: the recording's damage, as text (see :class:`shared.recording.Damage`).
+        damaged: the recording's damage, as text (see :class:`shared.recording_read.Damage`).
         finished: whether the recording is a finished file.
     """
 

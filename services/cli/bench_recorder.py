@@ -17,7 +17,7 @@ from services.cli.processes import ProcessGroup
 from services.cli.up import free_endpoint
 from shared.bus import open_router
 from shared.messages import StatusRequest, TipPose
-from shared.recording import read_recording
+from shared.recording_read import read_recording
 from shared.topics import RECORDER_STATUS, TIP
 
 

@@ -18,7 +18,7 @@ log = logging.getLogger(__name__)
 
 
 def _recording(path: Path):
-    from shared.recording import read_recording
+    from shared.recording_read import read_recording
 
     recording = read_recording(path)
     if recording.damage:

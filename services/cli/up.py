@@ -158,7 +158,8 @@ def _report(args: argparse.Namespace, summary: EpisodeSummary, run_dir: Path, ex
             ready_s: float, wall_s: float) -> dict:
     from services.cli.plots import plot_episodes
     from shared.recorded_episode import rebuild_episode
-    from shared.recording import read_recording, summarize
+    from shared.recording import summarize
+    from shared.recording_read import read_recording
 
     mcap = run_dir / "recording.mcap"
     recording = read_recording(mcap)

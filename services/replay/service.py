@@ -22,7 +22,7 @@ from services.shell import ServiceSettings, declare_ready
 from shared.bus import open_bus
 from shared.codec import encoding_of
 from shared.errors import EtdeepcError
-from shared.recording import RecordedMessage, read_recording
+from shared.recording_read import RecordedMessage, read_recording
 from shared.topics import ServiceName, UnknownKeyError, key_matches, model_for_key
 
 log = logging.getLogger(__name__)

@@ -21,7 +21,8 @@ from shared.bus import Bus
 from shared.errors import EtdeepcError
 from shared.messages import EpisodeRequest, StatusRequest, TipPose
 from shared.recorded_episode import rebuild_episode
-from shared.recording import read_recording, summarize
+from shared.recording import summarize
+from shared.recording_read import read_recording
 from shared.topics import DECISION, EPISODE, RECORDER_STATUS, RUN, STATE, TIP
 from tests.integration.conftest import settings_for, start_loop_services
 

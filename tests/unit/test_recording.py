@@ -15,7 +15,8 @@ from shared.episode import run_episode
 from shared.errors import EtdeepcError
 from shared.messages import ArmState, EpisodeSummary, TipPose
 from shared.recorded_episode import rebuild_episode
-from shared.recording import MAGIC, RecordingWriter, read_recording, summarize
+from shared.recording import RecordingWriter, summarize
+from shared.recording_read import MAGIC, read_recording
 from shared.references import circle
 from shared.topics import DECISION, EPISODE, STATE, TIP, UnknownKeyError
 from shared.trigger.policies import ThresholdPolicy
