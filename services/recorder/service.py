@@ -55,7 +55,8 @@ class Recorder:
     """Writer plus counters, shared by the write loop and the status thread."""
 
     def __init__(self, settings: RecorderSettings, bus: Bus) -> None:
-        made_by = {"command": " ".join(sys.argv), "git_revision": git_revision(), "versions": json.dumps(versions())}
+        made_by = {"command": " ".join(["python -m services.recorder", *sys.argv[1:]]),
+                   "git_revision": git_revision(), "versions": json.dumps(versions())}
         self.writer = RecordingWriter(settings.out, settings.chunk_size_bytes,
                                       {"arm_id": bus.arm_id, "key_expr": settings.key_expr, **made_by})
         self.bus = bus

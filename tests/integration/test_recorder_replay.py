@@ -62,6 +62,7 @@ def test_recording_has_a_channel_per_key_with_json_schemas(recorded_episode):
     recording = read_recording(path)
     assert recording.complete
     assert recording.metadata["etdeepc"]["arm_id"] == "arm0" and recording.metadata["etdeepc"]["git_revision"]
+    assert recording.metadata["etdeepc"]["command"].startswith("python -m services.recorder")  # not __main__.py
     counts = summarize(recording)["per_key"]
     assert counts == {"softarm/arm0/agent/decision": 30, "softarm/arm0/agent/episode": 1,
                       "softarm/arm0/mocap/tip": 31, "softarm/arm0/plant/command": 30, "softarm/arm0/plant/state": 31}
