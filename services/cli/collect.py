@@ -21,6 +21,8 @@ from shared.references import RAMP_HOLD_DURATION_S, RAMP_HOLD_RATE_HZ
 def cmd_collect(args: argparse.Namespace) -> int:
     """Collect 1200 samples at 4 Hz through IK and the twin, save them, print the excitation report."""
     out = output_file(args.out or Path(f"runs/dataset_seed{args.seed}.npz"), "out", (".npz",))
+    if out.exists():  # it may be the data set of a solver, a sweep or a results file
+        raise InputError("out", f"{out} exists; collect does not overwrite a data set (delete it, or choose --out)")
     config = DeePCConfig()
     order = config.depth + args.state_dim
     samples = int(RAMP_HOLD_DURATION_S * RAMP_HOLD_RATE_HZ)
@@ -53,7 +55,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     """Add the subcommand."""
     p = sub.add_parser("collect", help="record the ramp-and-hold data set", description=cmd_collect.__doc__)
     p.add_argument("--seed", type=seed_arg, default=0, help="measurement-noise seed (default 0)")
-    p.add_argument("--out", type=Path, default=None, help="output .npz file (default runs/dataset_seed<S>.npz)")
+    p.add_argument("--out", type=Path, default=None, help="new output .npz file (default runs/dataset_seed<S>.npz)")
     p.add_argument("--state-dim", type=positive_int, default=20,
                    help="state dimension n assumed in the excitation order L + n (default T_ini = 20)")
     p.add_argument("--json", action="store_true", help="print the report as JSON on the last line")

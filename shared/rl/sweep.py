@@ -90,8 +90,12 @@ def finished(directory: Path, config: TrainConfig) -> dict | None:
     if not path.is_file():
         return None
     result = json.loads(path.read_text())
-    if result.get("train_config") != config.model_dump(mode="json"):
-        raise InputError(str(path), "was produced with another configuration; use another --out or delete it")
+    wanted, found = config.model_dump(mode="json"), result.get("train_config") or {}
+    if found != wanted:
+        differ = ", ".join(f"{k} {found.get(k, '(absent)')!r} there, {wanted.get(k, '(absent)')!r} now"
+                           for k in sorted(set(found) | set(wanted)) if found.get(k) != wanted.get(k))
+        raise InputError(str(path), f"was produced with another configuration ({differ}); use another --out "
+                                    "or delete it")
     return result
 
 

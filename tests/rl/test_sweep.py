@@ -66,7 +66,7 @@ def test_a_cell_done_with_another_configuration_is_refused(tmp_path) -> None:
     other = cell.train_config(SweepConfig(steps=1000))
     (directory / "result.json").write_text(json.dumps({"train_config": other.model_dump(mode="json")}))
     assert finished(directory, other) is not None
-    with pytest.raises(InputError, match="another configuration"):
+    with pytest.raises(InputError, match=r"another configuration \(steps 1000 there, 2000 now\)"):
         finished(directory, cell.train_config(SweepConfig(steps=2000)))
 
 

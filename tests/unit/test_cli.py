@@ -172,6 +172,10 @@ def test_collect_writes_a_dataset(capsys, tmp_path, monkeypatch):
     assert record["persistently_exciting"] and record["hankel_rank"] == 270
     with np.load(tmp_path / "runs" / "dataset_seed2.npz") as saved:
         assert saved["u_steps"].shape == (1200, 3) and json.loads(str(saved["meta"]))["seed"] == 2
+    saved = tmp_path / "runs" / "dataset_seed2.npz"
+    written = saved.stat().st_mtime_ns
+    assert main(["collect", "--seed", "2"]) == 2  # never over an existing data set
+    assert "out: " in capsys.readouterr().err and saved.stat().st_mtime_ns == written
 
 
 def test_console_script_help_and_error_path():
