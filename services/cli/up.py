@@ -5,8 +5,8 @@ plant, mocap, solver, agent, recorder and (when the RL stack is installed) train
 own processes connected to it. Once every liveliness token is present, the circle runs (lockstep
 by default, so the result equals ``etdeepc evaluate`` for the same seed and policy), the recorder
 finishes its MCAP file, the tracking plot is drawn from the recording, and the metrics are printed
-with the keys of ``evaluate --json`` plus ``mcap``. Every child is stopped on success, error,
-Ctrl-C or SIGTERM.
+with the keys of ``evaluate --json`` plus ``mcap`` (and written, with the provenance, to
+``<run dir>/result.json``). Every child is stopped on success, error, Ctrl-C or SIGTERM.
 """
 
 from __future__ import annotations
@@ -188,10 +188,12 @@ def cmd_up(args: argparse.Namespace) -> int:
         record = run_up(args)
     for key in REPORTED:
         log.info("%-16s %s", key, record[key])
+    record = record | {"provenance": provenance(seed=args.seed)}
+    (Path(record["run_dir"]) / "result.json").write_text(json.dumps(record, indent=2) + "\n")
     if args.json:
-        emit_json(record | {"provenance": provenance(seed=args.seed)})
+        emit_json(record)
     else:
-        print(key_values(record, (*REPORTED, "mcap")))
+        print(key_values(record, (*REPORTED, "mcap", "plot")))
     return 0
 
 

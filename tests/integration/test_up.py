@@ -50,6 +50,8 @@ def test_up_runs_the_circle_like_evaluate_and_stops_everything(tmp_path, dataset
     assert not gone(json.loads((run_dir / "services.json").read_text())["pids"])
     assert {"plant", "mocap", "solver", "agent", "recorder"} <= set(record["services"])
     assert all(code == 0 for code in record["exit_codes"].values()), record["exit_codes"]
+    assert json.loads((run_dir / "result.json").read_text()) == record  # kept beside the recording
+    assert record["provenance"]["seed"] == 1 and record["provenance"]["command"].startswith("etdeepc up")
 
     local = run_episode(SimArm(ArmParams(), seed=1), controller.loop(), parse_policy("threshold:0.2"),
                         circle(ArmParams(), 40), rho=0.5, seed=1).metrics()
