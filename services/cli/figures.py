@@ -40,6 +40,8 @@ def discover(runs: Path) -> dict[tuple[str, float, int], Path]:
 
 
 def _source(args: argparse.Namespace) -> dict[tuple[str, float, int], Path]:
+    if args.runs is not None and not args.runs.is_dir():
+        raise InputError("runs", f"{args.runs}: no such directory")
     for candidate in [args.runs] if args.runs else [args.out / "runs", Path("models")]:
         found = discover(candidate)
         if any(key[0] == "ppo" and key[2] == args.seed for key in found):

@@ -82,6 +82,7 @@ def test_bad_input_gives_one_clear_line(capsys, dataset_file, args, needle):
     (["sweep", "--clarabel-seeds", "x"], "clarabel_seeds: 'x' is not a list"),
     (["figures", "--data-seed", "-1"], "--data-seed: must be >= 0"),
     (["figures", "--runs", "models", "--compare-rho", "7"], "compare_rho: no PPO run with rho=7"),
+    (["figures", "--runs", "no-such-runs"], "runs: no-such-runs: no such directory"),
     (["train", "--algo", "ppo", "--rho", "1", "--seed", "-1"], "--seed: must be >= 0"),
     (["up", "--plot", "x.txt"], "plot: x.txt: the file name must end in"),
     (["up", "--policy", "foo"], "policy: 'foo' is neither"),
