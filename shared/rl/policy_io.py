@@ -72,7 +72,9 @@ def load_model(path: Path):
     try:
         model = ALGO_CLASSES[algo].load(path, device="cpu")
     except Exception as exc:  # SB3 raises many types for a damaged or foreign archive
-        raise InputError(str(path), f"cannot load the {algo} policy ({type(exc).__name__}: {exc})") from None
+        why = " ".join(str(exc).split())  # torch's state-dict errors run over many lines
+        why = why if len(why) <= 240 else why[:240] + "..."
+        raise InputError(str(path), f"cannot load the {algo} policy ({type(exc).__name__}: {why})") from None
     obs, act = model.observation_space, model.action_space
     if not (isinstance(obs, spaces.Box) and obs.shape == (6,) and isinstance(act, spaces.Discrete) and act.n == 2):
         raise InputError(str(path), f"incompatible policy: observation {obs}, action {act}; "

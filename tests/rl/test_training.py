@@ -146,6 +146,26 @@ def _with_meta(source: Path, target: Path, edit) -> Path:
     return target
 
 
+def test_a_policy_file_with_weights_of_the_wrong_shape_is_one_line_naming_it(tmp_path, capsys) -> None:
+    import io
+
+    committed = Path(__file__).parents[2] / "models" / "ppo_rho1_seed0" / "policy.zip"
+    broken = tmp_path / "broken.zip"
+    with zipfile.ZipFile(committed) as old, zipfile.ZipFile(broken, "w") as new:
+        for item in old.infolist():
+            data = old.read(item.filename)
+            if item.filename == "policy.pth":  # every weight one row short: torch's error runs over many lines
+                weights = {k: v[:-1] for k, v in torch.load(io.BytesIO(data)).items()}
+                buffer = io.BytesIO()
+                torch.save(weights, buffer)
+                data = buffer.getvalue()
+            new.writestr(item, data)
+    assert main(["evaluate", "--policy", str(broken)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert f"{broken}: cannot load the ppo policy (RuntimeError: " in err and "size mismatch" in err
+    assert len(err.splitlines()) == 1 and len(err) < 400
+
+
 def test_policy_files_whose_normalisation_disagrees_with_their_network_are_named(tmp_path) -> None:
     committed = Path(__file__).parents[2] / "models" / "ppo_rho1_seed0" / "policy.zip"  # raw: a +-1000 mm box
     scales = {"error_mm": 0.08, "delta_mm": 0.04, "stage_cost": 0.06}
