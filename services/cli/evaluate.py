@@ -159,7 +159,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     """Add the three subcommands."""
     p = sub.add_parser("evaluate", help="run one trigger policy in closed loop on the twin",
                        description=cmd_evaluate.__doc__)
-    p.add_argument("--policy", default="periodic", help="periodic | threshold:<mm> | <policy file .zip>")
+    p.add_argument("--policy", default="periodic", help="periodic (default) | threshold:<mm> | <policy file .zip>")
     add_episode_options(p)
     p.add_argument("--seed", type=seed_arg, default=0, help="measurement-noise seed of the episode (default 0)")
     p.add_argument("--plot", type=Path, default=None, help="write a tracking plot here (.png, .pdf or .svg)")

@@ -112,7 +112,7 @@ def _mean_std(runs: list[dict]) -> dict[str, list[float]]:
 def register(sub: argparse._SubParsersAction) -> None:
     """Add `figures`."""
     p = sub.add_parser("figures", help="RL figures (Figs. 3-4, curves, 3-D path, learned vs threshold)",
-                       description=cmd_figures.__doc__)
+                       description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--out", type=Path, default=Path("results"), help="output directory (default results)")
     p.add_argument("--runs", type=Path, default=None,
                    help="directory of <algo>_rho<R>_seed<S> runs (default <out>/runs, else models)")

@@ -74,12 +74,14 @@ def cmd_train(args: argparse.Namespace) -> int:
 def add_train_options(p: argparse.ArgumentParser) -> None:
     """Options of one run (shared with `sweep`, which takes lists of algos/rhos/seeds instead)."""
     p.add_argument("--steps", type=int, default=50_000, help="environment steps per run (default 50000)")
-    p.add_argument("--reference", default="circle", help="training reference: circle | multistep | curriculum")
+    p.add_argument("--reference", default="circle",
+                   help="training reference: circle (default) | multistep | curriculum")
     p.add_argument("--randomise", action="store_true", help="domain randomisation over the twin's non-ideal effects")
     p.add_argument("--normalise", action="store_true",
                    help="calibrated observation/reward scaling (off to reproduce Table I; see docs/rl.md)")
     p.add_argument("--selection", default="validation",
-                   help="checkpoint: validation (best on the validation circles, not the test circle) | last")
+                   help="checkpoint: validation (the default: best on the validation circles, never the test "
+                        "circle) | last")
     p.add_argument("--hyper", default=None, help='JSON overrides of the algorithm settings, e.g. \'{"gamma": 0.99}\'')
     p.add_argument("--data-seed", type=seed_arg, default=0, help="noise seed of the ramp-and-hold data set (default 0)")
 

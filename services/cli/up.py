@@ -207,7 +207,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--seed", type=seed_arg, default=0, help="measurement-noise seed (default 0)")
     p.add_argument("--rho", type=float, default=0.5, help="trigger penalty of the reported return (default 0.5)")
     p.add_argument("--clock", choices=("lockstep", "wallclock"), default="lockstep",
-                   help="lockstep (deterministic, as fast as possible) or wall clock at --rate-hz")
+                   help="lockstep (deterministic, as fast as possible; the default) or wall clock at --rate-hz")
     p.add_argument("--rate-hz", type=positive_float, default=4.0, help="rate of the wall clock (default 4)")
     p.add_argument("--backend", choices=("fast", "clarabel"), default="fast", help="solver backend (default fast)")
     p.add_argument("--dataset", type=Path, default=None, help="data set file (default: the solver collects one)")
@@ -219,7 +219,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out-dir", type=Path, default=None,
                    help="run directory, new or empty (default runs/up-<UTC time>)")
     p.add_argument("--plot", type=Path, default=None, help="tracking plot (default <run dir>/up.png)")
-    p.add_argument("--start-timeout-s", type=positive_float, default=120.0, help="how long services may take to start")
-    p.add_argument("--episode-timeout-s", type=positive_float, default=600.0, help="how long the episode may take")
+    p.add_argument("--start-timeout-s", type=positive_float, default=120.0,
+                   help="how long services may take to start, s (default 120)")
+    p.add_argument("--episode-timeout-s", type=positive_float, default=600.0,
+                   help="how long the episode may take, s (default 600)")
     p.add_argument("--json", action="store_true", help="print the result as one JSON object on the last line")
     p.set_defaults(func=cmd_up)

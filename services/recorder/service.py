@@ -45,7 +45,8 @@ class RecorderSettings(ServiceSettings):
 
     model_config = SettingsConfigDict(env_prefix="ETDEEPC_RECORDER_", cli_prog_name="python -m services.recorder")
 
-    out: Path = Field(default_factory=default_path, description="MCAP file to write")
+    out: Path = Field(default_factory=default_path,
+                      description="MCAP file to write, a new one (default runs/recording-<UTC time>.mcap)")
     key_expr: str = Field(ALL_KEYS, description="what to record (a Zenoh key expression)")
     chunk_size_bytes: int = Field(32 * 1024, ge=1024, description="MCAP chunk size, bytes")
     flush_interval_s: float = Field(0.5, gt=0, description="longest time a message waits before reaching the file, s")
