@@ -28,7 +28,7 @@ from shared.metrics import RMSE_WINDOW, rmse_window
 from shared.policy_spec import parse_policy
 from shared.progress import progress
 from shared.provenance import provenance
-from shared.references import by_name
+from shared.references import EPISODE_STEPS, by_name
 from shared.trigger.tuning import check_target_rate, tune_threshold
 
 log = logging.getLogger(__name__)
@@ -41,17 +41,23 @@ def add_episode_options(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--reference", default="circle",
                         help="circle | multistep | file:<path.csv> with header x_mm,y_mm,z_mm, one row per step "
                              "(default circle)")
-    parser.add_argument("--steps", type=int, default=200, help="episode length for circle/multistep (default 200)")
+    parser.add_argument("--steps", type=int, default=None,
+                        help="episode length for circle/multistep (default 200; a file sets its own)")
     parser.add_argument("--rho", type=float, default=0.5,
                         help="trigger penalty of the reported return (default 0.5, whatever rho a policy was "
                              "trained for)")
 
 
 def _reference(args: argparse.Namespace) -> np.ndarray:
-    if args.steps < 1:
-        raise InputError("steps", f"must be >= 1, got {args.steps}")
+    steps = EPISODE_STEPS if args.steps is None else args.steps
+    if steps < 1:
+        raise InputError("steps", f"must be >= 1, got {steps}")
     check_reward_rho(args.rho)
-    return by_name(args.reference, ArmParams(), args.steps)
+    reference = by_name(args.reference, ArmParams(), steps)
+    if args.steps is not None and args.reference.startswith("file:") and args.steps != len(reference):
+        log.warning("--steps %d ignored: the episode follows the %d rows of %s", args.steps, len(reference),
+                    args.reference[len("file:"):])
+    return reference
 
 
 def cmd_evaluate(args: argparse.Namespace) -> int:

@@ -34,12 +34,16 @@ def test_evaluate_json_contract(capsys, dataset_file, tmp_path):
     assert record["provenance"]["versions"]["numpy"]
 
 
-def test_evaluate_file_reference_and_its_errors(capsys, dataset_file, tmp_path, params):
+def test_evaluate_file_reference_and_its_errors(capsys, caplog, dataset_file, tmp_path, params):
     good = tmp_path / "ref.csv"
     rows = circle(params, 30)
     good.write_text("x_mm,y_mm,z_mm\n" + "\n".join(",".join(map(str, r)) for r in rows))
     assert main(["evaluate", "--reference", f"file:{good}", "--dataset", dataset_file, "--json"]) == 0
     assert _json_tail(capsys)["steps"] == 30
+    with caplog.at_level("WARNING"):
+        assert main(["evaluate", "--reference", f"file:{good}", "--steps", "10", "--dataset", dataset_file]) == 0
+    assert any(r.getMessage() == f"--steps 10 ignored: the episode follows the 30 rows of {good}"
+               for r in caplog.records)
     bad = tmp_path / "bad.csv"
     bad.write_text("x_mm,y_mm,z_mm\n0,0,-93\n0,0,-50\n")
     assert main(["evaluate", "--reference", f"file:{bad}", "--dataset", dataset_file]) == 2
