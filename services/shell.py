@@ -12,6 +12,7 @@ import faulthandler
 import gc
 import logging
 import os
+import re
 import signal
 import sys
 import threading
@@ -83,6 +84,16 @@ def check_environment(cls: type[ServiceSettings], environ: Mapping[str, str]) ->
             raise SettingsError(f"{var}: {cls.__name__} has no setting {name.lower()!r}{hint}")
 
 
+def settings_problem(cls: type[ServiceSettings], exc: SettingsError) -> str:
+    """``exc`` in words: for a value the environment gave that does not parse (a list or a group
+    is JSON), the variable and the parser's reason."""
+    source = re.fullmatch(r'error parsing value for field "(\w+)" from source "EnvSettingsSource"', str(exc))
+    if source is None or exc.__cause__ is None:
+        return str(exc)
+    var = cls.model_config.get("env_prefix", "").upper() + source.group(1).upper()
+    return f"{var}: not a valid value for {source.group(1)} (lists and groups are JSON): {exc.__cause__}"
+
+
 def install_stop_signals(stop: threading.Event) -> None:
     """Set ``stop`` on SIGTERM and SIGINT (main thread only)."""
     def handler(signum: int, _frame: object) -> None:
@@ -101,7 +112,7 @@ def main(cls: type[S], run: Callable[[S, threading.Event], int], argv: list[str]
         print(f"invalid settings: {first_problem(exc)}", file=sys.stderr)
         return 2
     except SettingsError as exc:
-        print(f"invalid settings: {exc}", file=sys.stderr)
+        print(f"invalid settings: {settings_problem(cls, exc)}", file=sys.stderr)
         return 2
     logging.basicConfig(level=settings.log_level, stream=sys.stderr,
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s")

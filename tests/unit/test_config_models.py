@@ -150,3 +150,11 @@ def test_an_endpoint_without_a_protocol_is_refused_naming_the_setting(field) -> 
     with pytest.raises(ValidationError, match=f"(?s){field}.*'garbage' is not an endpoint <protocol>/<address>"):
         PlantSettings(**{field: ["tcp/10.0.0.1:7447", "garbage"]})
     assert PlantSettings(**{field: ["tcp/[::1]:7447", "unixsock-stream//tmp/z.sock", "udp/10.0.0.1:7447#iface=eth0"]})
+
+
+def test_a_group_whose_environment_variable_is_not_json_names_the_variable(monkeypatch, capsys) -> None:
+    monkeypatch.setenv("ETDEEPC_PLANT_EFFECTS", '{"latency_samples": 2')
+    assert main(PlantSettings, lambda _settings, _stop: 0, []) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("invalid settings: ETDEEPC_PLANT_EFFECTS: not a valid value for effects")
+    assert "Expecting ',' delimiter" in err and len(err.splitlines()) == 1
