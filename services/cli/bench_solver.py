@@ -130,7 +130,7 @@ def bench_solver(controller: Controller, clarabel_max: int = 60, seeds: tuple[in
         "max_kkt_stationarity_rel": float(np.max([k[0] for k in kkt])),
         "max_kkt_dual_sign_violation": float(np.max([k[1] for k in kkt])),
         "active_cases": len(active),
-        "active_fraction": closed_active,
+        "closed_loop_active_fraction": closed_active,  # the share of the closed-loop instances with a bound active
         "compared_with_clarabel": len(gaps),
         "problem": {"T": len(controller.dataset.u_steps), "T_ini": controller.model.config.t_ini,
                     "N": controller.model.config.horizon, "r": controller.model.r},
