@@ -66,10 +66,11 @@ def test_wrong_shapes_get_an_input_error_naming_the_field_and_the_solver_keeps_s
     assert solver.call(solve_request(u_ini, y_ini, ref, request_id=2)).request_id == 2
 
 
-def test_an_oversized_request_is_refused_and_the_solver_keeps_serving(solver, params):
+def test_an_oversized_request_is_refused_and_the_solver_keeps_serving(solver, bus, params):
     u_ini, y_ini, ref = instance(params)
+    patient = bus.client(SOLVE, 30)  # 2 MB through the router can take seconds on a loaded machine
     with pytest.raises(RemoteError) as info:  # ~2 MB of JSON: refused before it is parsed
-        solver.call(solve_request(u_ini, y_ini, np.tile(ref[:1], (60_000, 1)), request_id=1))
+        patient.call(solve_request(u_ini, y_ini, np.tile(ref[:1], (60_000, 1)), request_id=1))
     assert info.value.reply.kind == "invalid_request" and "exceeds" in info.value.reply.message
     assert solver.call(solve_request(u_ini, y_ini, ref, request_id=2)).request_id == 2
 
