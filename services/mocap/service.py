@@ -1,7 +1,8 @@
 """The mocap reader: tip poses on ``mocap/tip``.
 
 Its source is the twin here: the simulated measurement in each ``plant/state`` becomes one tip
-pose (calibration offset added, frames counted, gaps reported as stale). The NatNet (OptiTrack)
+pose (calibration offset added, frames counted, gaps reported as stale: a warning behind a
+wall-clock plant, an info line behind a lockstep one, which is quiet between episodes). The NatNet (OptiTrack)
 reader of the hardware set-up plugs in as ``--source natnet``.
 """
 
@@ -56,15 +57,20 @@ def run(settings: MocapSettings, stop: threading.Event) -> int:
         poses = bus.publisher(TIP)
         declare_ready(bus, settings)
         log.info("mocap (twin source) ready on %s", bus.key(TIP))
-        frame, last_frame_at, stale = 0, time.monotonic(), False
+        frame, last_frame_at, stale, clock = 0, time.monotonic(), False, "lockstep"
         while not stop.is_set():
             state = states.recv(POLL_S)
             now = time.monotonic()
             if state is None:
                 if frame and not stale and now - last_frame_at > settings.stale_after_s:
-                    log.warning("no frame for %.1f s: the pose is stale", now - last_frame_at)
+                    if clock == "lockstep":  # the plant answers commands only: between episodes it is quiet
+                        log.info("no frame for %.1f s (a lockstep plant is idle between episodes)",
+                                 now - last_frame_at)
+                    else:
+                        log.warning("no frame for %.1f s: the pose is stale", now - last_frame_at)
                     stale = True
                 continue
+            clock = state.clock
             try:
                 pose = pose_from_state(state, frame, settings.offset_mm)
             except EtdeepcError as exc:

@@ -305,3 +305,25 @@ def test_the_plant_serves_the_twin_with_its_configured_effects(services, bus: Bu
     assert (state.step, state.motor_steps) == (0, (300.0, 0.0, 0.0))
     np.testing.assert_array_equal(state.sim_tip_mm, expected)
     assert not np.allclose(expected, nominal.step(np.array([300.0, 0.0, 0.0])).tip_mm, atol=0.5)
+
+
+def test_a_gap_in_frames_is_a_warning_behind_a_wall_clock_plant_only(services, bus: Bus, bus_config, caplog):
+    """A lockstep plant sends states only for commands, so after every episode the frames stop."""
+    import logging
+
+    from shared.messages import ArmState
+
+    services(run_mocap, settings_for(MocapSettings, bus_config, stale_after_s=0.3), "mocap")
+    bus.wait_alive(["mocap"], 30)
+    states, poses = bus.publisher(STATE), bus.fifo(TIP)
+    assert states.wait_for_subscribers(5)
+    for step, clock in enumerate(("lockstep", "wallclock")):
+        caplog.clear()
+        with caplog.at_level(logging.INFO, logger="services.mocap.service"):
+            states.put(ArmState(step=step, motor_steps=(0.0, 0.0, 0.0), sim_tip_mm=(0.0, 0.0, -93.0), clock=clock))
+            assert poses.recv(5) is not None
+            deadline = time.monotonic() + 5
+            while not [r for r in caplog.records if "no frame for" in r.getMessage()] and time.monotonic() < deadline:
+                time.sleep(0.05)
+        gap = [r for r in caplog.records if "no frame for" in r.getMessage()]
+        assert [r.levelname for r in gap] == (["INFO"] if clock == "lockstep" else ["WARNING"]), clock
