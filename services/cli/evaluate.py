@@ -60,6 +60,13 @@ def _reference(args: argparse.Namespace) -> np.ndarray:
     return reference
 
 
+def warn_if_shorter_than_the_rmse_window(steps: int) -> None:
+    """Say that an episode's rmse_mm includes its start transient (it is over all of its steps)."""
+    if steps < RMSE_WINDOW:
+        log.warning("the episode has %d steps, fewer than the %d-step RMSE window: rmse_mm covers all of them, "
+                    "start transient included", steps, RMSE_WINDOW)
+
+
 def cmd_evaluate(args: argparse.Namespace) -> int:
     """Run one policy on one reference and report the metrics of reference-facts §5."""
     policy = parse_policy(args.policy)
@@ -69,9 +76,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     controller = controller_from_args(args)
     run = twin_episode(controller, policy, reference, args.seed, args.rho, show_progress=True)
     metrics = run.metrics()
-    if metrics["steps"] < RMSE_WINDOW:
-        log.warning("the episode has %d steps, fewer than the %d-step RMSE window: rmse_mm covers all of them, "
-                    "start transient included", metrics["steps"], RMSE_WINDOW)
+    warn_if_shorter_than_the_rmse_window(metrics["steps"])
     record = {key: metrics[key] for key in REPORTED} | {
         "solves": metrics["solves"], "solve_failures": metrics["solve_failures"], "policy": policy.name,
         "reference": args.reference, "seed": args.seed, "backend": controller.solver.name,

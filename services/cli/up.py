@@ -20,7 +20,7 @@ import time
 from datetime import UTC, datetime
 from pathlib import Path
 
-from services.cli.evaluate import REPORTED
+from services.cli.evaluate import REPORTED, warn_if_shorter_than_the_rmse_window
 from services.cli.options import (
     PLOT_SUFFIXES,
     check_data_source,
@@ -157,6 +157,7 @@ def run_up(args: argparse.Namespace) -> dict:
 def _report(args: argparse.Namespace, summary: EpisodeSummary, run_dir: Path, exit_codes: dict[str, int],
             ready_s: float, wall_s: float) -> dict:
     from services.cli.plots import plot_episodes
+    from shared.metrics import rmse_window
     from shared.recorded_episode import rebuild_episode
     from shared.recording import summarize
     from shared.recording_read import read_recording
@@ -174,8 +175,10 @@ def _report(args: argparse.Namespace, summary: EpisodeSummary, run_dir: Path, ex
     plot = args.plot or run_dir / "up.png"
     plot_episodes({summary.policy: log_from_recording}, plot,
                   f"{summary.policy} on {summary.reference} over the bus ({summary.clock}, seed {summary.seed})")
+    warn_if_shorter_than_the_rmse_window(summary.steps)
     return {key: values[key] for key in REPORTED} | {
-        "mcap": str(mcap), "plot": str(plot), "solves": summary.solves, "solve_failures": summary.solve_failures,
+        "rmse_window_steps": rmse_window(summary.steps), "mcap": str(mcap), "plot": str(plot),
+        "solves": summary.solves, "solve_failures": summary.solve_failures,
         "policy": summary.policy, "reference": summary.reference, "seed": summary.seed, "rho": summary.rho,
         "clock": summary.clock, "backend": args.backend, "recorded_messages": summarize(recording)["messages"],
         "services": sorted(exit_codes), "exit_codes": exit_codes, "ready_s": ready_s, "wall_time_s": wall_s,

@@ -47,6 +47,8 @@ def test_up_runs_the_circle_like_evaluate_and_stops_everything(tmp_path, dataset
     assert done.returncode == 0, done.stderr[-3000:]
     record = json.loads(done.stdout.strip().splitlines()[-1])
     assert set(REPORTED) | {"mcap"} <= set(record)
+    assert record["rmse_window_steps"] == 40  # shorter than the 144-step window: all of them, as evaluate says
+    assert "fewer than the 144-step RMSE window" in done.stderr
     assert not gone(json.loads((run_dir / "services.json").read_text())["pids"])
     assert {"plant", "mocap", "solver", "agent", "recorder"} <= set(record["services"])
     assert all(code == 0 for code in record["exit_codes"].values()), record["exit_codes"]
