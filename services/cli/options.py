@@ -67,6 +67,14 @@ def positive_float(text: str) -> float:
     return value
 
 
+def non_negative_float(text: str) -> float:
+    """argparse type of a wait that may be none: a finite number >= 0."""
+    value = float(text)
+    if not (math.isfinite(value) and value >= 0):
+        raise argparse.ArgumentTypeError(f"must be a finite number >= 0, got {text}")
+    return value
+
+
 def check_reward_rho(value: float, field: str = "rho") -> float:
     """rho of a reported return: finite, >= 0 (0: tracking only) and <= MAX_RHO."""
     if not math.isfinite(value) or not 0 <= value <= MAX_RHO:

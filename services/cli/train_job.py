@@ -5,9 +5,12 @@ writes into the trainer's output directory (in a container: ``/data/runs/trainin
 when it ends, is announced on ``trainer/policy``, so running agents can switch to its policy. The
 command prints the job id and output directory, then follows ``trainer/progress`` with a progress
 bar until the job ends and prints the announced policy file and its SHA-256 (``--no-wait``: only
-the job).
+the job). Then, when an agent is alive, it waits up to ``--verdict-s`` for the agent's verdict on
+that file (``agent/policy``) and prints it: switched to from the agent's next step, or rejected
+with the reason and the policy the agent keeps.
 
-Exit status: 0 with the announcement; 2 when the trainer refuses the job (``busy``, or the field it
+Exit status: 0 with the announcement, whatever an agent made of it (the job succeeded; the verdict
+is printed, and a rejection logged as a warning); 2 when the trainer refuses the job (``busy``, or the field it
 blames named), the job ends with an error, or there is no router; 3 when nothing answers in time
 (no trainer alive within --wait-s, no reply or progress report within --timeout-s).
 """
@@ -17,14 +20,14 @@ from __future__ import annotations
 import argparse
 import logging
 
-from services.cli.options import emit_json, positive_float, positive_int, seed_arg
+from services.cli.options import emit_json, non_negative_float, positive_float, positive_int, seed_arg
 from services.cli.remote import add_bus_options, call, open_session, refusal, timed_out, wait_for_service
-from shared.bus import Subscription
+from shared.bus import Bus, Subscription
 from shared.codec import RemoteError
 from shared.errors import EtdeepcError
-from shared.messages import PolicyAnnouncement, TrainAccepted, TrainProgress, TrainRequest
+from shared.messages import PolicyAnnouncement, PolicyStatus, TrainAccepted, TrainProgress, TrainRequest
 from shared.progress import progress_bar
-from shared.topics import POLICY, PROGRESS, TRAIN
+from shared.topics import POLICY, POLICY_STATUS, PROGRESS, TRAIN
 
 log = logging.getLogger(__name__)
 
@@ -69,12 +72,38 @@ def follow(progress: Subscription[TrainProgress], policies: Subscription[PolicyA
     return announcement
 
 
+def agent_verdict(bus: Bus, statuses: Subscription[PolicyStatus], path: str, timeout_s: float) -> dict[str, object]:
+    """What a running agent made of the policy file at ``path``: ``alive`` (an agent's token was
+    present), and from its :class:`PolicyStatus` (None when no verdict came within ``timeout_s``)
+    ``accepted``, ``active_policy`` and ``reason``. ``statuses`` is ``agent/policy``, subscribed
+    before the job was asked for."""
+    verdict: dict[str, object] = {"alive": "agent" in bus.alive(), "accepted": None, "active_policy": None,
+                                  "reason": None}
+    if verdict["alive"] and timeout_s > 0:
+        status = statuses.recv_where(lambda s: s.path == path, timeout_s)
+        if status is not None:
+            verdict |= status.model_dump(include={"accepted", "active_policy", "reason"})
+    return verdict
+
+
+def verdict_line(verdict: dict[str, object], timeout_s: float) -> str:
+    """The agent's verdict in words (see :func:`agent_verdict`)."""
+    if not verdict["alive"]:
+        return "agent: none running, so none switched to it"
+    if verdict["accepted"] is None:
+        return f"agent: no verdict within {timeout_s:g} s (--verdict-s)"
+    if verdict["accepted"]:
+        return f"agent: switched to {verdict['active_policy']} from its next step"
+    return f"agent: rejected it ({verdict['reason']}); keeps {verdict['active_policy']}"
+
+
 def cmd_train_job(args: argparse.Namespace) -> int:
     """Start a training job on the running trainer and follow it to its policy."""
     request = TrainRequest(algorithm=args.algorithm, rho=args.rho, seed=args.seed, steps=args.steps,
                            remote_solver=args.remote_solver)  # bad input is named before any session is opened
     with open_session(args, args.wait_s) as bus:
-        progress, policies = bus.fifo(PROGRESS), bus.fifo(POLICY)  # before the request: no report is missed
+        # subscribed before the request, so that no report is missed
+        progress, policies, statuses = bus.fifo(PROGRESS), bus.fifo(POLICY), bus.fifo(POLICY_STATUS)
         client = bus.client(TRAIN, args.timeout_s)
         try:
             wait_for_service(bus, client, "trainer", args.wait_s, ["solver"] if args.remote_solver else [])
@@ -97,10 +126,15 @@ def cmd_train_job(args: argparse.Namespace) -> int:
                             job.job_id)
                 raise
             record |= announcement.model_dump(mode="json", exclude={"version", "stamp_ns"})
+            if not args.json:
+                print(f"policy {record['path']} sha256 {record['sha256']}", flush=True)
+            record["agent"] = agent_verdict(bus, statuses, announcement.path, args.verdict_s)
+            if record["agent"]["accepted"] is False:
+                log.warning("%s", verdict_line(record["agent"], args.verdict_s))
+            elif not args.json:
+                print(verdict_line(record["agent"], args.verdict_s))
     if args.json:
         emit_json(record)
-    elif not args.no_wait:
-        print(f"policy {record['path']} sha256 {record['sha256']}")
     return 0
 
 
@@ -128,8 +162,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--timeout-s", type=positive_float, default=300.0,
                    help="longest wait for the trainer's reply and between the job's progress reports (every 100 "
                         "steps), s (default 300)")
+    p.add_argument("--verdict-s", type=non_negative_float, default=10.0,
+                   help="once the policy is announced, how long to wait for a running agent's verdict on it, s "
+                        "(default 10; 0: do not wait)")
     p.add_argument("--no-wait", action="store_true", help="print the job and return; do not follow it")
     p.add_argument("--json", action="store_true",
                    help="print one JSON object last: job_id and out_dir, and (unless --no-wait) the announcement's "
-                        "path, sha256, algorithm, rho, seed and steps")
+                        "path, sha256, algorithm, rho, seed and steps, and the agent's verdict (agent: alive, "
+                        "accepted, active_policy, reason)")
     p.set_defaults(func=cmd_train_job)

@@ -10,13 +10,16 @@ from pathlib import Path
 
 import pytest
 
+from services.agent.service import AgentSettings
+from services.agent.service import run as run_agent
 from services.cli.main import main
+from services.cli.train_job import agent_verdict, verdict_line
 from services.trainer.service import TrainerSettings
 from services.trainer.service import run as run_trainer
 from shared.bus import Bus
-from shared.messages import EpisodeSummary
+from shared.messages import EpisodeSummary, PolicyStatus
 from shared.policy_swap import sha256_of
-from shared.topics import EPISODE, POLICY
+from shared.topics import EPISODE, POLICY, POLICY_STATUS
 from tests.integration.conftest import free_port, settings_for, start_loop_services
 
 LOOP = ["plant", "mocap", "solver", "agent"]
@@ -86,6 +89,7 @@ def test_train_job_follows_its_progress_to_the_announced_policy(services, bus, b
     assert out[0] == f"job {record['job_id']}: writing to {record['out_dir']}"
     assert record["sha256"] == sha256_of(record["path"]) and Path(record["path"]).parent == Path(record["out_dir"])
     assert (record["algorithm"], record["rho"], record["seed"], record["steps"]) == ("ppo", 1.0, 0, 200)
+    assert record["agent"] == {"alive": False, "accepted": None, "active_policy": None, "reason": None}
     announcement = announced.recv(10)
     assert announcement is not None and (announcement.job_id, announcement.path) == (record["job_id"], record["path"])
 
@@ -95,6 +99,37 @@ def test_train_job_follows_its_progress_to_the_announced_policy(services, bus, b
     assert main(["train-job", "--connect", endpoint, "--steps", "200"]) == 2  # one job at a time (max_jobs 1)
     _one_error_line(capsys.readouterr().err, "the trainer answered with a busy error: 1 job(s) running: ")
     trainer.stop(60)  # cancels the long job
+
+
+def test_train_job_reports_what_a_running_agent_made_of_the_policy(services, bus_config, endpoint, tmp_path,
+                                                                     capsys):
+    pytest.importorskip("shared.rl.training")
+    services(run_trainer, settings_for(TrainerSettings, bus_config, out_dir=tmp_path / "jobs"), "trainer")
+    services(run_agent, settings_for(AgentSettings, bus_config), "agent")
+    args = ["train-job", "--connect", endpoint, "--algo", "ppo", "--steps", "200"]
+    assert main(args) == 0
+    out, _ = _out_lines(capsys)
+    path = out[1].split()[1]
+    assert out[1].startswith(f"policy {path} sha256 ")
+    assert out[2] == f"agent: switched to ppo:{Path(path).parent.name} from its next step"  # the job's name
+
+
+def test_train_job_names_an_agent_rejection_and_a_silent_agent(bus_config, tmp_path, caplog):
+    policy = str(tmp_path / "policy.zip")
+    with Bus(bus_config, "agent") as agent, Bus(bus_config, "trainer") as session:
+        statuses = session.fifo(POLICY_STATUS)
+        assert agent_verdict(session, statuses, policy, 5.0)["alive"] is False
+        agent.declare_alive()
+        session.wait_alive(["agent"], 10)
+        assert verdict_line(agent_verdict(session, statuses, policy, 0.2), 0.2) == \
+            "agent: no verdict within 0.2 s (--verdict-s)"
+        publisher = agent.publisher(POLICY_STATUS)
+        assert publisher.wait_for_subscribers(10)
+        publisher.put(PolicyStatus(path="other.zip", accepted=True, active_policy="other.zip"))
+        publisher.put(PolicyStatus(path=policy, accepted=False, active_policy="periodic", reason="no such file"))
+        verdict = agent_verdict(session, statuses, policy, 10.0)
+    assert verdict == {"alive": True, "accepted": False, "active_policy": "periodic", "reason": "no such file"}
+    assert verdict_line(verdict, 10.0) == "agent: rejected it (no such file); keeps periodic"
 
 
 def test_a_failing_training_job_ends_the_command_with_its_error(services, bus, bus_config, endpoint, tmp_path,
