@@ -1,4 +1,5 @@
-"""The bus adapter (with :mod:`shared.bus_query`, the only code in ``shared`` that imports zenoh).
+"""The bus adapter (with :mod:`shared.bus_query` and :mod:`shared.bus_session`, the only code in ``shared``
+that imports zenoh).
 
 A :class:`Bus` is one Zenoh session of one service, opened from :class:`BusConfig`, with typed
 helpers for the keys of :mod:`shared.topics`: publishers, subscriptions (latest-value or FIFO),
@@ -6,14 +7,13 @@ queryables and queriers, liveliness tokens for readiness. Zenoh callbacks only h
 :mod:`shared.channels` channel; decoding happens in the service's thread, where a payload that
 fails validation becomes a :class:`shared.codec.MessageError` that is logged and published on the
 service's ``<service>/error`` key, never an exception that stops the service. Queryables and
-queriers (:class:`Server`, :class:`Client`) live in :mod:`shared.bus_query`.
+queriers (:class:`Server`, :class:`Client`) live in :mod:`shared.bus_query`, the opening of a
+session in :mod:`shared.bus_session`.
 """
 
 from __future__ import annotations
 
 import logging
-import os
-import re
 import threading
 import time
 from collections.abc import Callable, Iterable
@@ -21,11 +21,11 @@ from typing import Generic, TypeVar
 
 import zenoh
 
-from shared.bus_config import RUNTIME_ENV, BusConfig, router_config
+from shared.bus_config import BusConfig, router_config
 from shared.bus_query import Client, Request, Server, reply_error, wait_matched, zenoh_encoding
+from shared.bus_session import BusError, open_session, plain, where, zenoh_config
 from shared.channels import Channel, FifoChannel, LatestChannel
 from shared.codec import MessageError, decode, encode
-from shared.errors import EtdeepcError
 from shared.messages import Message, ServiceError
 from shared.topics import DEFAULT_ARM, ERRORS, QueryTopic, Topic, alive_key, alive_pattern, service_of_alive_key
 
@@ -37,64 +37,8 @@ R = TypeVar("R", bound=Message)
 Raw = tuple[str, bytes, str, int]  # key, payload, encoding, receive time (ns since the epoch)
 
 
-class BusError(EtdeepcError):
-    """The session could not be opened (no router at the endpoints, unreadable Zenoh config).
-
-    Attributes:
-        reason: the message without the service's name in front.
-    """
-
-    def __init__(self, service: str, reason: str) -> None:
-        super().__init__(f"{service}: {reason}")
-        self.reason = reason
-
-
-_RUST_LOCATION = re.compile(r" at [^ ]+\.rs:\d+\.?")
-
-
-def _plain(exc: zenoh.ZError) -> str:
-    """Zenoh's message without the places in its Rust sources (`` at .../file.rs:123``)."""
-    return _RUST_LOCATION.sub("", str(exc))
-
-
-def zenoh_config(config: BusConfig) -> zenoh.Config:
-    """The Zenoh configuration of ``config`` (file first, then the typed options)."""
-    zconf = zenoh.Config.from_file(str(config.zenoh_config)) if config.zenoh_config else zenoh.Config()
-    for path, value in config.zenoh_entries().items():
-        zconf.insert_json5(path, value)
-    return zconf
-
-
-def _where(config: BusConfig) -> str:
-    """Which endpoints a session was opened with, in words (the file's, when the options left them to it)."""
-    option = "listen" if config.mode == "router" else "connect"
-    endpoints = config.listen if option == "listen" else config.connect
-    if config.zenoh_config is not None and option not in config.model_fields_set:
-        return f"with the {option} endpoints of {config.zenoh_config}"
-    return f"{'listening on' if option == 'listen' else 'connecting to'} {endpoints}"
-
-
 def _raw(sample: zenoh.Sample) -> Raw:
     return str(sample.key_expr), sample.payload.to_bytes(), str(sample.encoding), time.time_ns()
-
-
-_runtime_started = False  # Zenoh reads ZENOH_RUNTIME once, when the first session of the process starts
-
-
-def _open_session(zconf: zenoh.Config, runtime: str | None) -> zenoh.Session:
-    """Open a session; the first one of the process sizes Zenoh's thread pools with ``runtime``
-    (unless ZENOH_RUNTIME is set). The variable is removed again, so child processes size their own."""
-    global _runtime_started
-    if runtime is None or _runtime_started or RUNTIME_ENV in os.environ:
-        session = zenoh.open(zconf)
-    else:
-        os.environ[RUNTIME_ENV] = runtime
-        try:
-            session = zenoh.open(zconf)
-        finally:
-            del os.environ[RUNTIME_ENV]
-    _runtime_started = True
-    return session
 
 
 class Publisher(Generic[M]):
@@ -179,9 +123,9 @@ class Bus:
     def __init__(self, config: BusConfig, service: str) -> None:
         self.config, self.service, self.arm_id = config, service, config.arm_id
         try:
-            self.session = _open_session(zenoh_config(config), config.runtime_spec())
+            self.session = open_session(zenoh_config(config), config.runtime_spec())
         except zenoh.ZError as exc:
-            raise BusError(service, f"cannot open a {config.mode} session {_where(config)}: {_plain(exc)}") from None
+            raise BusError(service, f"cannot open a {config.mode} session {where(config)}: {plain(exc)}") from None
         self._error_key = ERRORS[service].key(self.arm_id)
         self._errors = Publisher(self.session, ERRORS[service], self._error_key, express=False, block=False)
         self._tokens: list[zenoh.LivelinessToken] = []

@@ -1,0 +1,69 @@
+"""Opening a Zenoh session from :class:`BusConfig`: the Zenoh configuration, the thread pools of the
+first session of a process, and an error that says where the session was to connect. Part of the
+bus adapter (:mod:`shared.bus`)."""
+
+from __future__ import annotations
+
+import os
+import re
+
+import zenoh
+
+from shared.bus_config import RUNTIME_ENV, BusConfig
+from shared.errors import EtdeepcError
+
+
+class BusError(EtdeepcError):
+    """The session could not be opened (no router at the endpoints, unreadable Zenoh config).
+
+    Attributes:
+        reason: the message without the service's name in front.
+    """
+
+    def __init__(self, service: str, reason: str) -> None:
+        super().__init__(f"{service}: {reason}")
+        self.reason = reason
+
+
+_RUST_LOCATION = re.compile(r" at [^ ]+\.rs:\d+\.?")
+
+
+def plain(exc: zenoh.ZError) -> str:
+    """Zenoh's message without the places in its Rust sources (`` at .../file.rs:123``)."""
+    return _RUST_LOCATION.sub("", str(exc))
+
+
+def zenoh_config(config: BusConfig) -> zenoh.Config:
+    """The Zenoh configuration of ``config`` (file first, then the typed options)."""
+    zconf = zenoh.Config.from_file(str(config.zenoh_config)) if config.zenoh_config else zenoh.Config()
+    for path, value in config.zenoh_entries().items():
+        zconf.insert_json5(path, value)
+    return zconf
+
+
+def where(config: BusConfig) -> str:
+    """Which endpoints a session was opened with, in words (the file's, when the options left them to it)."""
+    option = "listen" if config.mode == "router" else "connect"
+    endpoints = config.listen if option == "listen" else config.connect
+    if config.zenoh_config is not None and option not in config.model_fields_set:
+        return f"with the {option} endpoints of {config.zenoh_config}"
+    return f"{'listening on' if option == 'listen' else 'connecting to'} {endpoints}"
+
+
+_runtime_started = False  # Zenoh reads ZENOH_RUNTIME once, when the first session of the process starts
+
+
+def open_session(zconf: zenoh.Config, runtime: str | None) -> zenoh.Session:
+    """Open a session; the first one of the process sizes Zenoh's thread pools with ``runtime``
+    (unless ZENOH_RUNTIME is set). The variable is removed again, so child processes size their own."""
+    global _runtime_started
+    if runtime is None or _runtime_started or RUNTIME_ENV in os.environ:
+        session = zenoh.open(zconf)
+    else:
+        os.environ[RUNTIME_ENV] = runtime
+        try:
+            session = zenoh.open(zconf)
+        finally:
+            del os.environ[RUNTIME_ENV]
+    _runtime_started = True
+    return session
