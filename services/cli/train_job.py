@@ -6,13 +6,13 @@ when it ends, is announced on ``trainer/policy``, so running agents can switch t
 command prints the job id and output directory, then follows ``trainer/progress`` with a progress
 bar until the job ends and prints the announced policy file and its SHA-256 (``--no-wait``: only
 the job). Then, when an agent is alive, it waits up to ``--verdict-s`` for the agent's verdict on
-that file (``agent/policy``) and prints it: switched to from the agent's next step, or rejected
-with the reason and the policy the agent keeps.
+that file (``agent/policy``) and prints it: the agent uses the policy from its next step, or it
+rejected the file, for the reason given, and keeps its policy.
 
-Exit status: 0 with the announcement, whatever an agent made of it (the job succeeded; the verdict
-is printed, and a rejection logged as a warning); 2 when the trainer refuses the job (``busy``, or the field it
-blames named), the job ends with an error, or there is no router; 3 when nothing answers in time
-(no trainer alive within --wait-s, no reply or progress report within --timeout-s).
+Exit status: 0 with the announcement, whatever an agent made of it (the job succeeded; a rejection
+is logged as a warning); 2 when the trainer refuses the job (``busy``, or the field it blames
+named), the job ends with an error, or there is no router; 3 when nothing answers in time (no
+trainer alive within --wait-s, no reply or progress report within --timeout-s).
 """
 
 from __future__ import annotations
