@@ -23,7 +23,7 @@ import zenoh
 
 from shared.bus_config import BusConfig, router_config
 from shared.bus_query import Client, Request, Server, reply_error, wait_matched, zenoh_encoding
-from shared.bus_session import BusError, open_session, plain, where, zenoh_config
+from shared.bus_session import BusError, open_session, zenoh_config
 from shared.channels import Channel, FifoChannel, LatestChannel
 from shared.codec import MessageError, decode, encode
 from shared.messages import Message, ServiceError
@@ -122,10 +122,7 @@ class Bus:
 
     def __init__(self, config: BusConfig, service: str) -> None:
         self.config, self.service, self.arm_id = config, service, config.arm_id
-        try:
-            self.session = open_session(zenoh_config(config), config.runtime_spec())
-        except zenoh.ZError as exc:
-            raise BusError(service, f"cannot open a {config.mode} session {where(config)}: {plain(exc)}") from None
+        self.session = open_session(config, service)
         self._error_key = ERRORS[service].key(self.arm_id)
         self._errors = Publisher(self.session, ERRORS[service], self._error_key, express=False, block=False)
         self._tokens: list[zenoh.LivelinessToken] = []

@@ -28,7 +28,7 @@ class BusError(EtdeepcError):
 _RUST_LOCATION = re.compile(r" at [^ ]+\.rs:\d+\.?")
 
 
-def plain(exc: zenoh.ZError) -> str:
+def _plain(exc: zenoh.ZError) -> str:
     """Zenoh's message without the places in its Rust sources (`` at .../file.rs:123``)."""
     return _RUST_LOCATION.sub("", str(exc))
 
@@ -41,7 +41,7 @@ def zenoh_config(config: BusConfig) -> zenoh.Config:
     return zconf
 
 
-def where(config: BusConfig) -> str:
+def _where(config: BusConfig) -> str:
     """Which endpoints a session was opened with, in words (the file's, when the options left them to it)."""
     option = "listen" if config.mode == "router" else "connect"
     endpoints = config.listen if option == "listen" else config.connect
@@ -53,17 +53,25 @@ def where(config: BusConfig) -> str:
 _runtime_started = False  # Zenoh reads ZENOH_RUNTIME once, when the first session of the process starts
 
 
-def open_session(zconf: zenoh.Config, runtime: str | None) -> zenoh.Session:
-    """Open a session; the first one of the process sizes Zenoh's thread pools with ``runtime``
-    (unless ZENOH_RUNTIME is set). The variable is removed again, so child processes size their own."""
+def open_session(config: BusConfig, service: str) -> zenoh.Session:
+    """``service``'s session as ``config`` says; :class:`BusError` (where it was to connect, and
+    Zenoh's reason) when it cannot be opened.
+
+    The first session of the process sizes Zenoh's thread pools with ``config.runtime_spec()``
+    (unless ZENOH_RUNTIME is set); the variable is removed again, so child processes size their own.
+    """
     global _runtime_started
-    if runtime is None or _runtime_started or RUNTIME_ENV in os.environ:
-        session = zenoh.open(zconf)
-    else:
-        os.environ[RUNTIME_ENV] = runtime
-        try:
-            session = zenoh.open(zconf)
-        finally:
-            del os.environ[RUNTIME_ENV]
+    runtime = config.runtime_spec()
+    try:
+        if runtime is None or _runtime_started or RUNTIME_ENV in os.environ:
+            session = zenoh.open(zenoh_config(config))
+        else:
+            os.environ[RUNTIME_ENV] = runtime
+            try:
+                session = zenoh.open(zenoh_config(config))
+            finally:
+                del os.environ[RUNTIME_ENV]
+    except zenoh.ZError as exc:
+        raise BusError(service, f"cannot open a {config.mode} session {_where(config)}: {_plain(exc)}") from None
     _runtime_started = True
     return session
