@@ -20,6 +20,7 @@ DEFAULT_ARM = "arm0"
 ALL_KEYS = f"{ROOT}/**"
 ServiceName = Literal["router", "plant", "mocap", "solver", "agent", "recorder", "replay", "trainer"]
 SERVICES: tuple[ServiceName, ...] = get_args(ServiceName)
+CLI = "cli"  # the sessions of the commands that talk to a deployment: an error key, no liveliness token
 _ARM_ID = re.compile(r"^[A-Za-z0-9_-]+$")
 
 M = TypeVar("M", bound=m.Message)
@@ -75,7 +76,7 @@ EPISODE = Topic("agent/episode", m.EpisodeSummary)
 POLICY_STATUS = Topic("agent/policy", m.PolicyStatus)
 POLICY = Topic("trainer/policy", m.PolicyAnnouncement)
 PROGRESS = Topic("trainer/progress", m.TrainProgress)
-ERRORS: dict[str, Topic[m.ServiceError]] = {name: Topic(f"{name}/error", m.ServiceError) for name in SERVICES}
+ERRORS: dict[str, Topic[m.ServiceError]] = {name: Topic(f"{name}/error", m.ServiceError) for name in (*SERVICES, CLI)}
 
 RESET = QueryTopic("plant/reset", m.ResetRequest, m.ArmState)
 SOLVE = QueryTopic("solver/solve", m.SolveRequest, m.SolveReply)

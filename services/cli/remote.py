@@ -20,7 +20,7 @@ from shared.bus_config import DEFAULT_ENDPOINT, BusConfig
 from shared.codec import RemoteError
 from shared.errors import EtdeepcError
 from shared.messages import Message
-from shared.topics import DEFAULT_ARM, SERVICES, alive_key
+from shared.topics import CLI, DEFAULT_ARM, SERVICES, alive_key
 
 Q = TypeVar("Q", bound=Message)
 R = TypeVar("R", bound=Message)
@@ -51,7 +51,7 @@ def open_session(args: argparse.Namespace, connect_timeout_s: float) -> Bus:
     if getattr(args, "mode", None) is not None:
         fields["mode"] = args.mode
     try:
-        return Bus(BusConfig(**fields), "router")  # a session needs a service name; these declare no token
+        return Bus(BusConfig(**fields), CLI)
     except BusError as exc:
         raise EtdeepcError(f"{args.command}: {exc.reason}") from None
 

@@ -1,8 +1,9 @@
 """`etdeepc run` and `etdeepc train-job` against services on a real router: what they print, the
-errors they name and their exit statuses; and `etdeepc --version`."""
+errors they name and their exit statuses, and what their sessions reject; and `etdeepc --version`."""
 
 from __future__ import annotations
 
+import argparse
 import importlib.metadata
 import json
 import tomllib
@@ -13,13 +14,15 @@ import pytest
 from services.agent.service import AgentSettings
 from services.agent.service import run as run_agent
 from services.cli.main import main
+from services.cli.remote import open_session
 from services.cli.train_job import agent_verdict, verdict_line
 from services.trainer.service import TrainerSettings
 from services.trainer.service import run as run_trainer
 from shared.bus import Bus
-from shared.messages import EpisodeSummary, PolicyStatus
+from shared.codec import encoding_of
+from shared.messages import EpisodeSummary, PolicyStatus, TrainProgress
 from shared.policy_swap import sha256_of
-from shared.topics import EPISODE, POLICY, POLICY_STATUS
+from shared.topics import CLI, EPISODE, ERRORS, POLICY, POLICY_STATUS, PROGRESS, SERVICES
 from tests.integration.conftest import free_port, settings_for, start_loop_services
 
 LOOP = ["plant", "mocap", "solver", "agent"]
@@ -147,6 +150,21 @@ def test_a_failing_training_job_ends_the_command_with_its_error(services, bus, b
     out, err = _out_lines(capsys)
     job_id = out[0].split()[1].rstrip(":")
     _one_error_line(err, f"train-job: job {job_id} ended at step 0 of 200: SolverLostError: ", "no policy")
+
+
+def test_a_commands_session_reports_what_it_rejects_on_its_own_error_key(bus, endpoint):
+    args = argparse.Namespace(command="train-job", arm_id=bus.arm_id, zenoh_config=None, connect=[endpoint], mode=None)
+    errors = bus.fifo(ERRORS[CLI])
+    with open_session(args, 10) as session:
+        progress = session.fifo(PROGRESS)
+        garbage = bus.raw_publisher(bus.key(PROGRESS))
+        assert garbage.wait_for_subscribers(5)
+        garbage.put(b'{"steps_done": "many"}', encoding_of(TrainProgress))
+        assert progress.recv(0.5) is None and progress.invalid == 1
+    report = errors.recv(5)
+    assert report is not None and (report.service, report.key) == (CLI, bus.key(PROGRESS))
+    assert report.kind == "invalid_message"
+    assert CLI not in SERVICES  # a command's session declares no liveliness token
 
 
 def test_version_is_the_package_version(capsys):

@@ -40,7 +40,7 @@ def test_every_key_is_bound_to_exactly_one_message_model():
         assert model_for_key(topic.key("arm7")) is topic.model
         assert topic_for_key(topic.key()) is topic
     assert all(issubclass(q.request, m.Message) and issubclass(q.reply, m.Message) for q in QUERIES)
-    assert set(ERRORS) == set(SERVICES)
+    assert set(ERRORS) == {*SERVICES, "cli"}
 
 
 @pytest.mark.parametrize("key", ["softarm/arm0/plant/temperature", "other/arm0/mocap/tip", "softarm/arm 0/mocap/tip",
