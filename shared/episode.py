@@ -102,6 +102,8 @@ def twin_episode(controller: Controller, policy: TriggerPolicy, reference: np.nd
                  show_progress: bool = False, weight: float = REWARD_WEIGHT) -> EpisodeLog:
     """One closed-loop episode on the nominal twin with noise ``seed``; ``solve`` replaces the solver call,
     ``weight`` is W's (1/mm^2) in the reward."""
+    params = params or ArmParams()
+    controller.model.config.check_actuator_range(params.actuator.max_abs_steps)
     loop = controller.loop() if solve is None else EventTriggeredLoop(solve, controller.model.config)
-    return run_episode(SimArm(params or ArmParams(), seed=seed), loop, policy, reference, rho=rho, seed=seed,
+    return run_episode(SimArm(params, seed=seed), loop, policy, reference, rho=rho, seed=seed,
                        weight=weight, show_progress=show_progress)

@@ -6,6 +6,8 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
+from shared.errors import InputError
+
 
 class DeePCConfig(BaseModel):
     """Horizons, weights, constraints and the SVD truncation of the regularised SVD-DeePC QP."""
@@ -35,6 +37,13 @@ class DeePCConfig(BaseModel):
     def depth(self) -> int:
         """Hankel depth L = T_ini + N."""
         return self.t_ini + self.horizon
+
+    def check_actuator_range(self, max_abs_steps: float) -> None:
+        """Refuse input bounds that reach beyond +-``max_abs_steps``, the commands the plant accepts
+        (:class:`InputError` naming the bound): a plan out there would end the episode at its first step."""
+        for field, bound in (("u_min_steps", self.u_min_steps), ("u_max_steps", self.u_max_steps)):
+            if abs(bound) > max_abs_steps:
+                raise InputError(field, f"{bound:g} is beyond the actuator range +-{max_abs_steps:g} steps")
 
     @model_validator(mode="after")
     def _check(self) -> DeePCConfig:

@@ -85,6 +85,7 @@ class SoftArmTriggerEnv(gym.Env[np.ndarray, np.int64]):
         self.config = validated(EnvConfig, config or {})
         self.params = params or ArmParams()
         self.controller = controller or default_controller()
+        self.controller.model.config.check_actuator_range(self.params.actuator.max_abs_steps)
         self.loop = EventTriggeredLoop(solve or self.controller.solver.solve, self.controller.model.config)
         self.arm = SimArm(self.params, seed=0)
         norm = self.config.normalisation

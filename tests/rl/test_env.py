@@ -146,6 +146,13 @@ def test_bad_env_config_names_the_field(controller, config, field) -> None:
         SoftArmTriggerEnv(config, controller=controller)
 
 
+def test_an_arm_whose_actuator_cannot_reach_the_input_bounds_is_refused(controller) -> None:
+    params = ArmParams()
+    short = params.model_copy(update={"actuator": params.actuator.model_copy(update={"max_abs_steps": 1000})})
+    with pytest.raises(InputError, match="u_min_steps: -1200 is beyond the actuator range"):
+        SoftArmTriggerEnv(controller=controller, params=short)
+
+
 @pytest.mark.parametrize("action", [2, -1, "0", 0.4, None, np.array([0, 1]), 1.0])
 def test_actions_outside_the_action_space_are_refused(controller, action) -> None:
     env = SoftArmTriggerEnv(controller=controller)

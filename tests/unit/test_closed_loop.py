@@ -194,6 +194,17 @@ def test_twin_episode_uses_the_given_solve_call_and_arm_parameters(controller):
     assert all(y.tolist() == [0.0, 0.0, -93.0] for y in log.y_mm)  # noise-free straight pose
 
 
+def test_input_bounds_beyond_the_actuator_are_refused_before_the_episode(small_dataset, small_config):
+    wide = build_controller(small_dataset, small_config.model_copy(update={"u_max_steps": 5000.0}), "fast")
+    with pytest.raises(InputError, match=r"^u_max_steps: 5000 is beyond the actuator range \+-3200 steps"):
+        twin_episode(wide, PeriodicPolicy(), circle(ArmParams(), 5), seed=0, rho=0.5)
+    short = ArmParams().model_copy(update={"actuator": ArmParams().actuator.model_copy(update={"max_abs_steps": 1000})})
+    with pytest.raises(InputError) as info:  # the default bounds are +-1200
+        twin_episode(build_controller(small_dataset, small_config, "fast"), PeriodicPolicy(), circle(short, 5),
+                     seed=0, rho=0.5, params=short)
+    assert info.value.field == "u_min_steps"
+
+
 def test_threshold_tuning_reports_the_rmse_over_the_last_period(monkeypatch):
     def episode(controller, policy, reference, seed, rho):
         log = EpisodeLog(reference=reference)
