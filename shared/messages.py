@@ -95,7 +95,7 @@ class SolveReply(Message):
     request_id: int = Field(0, ge=0)
     u_steps: list[Vec3] = Field(description="planned inputs (N rows, unrounded), steps")
     y_mm: list[Vec3] = Field(description="predicted outputs (N rows), mm")
-    active_bounds: int = Field(ge=0)
+    active_bounds: int = Field(ge=0, description="bounds active at the optimum, counted as the backend counts them")
     backend: str
     iterations: int = Field(ge=0)
     solve_time_s: float = Field(ge=0, description="wall time of the solve inside the replica, s")

@@ -15,7 +15,10 @@ class Plan:
     Attributes:
         u_steps: (N, m) planned inputs u_t .. u_{t+N-1} in steps (unrounded).
         y_mm: (N, p) predicted outputs in mm.
-        active_bounds: number of input/output bounds active at the optimum.
+        active_bounds: input/output bounds active at the optimum, a diagnostic whose count is the
+            backend's: the fast solver counts the bounds with a nonzero multiplier, Clarabel the
+            bounds met within 1e-7 (scaled units), so a bound that holds with a zero multiplier
+            counts for Clarabel only.
         backend: name of the solver that produced it.
         iterations: active-set or interior-point iterations (0 for the explicit map).
         g: (r,) optimal reduced decision vector, when the caller asked for it.
