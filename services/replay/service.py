@@ -2,10 +2,12 @@
 
 Pacing follows the recorded receive times divided by ``speed`` (1 = real time, 10 = ten times
 faster, 0 = as fast as possible, never dropping). Payloads go out byte for byte with their
-recorded encoding. ``keys`` selects what to replay (e.g. only ``softarm/arm0/mocap/tip``);
-``wait_for`` names the services to wait for (liveliness) before the first message. A damaged
-recording is refused (services driven by it would act on damaged or missing messages); an
-unfinished one (recorder killed) is replayed as far as it goes.
+recorded encoding. ``keys`` selects what to replay (e.g. only ``softarm/arm0/mocap/tip``); by
+default every known key but ``trainer/policy``, whose announcements would switch a running
+agent's policy, so they go out only when ``keys`` names them. ``wait_for`` names the services
+to wait for (liveliness) before the first message. A damaged recording is refused (services
+driven by it would act on damaged or missing messages); an unfinished one (recorder killed) is
+replayed as far as it goes.
 """
 
 from __future__ import annotations
@@ -23,7 +25,7 @@ from shared.bus import open_bus
 from shared.codec import encoding_of
 from shared.errors import EtdeepcError
 from shared.recording_read import RecordedMessage, read_recording
-from shared.topics import ServiceName, UnknownKeyError, key_matches, model_for_key
+from shared.topics import POLICY, ServiceName, UnknownKeyError, key_matches, model_for_key, topic_for_key
 
 log = logging.getLogger(__name__)
 
@@ -35,25 +37,30 @@ class ReplaySettings(ServiceSettings):
 
     file: Path = Field(description="MCAP recording to replay")
     speed: float = Field(1.0, ge=0, description="1 = real time, >1 faster, 0 = as fast as possible")
-    keys: list[str] = Field([], description="key expressions to replay (default: every known key)")
+    keys: list[str] = Field([], description="key expressions to replay (default: every known key but trainer/policy)")
     wait_for: list[ServiceName] = Field([], description="services whose liveliness tokens must be present first")
     peer_timeout_s: float = Field(60.0, gt=0, description="how long to wait for `wait_for`, s")
 
 
-def selected(messages: list[RecordedMessage], patterns: list[str]) -> tuple[list[RecordedMessage], set[str]]:
-    """The messages to replay (known keys matching ``patterns``) and the unknown keys skipped."""
+def selected(messages: list[RecordedMessage], patterns: list[str]) -> tuple[list[RecordedMessage], set[str], int]:
+    """The messages to replay, the unknown keys skipped and how many policy announcements were held
+    back: the messages on known keys matching ``patterns``, or with none, on every known key but
+    :data:`POLICY`'s."""
     unknown: set[str] = set()
-    keep = []
+    keep, held = [], 0
     for message in messages:
         if patterns and not any(key_matches(p, message.key) for p in patterns):
             continue
         try:
-            model_for_key(message.key)
+            topic = topic_for_key(message.key)
         except UnknownKeyError:
             unknown.add(message.key)
             continue
-        keep.append(message)
-    return keep, unknown
+        if not patterns and topic is POLICY:
+            held += 1
+        else:
+            keep.append(message)
+    return keep, unknown, held
 
 
 def run(settings: ReplaySettings, stop: threading.Event) -> int:
@@ -63,10 +70,14 @@ def run(settings: ReplaySettings, stop: threading.Event) -> int:
         more = f" (and {len(recording.damage) - 1} more damaged places)" if len(recording.damage) > 1 else ""
         raise EtdeepcError(f"{settings.file}: damaged MCAP data at {recording.damage[0]}{more}; not replayed "
                            "(`etdeepc mcap summary` says what is readable)")
-    messages, unknown = selected(recording.messages, settings.keys)
+    messages, unknown, held = selected(recording.messages, settings.keys)
     if not messages:
+        wanted = f"matches {settings.keys}" if settings.keys else f"is not {POLICY.path}"
         raise EtdeepcError(f"{settings.file}: none of its {len(recording.messages)} messages is on a key that "
-                           f"matches {settings.keys} and has a model")
+                           f"{wanted} and has a model")
+    if held:
+        log.info("%d policy announcement(s) not replayed: they would switch a running agent's policy "
+                 "(--keys 'softarm/*/%s' replays them)", held, POLICY.path)
     for key in sorted(unknown):
         log.warning("%s: no model is bound to this key; its messages are not replayed", key)
     if not recording.finished:

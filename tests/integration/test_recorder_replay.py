@@ -15,14 +15,14 @@ import pytest
 
 from services.recorder.service import RecorderSettings
 from services.recorder.service import run as run_recorder
-from services.replay.service import ReplaySettings
+from services.replay.service import ReplaySettings, selected
 from services.replay.service import run as run_replay
 from shared.bus import Bus
 from shared.errors import EtdeepcError
 from shared.messages import EpisodeRequest, StatusRequest, TipPose
 from shared.recorded_episode import rebuild_episode
 from shared.recording import summarize
-from shared.recording_read import read_recording
+from shared.recording_read import RecordedMessage, read_recording
 from shared.topics import DECISION, EPISODE, RECORDER_STATUS, RUN, STATE, TIP
 from tests.integration.conftest import settings_for, start_loop_services
 
@@ -215,6 +215,18 @@ def test_replay_refuses_what_it_cannot_replay(recorded_episode, tmp_path):
     text.write_text("not a recording")
     with pytest.raises(EtdeepcError, match="not an MCAP file"):
         run_replay(ReplaySettings(file=text), threading.Event())
+
+
+def test_replay_holds_back_policy_announcements_unless_its_keys_name_them():
+    def on(path: str) -> RecordedMessage:
+        return RecordedMessage(f"softarm/arm0/{path}", 0, 0, b"{}", None, None)
+
+    recording = [on("mocap/tip"), on("trainer/policy"), on("plant/temperature")]
+    keep, unknown, held = selected(recording, [])
+    assert [m.key for m in keep] == ["softarm/arm0/mocap/tip"] and held == 1  # it would switch a running agent
+    assert unknown == {"softarm/arm0/plant/temperature"}
+    keep, _, held = selected(recording, ["softarm/*/trainer/**"])
+    assert [m.key for m in keep] == ["softarm/arm0/trainer/policy"] and held == 0
 
 
 def test_a_recording_that_starts_mid_episode_is_named_not_plotted(recorded_episode, tmp_path):
