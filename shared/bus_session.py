@@ -33,6 +33,16 @@ def _plain(exc: zenoh.ZError) -> str:
     return _RUST_LOCATION.sub("", str(exc))
 
 
+def checked_key_expr(expr: str) -> str:
+    """``expr`` if Zenoh takes it as a key expression in canonical form; a ValueError in Zenoh's
+    words otherwise (for a settings validator)."""
+    try:
+        zenoh.KeyExpr(expr)
+    except zenoh.ZError as exc:
+        raise ValueError(_plain(exc)) from None
+    return expr
+
+
 def zenoh_config(config: BusConfig) -> zenoh.Config:
     """The Zenoh configuration of ``config`` (file first, then the typed options)."""
     zconf = zenoh.Config.from_file(str(config.zenoh_config)) if config.zenoh_config else zenoh.Config()

@@ -16,10 +16,14 @@ from pydantic import BaseModel, ConfigDict, Field
 Vec3 = tuple[float, float, float]
 Reason = Literal["skip", "policy", "empty", "horizon", "failed"]
 MAX_EPISODE_STEPS = 100_000  # longest episode (7 h at 4 Hz): its reference and its log are held in memory
+MAX_TRAIN_STEPS = 10_000_000  # longest training run: 200 times the paper's, about 1.5 h of PPO on two cores
 # The largest price of a solve that rho may take anywhere (training, evaluation, the agent). It is
 # far above any step's tracking cost (at most ~1.3e5: 3.33 x (200 mm)^2 across the workspace), so
 # no useful rho is refused, and it keeps returns and rewards finite, also in torch's float32.
 MAX_RHO = 1e6
+# The longest timeout, deadline or wait any setting or message may give, s (11.6 days): beyond
+# about 9e9 s Python's waits overflow, and beyond about 2e19 s Zenoh's do.
+MAX_WAIT_S = 1e6
 
 
 def now_ns() -> int:
@@ -84,7 +88,7 @@ class SolveRequest(Message):
     u_ini_steps: list[Vec3] = Field(description="past inputs u_{t-T_ini}..u_{t-1} (T_ini rows), steps")
     y_ini_mm: list[Vec3] = Field(description="past outputs y_{t-T_ini}..y_{t-1} (T_ini rows), mm")
     ref_mm: list[Vec3] = Field(description="reference r_t..r_{t+N-1} (N rows), mm")
-    deadline_s: float | None = Field(None, gt=0,
+    deadline_s: float | None = Field(None, gt=0, le=MAX_WAIT_S,
                                      description="how long the caller waits for the reply, s; a replica drops a "
                                      "request that has waited that long in its queue")
 
@@ -188,7 +192,7 @@ class TrainRequest(Message):
     algorithm: str = Field("ppo", description="dqn | a2c | ppo")
     rho: float = Field(0.5, ge=0, le=MAX_RHO)
     seed: int = Field(0, ge=0)
-    steps: int = Field(50_000, ge=1, description="environment steps")
+    steps: int = Field(50_000, ge=1, le=MAX_TRAIN_STEPS, description="environment steps")
     remote_solver: bool = Field(False, description="solve DeePC through the solver service")
 
 

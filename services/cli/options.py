@@ -14,7 +14,7 @@ from shared.controller import Controller, build_controller, load_dataset
 from shared.deepc.config import DeePCConfig
 from shared.deepc.solvers import BACKENDS
 from shared.errors import InputError
-from shared.messages import MAX_RHO
+from shared.messages import MAX_RHO, MAX_WAIT_S
 
 MAX_SEEDS = 10_000
 PLOT_SUFFIXES = (".png", ".pdf", ".svg")
@@ -60,18 +60,18 @@ def positive_int(text: str) -> int:
 
 
 def positive_float(text: str) -> float:
-    """argparse type of a rate, duration or timeout: a finite number > 0."""
+    """argparse type of a rate, duration or timeout: a number in (0, MAX_WAIT_S]."""
     value = float(text)
-    if not (math.isfinite(value) and value > 0):
-        raise argparse.ArgumentTypeError(f"must be a finite number > 0, got {text}")
+    if not (math.isfinite(value) and 0 < value <= MAX_WAIT_S):
+        raise argparse.ArgumentTypeError(f"must be a number > 0 and <= {MAX_WAIT_S:g}, got {text}")
     return value
 
 
 def non_negative_float(text: str) -> float:
-    """argparse type of a wait that may be none: a finite number >= 0."""
+    """argparse type of a wait that may be none: a number in [0, MAX_WAIT_S]."""
     value = float(text)
-    if not (math.isfinite(value) and value >= 0):
-        raise argparse.ArgumentTypeError(f"must be a finite number >= 0, got {text}")
+    if not (math.isfinite(value) and 0 <= value <= MAX_WAIT_S):
+        raise argparse.ArgumentTypeError(f"must be a number >= 0 and <= {MAX_WAIT_S:g}, got {text}")
     return value
 
 

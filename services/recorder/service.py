@@ -19,15 +19,16 @@ import time
 from datetime import UTC, datetime
 from pathlib import Path
 
-from pydantic import Field
+from pydantic import Field, field_validator
 from pydantic_settings import SettingsConfigDict
 
 from services.shell import ServiceSettings, declare_ready, make_dir, serve_in_thread
 from shared.bus import Bus, Raw, Request, open_bus
+from shared.bus_session import checked_key_expr
 from shared.channels import FifoChannel
 from shared.codec import MessageError, decode
 from shared.errors import InputError
-from shared.messages import RecorderStatus, StatusRequest
+from shared.messages import MAX_WAIT_S, RecorderStatus, StatusRequest
 from shared.provenance import git_revision, versions
 from shared.recording import RecordingWriter
 from shared.topics import ALL_KEYS, RECORDER_STATUS, UnknownKeyError, model_for_key
@@ -49,7 +50,13 @@ class RecorderSettings(ServiceSettings):
                       description="MCAP file to write, a new one (default runs/recording-<UTC time>.mcap)")
     key_expr: str = Field(ALL_KEYS, description="what to record (a Zenoh key expression)")
     chunk_size_bytes: int = Field(32 * 1024, ge=1024, description="MCAP chunk size, bytes")
-    flush_interval_s: float = Field(0.5, gt=0, description="longest time a message waits before reaching the file, s")
+    flush_interval_s: float = Field(0.5, gt=0, le=MAX_WAIT_S,
+                                    description="longest time a message waits before reaching the file, s")
+
+    @field_validator("key_expr")
+    @classmethod
+    def _key_expr(cls, value: str) -> str:
+        return checked_key_expr(value)
 
 
 class Recorder:
@@ -99,9 +106,9 @@ def run(settings: RecorderSettings, stop: threading.Event) -> int:
         raise InputError("out", f"{settings.out} exists; the recorder does not overwrite a recording")
     make_dir(settings.out.parent, "out")
     with open_bus(settings, "recorder") as bus:
-        recorder = Recorder(settings, bus)
         inbox: FifoChannel[Raw] = FifoChannel()
-        subscriber = bus.subscribe_raw(settings.key_expr, inbox)
+        subscriber = bus.subscribe_raw(settings.key_expr, inbox)  # before the file: no stub if it fails
+        recorder = Recorder(settings, bus)
         status_thread = serve_in_thread(bus.serve(RECORDER_STATUS), recorder.status, stop)
         declare_ready(bus, settings)
         log.info("recording %s to %s", settings.key_expr, settings.out)

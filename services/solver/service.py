@@ -16,7 +16,7 @@ import threading
 from pathlib import Path
 from typing import Literal
 
-from pydantic import Field
+from pydantic import Field, field_validator
 from pydantic_settings import SettingsConfigDict
 
 from services.shell import SingleWorkerSettings, answer_requests, declare_ready
@@ -34,9 +34,16 @@ class SolverSettings(SingleWorkerSettings):
 
     dataset: Path | None = Field(None, description="data set (.npz from `etdeepc collect`); default: collect now")
     data_seed: int = Field(0, ge=0, description="noise seed when the data set is collected here")
-    rank: int | Literal["full"] = Field("full", description="SVD truncation r, or 'full' for the numerical rank")
+    rank: int | Literal["full"] = Field("full", description="SVD truncation r >= 1, or 'full' for the numerical rank")
     backend: Literal["fast", "clarabel"] = Field("fast", description="QP backend")
     replica: str = Field(f"{socket.gethostname()}-{os.getpid()}", description="name of this replica in replies")
+
+    @field_validator("rank")
+    @classmethod
+    def _rank(cls, value: int | str) -> int | str:
+        if value != "full" and value < 1:
+            raise ValueError(f"must be an integer >= 1 or 'full', got {value}")
+        return value
 
 
 def run(settings: SolverSettings, stop: threading.Event) -> int:

@@ -29,7 +29,7 @@ from stable_baselines3.common.callbacks import CallbackList
 
 from shared.controller import Controller
 from shared.errors import InputError
-from shared.messages import MAX_RHO
+from shared.messages import MAX_RHO, MAX_TRAIN_STEPS
 from shared.provenance import provenance
 from shared.rl.agents import Algo, hyperparameters, make_model
 from shared.rl.callbacks import CurveRecorder, PhaseTimer, ProgressReporter, TimedEnv, Timings
@@ -51,7 +51,8 @@ class TrainConfig(BaseModel):
     algo: Algo = Field(description="dqn | a2c | ppo")
     rho: float = Field(gt=0, le=MAX_RHO, description="price of one solve in the reward")
     seed: int = Field(0, ge=0, description="seed of the networks, exploration, references and noise")
-    steps: int = Field(50_000, ge=1, description="environment steps (250 episodes of 200 by default); PPO and "
+    steps: int = Field(50_000, ge=1, le=MAX_TRAIN_STEPS,
+                       description="environment steps (250 episodes of 200 by default); PPO and "
                        "A2C train whole n_steps rollouts, so they round up (config.json: steps_run)")
     episode_steps: int = Field(200, ge=2, description="steps per episode")
     reference: ReferenceConfig = ReferenceConfig()

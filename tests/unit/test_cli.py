@@ -77,8 +77,11 @@ def test_bad_input_gives_one_clear_line(capsys, dataset_file, args, needle):
     (["tune-threshold", "--target-rate", "nan"], "target_rate: must lie in (0, 1]"),
     (["collect", "--state-dim", "5000"], "state_dim: L + n = 5045 exceeds the 1200 samples"),
     (["bench", "episode", "--repeats", "0"], "--repeats: must be >= 1"),
-    (["alive", "solver", "--timeout-s", "inf"], "--timeout-s: must be a finite number > 0"),
-    (["alive", "solver", "--timeout-s", "-1"], "--timeout-s: must be a finite number > 0"),
+    (["alive", "solver", "--timeout-s", "inf"], "--timeout-s: must be a number > 0 and <= 1e+06"),
+    (["alive", "solver", "--timeout-s", "-1"], "--timeout-s: must be a number > 0 and <= 1e+06"),
+    (["run", "--timeout-s", "1e20"], "--timeout-s: must be a number > 0 and <= 1e+06"),  # waits would overflow
+    (["train-job", "--verdict-s", "1e7"], "--verdict-s: must be a number >= 0 and <= 1e+06"),
+    (["train", "--algo", "ppo", "--rho", "1", "--steps", "20000000"], "steps: Input should be less than or equal"),
     (["compare", "--seeds", "0,1,0"], "seeds: seed(s) 0 given twice"),
     (["sweep", "--algos", "ppo,ppo"], "algos: 'ppo,ppo' names a value twice"),
     (["sweep", "--rhos", "1,1.0"], "rhos: '1,1.0' names a value twice"),
@@ -91,7 +94,7 @@ def test_bad_input_gives_one_clear_line(capsys, dataset_file, args, needle):
     (["up", "--plot", "x.txt"], "plot: x.txt: the file name must end in"),
     (["up", "--policy", "foo"], "policy: 'foo' is neither"),
     (["up", "--reference", "file:no-such.csv"], "reference: no-such.csv: cannot read"),
-    (["up", "--rate-hz", "0"], "--rate-hz: must be a finite number > 0"),
+    (["up", "--rate-hz", "0"], "--rate-hz: must be a number > 0 and <= 1e+06"),
     (["up", "--rho", "1e308"], "rho: must be a number in [0, 1e+06]"),  # before any service starts
     (["up", "--seed", "-1"], "--seed: must be >= 0"),
     (["up", "--dataset", "pyproject.toml", "--data-seed", "5"], "data_seed: pyproject.toml was collected"),

@@ -1,4 +1,4 @@
-"""Every settings model refuses NaN and infinity, naming the field."""
+"""Every settings model refuses NaN and infinity, and the values a service could not run with, naming the field."""
 
 from __future__ import annotations
 
@@ -10,12 +10,15 @@ from pydantic_settings import SettingsError
 
 from services.agent.service import AgentSettings
 from services.plant.service import PlantSettings
+from services.recorder.service import RecorderSettings
 from services.shell import main
 from services.solver.service import SolverSettings
+from services.trainer.service import TrainerSettings
 from shared.arm.effects import NonIdealEffects
 from shared.arm.params import ArmParams, TendonModel
 from shared.deepc.config import DeePCConfig
 from shared.errors import InputError
+from shared.messages import MAX_TRAIN_STEPS, TrainRequest
 from shared.rl.agents import hyperparameters
 from shared.rl.config import EnvConfig, validated
 from shared.rl.sweep import SweepConfig
@@ -61,6 +64,29 @@ def test_service_seeds_refuse_negative_values_at_start(settings, option, field, 
     assert main(settings, lambda _settings, _stop: 0, [option, "-1"]) == 2
     err = capsys.readouterr().err
     assert "invalid settings" in err and field in err
+
+
+@pytest.mark.parametrize("settings, argv, field", [
+    (SolverSettings, ["--rank", "0"], "rank"),
+    (AgentSettings, ["--pose-timeout-s", "1e20"], "pose_timeout_s"),  # Zenoh's and Python's waits overflow
+    (AgentSettings, ["--solve-deadline-s", "2e6"], "solve_deadline_s"),
+    (TrainerSettings, ["--solve-deadline-s", "1e20"], "solve_deadline_s"),
+    (RecorderSettings, ["--key-expr", "softarm//tip"], "key_expr"),
+    (RecorderSettings, ["--key-expr", "softarm/**/**"], "key_expr"),
+])
+def test_settings_a_service_could_not_run_with_are_refused_at_start(settings, argv, field, capsys) -> None:
+    assert main(settings, lambda _settings, _stop: 0, argv) == 2
+    err = capsys.readouterr().err
+    assert err.startswith(f"invalid settings: {field}: ") and len(err.strip().splitlines()) == 1, err
+    assert "Traceback" not in err and ".rs:" not in err  # Zenoh's words without its source locations
+
+
+def test_a_training_job_is_at_most_ten_million_steps() -> None:
+    assert TrainRequest(steps=MAX_TRAIN_STEPS).steps == TrainConfig(algo="ppo", rho=1, steps=MAX_TRAIN_STEPS).steps
+    with pytest.raises(ValidationError, match="steps"):
+        TrainRequest(steps=MAX_TRAIN_STEPS + 1)
+    with pytest.raises(ValidationError, match="steps"):
+        TrainConfig(algo="ppo", rho=1, steps=MAX_TRAIN_STEPS + 1)
 
 
 def test_agent_refuses_a_settle_time_beyond_the_wall_clock_period_at_start(capsys) -> None:
