@@ -124,7 +124,7 @@ class Agent:
                         episode, self.solver.key)
         if s.freeze_heap:
             settle_heap()  # what the last episode and a newly loaded policy left, before the first step
-        log.info("episode %d: %s on %s, %d steps, seed %s", episode, self.policy.name, plan.reference,
+        log.info("episode %d: %s on %s, %d steps, seed %s", episode, self.policy.next_name, plan.reference,
                  plan.steps, plan.seed)
         summary, _ = run_remote_episode(self.ports, self.policy, plan, episode, self.config, self.stop, reference)
         self.summaries.put(summary)

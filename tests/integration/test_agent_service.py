@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import logging
 import threading
 import time
 
@@ -31,9 +32,12 @@ def loop_without_solver(services, bus: Bus, bus_config):
     return bus.client(RUN, 60)
 
 
-def test_without_a_solver_the_agent_holds_and_says_why(loop_without_solver, bus: Bus):
+def test_without_a_solver_the_agent_holds_and_says_why(loop_without_solver, bus: Bus, caplog):
     decisions = bus.fifo(DECISION)
-    summary = loop_without_solver.call(EpisodeRequest(steps=6))
+    with caplog.at_level(logging.WARNING, logger="shared.agent_episode"):
+        summary = loop_without_solver.call(EpisodeRequest(steps=6))
+    failures = [r.getMessage() for r in caplog.records if "failed" in r.getMessage()]
+    assert len(failures) == 1 and "the solve of step 0 failed (" in failures[0], failures  # the rest are counted
     assert (summary.steps, summary.solve_failures, summary.trigger_rate) == (6, 6, 1.0)
     got = [decisions.recv(5) for _ in range(6)]
     assert all(d.solve and d.solve_error and "no queryable" in d.solve_error for d in got)
@@ -247,7 +251,8 @@ def test_a_stop_request_ends_a_running_episode_at_the_next_step(services, bus: B
     assert outcome["error"].reply.kind == "cancelled" and "the agent is stopping" in outcome["error"].reply.message
 
 
-def test_an_accepted_policy_is_named_as_the_one_in_use_and_runs_the_next_episode(loop_without_solver, bus: Bus):
+def test_an_accepted_policy_is_named_as_the_one_in_use_and_runs_the_next_episode(loop_without_solver, bus: Bus,
+                                                                                    caplog):
     from pathlib import Path
 
     from shared.policy_swap import sha256_of
@@ -261,7 +266,9 @@ def test_an_accepted_policy_is_named_as_the_one_in_use_and_runs_the_next_episode
     verdict = statuses.recv(30)
     assert verdict.accepted and verdict.reason is None
     assert verdict.active_policy == "ppo:ppo_rho1_seed0"  # in use from the next step on
-    assert loop_without_solver.call(EpisodeRequest(steps=2)).policy == "ppo:ppo_rho1_seed0"
+    with caplog.at_level(logging.INFO, logger="services.agent.service"):
+        assert loop_without_solver.call(EpisodeRequest(steps=2)).policy == "ppo:ppo_rho1_seed0"
+    assert any(": ppo:ppo_rho1_seed0 on circle, 2 steps" in r.getMessage() for r in caplog.records)  # its log line
 
 
 def test_a_malformed_solver_reply_keeps_the_buffer(services, bus: Bus, bus_config, controller):
