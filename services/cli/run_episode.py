@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import time
 
 from services.cli.evaluate import REPORTED
 from services.cli.options import emit_json, key_values, positive_float, positive_int, seed_arg
@@ -56,9 +57,14 @@ def cmd_run(args: argparse.Namespace) -> int:
             wait_for_service(bus, client, "agent", args.wait_s, args.require)
         except TimeoutError as exc:
             return timed_out(args.command, exc)
+        started = time.monotonic()
         try:
             summary = call(client, request)
-        except TimeoutError as exc:  # the agent may still be running it: its summary goes out on agent/episode
+        except TimeoutError as exc:
+            if (waited_s := time.monotonic() - started) < args.timeout_s:  # the query ended before its deadline
+                return timed_out(args.command, TimeoutError(f"{exc} after {waited_s:.1f} s, before --timeout-s: "
+                                                            "the agent or the router went away"))
+            # the agent may still be running it: its summary goes out on agent/episode
             return timed_out(args.command, TimeoutError(f"{exc} (an episode longer than --timeout-s goes on; "
                                                         "its summary goes out on agent/episode)"))
         except KeyboardInterrupt:

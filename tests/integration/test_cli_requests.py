@@ -6,6 +6,7 @@ from __future__ import annotations
 import argparse
 import importlib.metadata
 import json
+import threading
 import tomllib
 from pathlib import Path
 
@@ -22,7 +23,7 @@ from shared.bus import Bus
 from shared.codec import encoding_of
 from shared.messages import EpisodeSummary, PolicyStatus, TrainProgress
 from shared.policy_swap import sha256_of
-from shared.topics import CLI, EPISODE, ERRORS, POLICY, POLICY_STATUS, PROGRESS, SERVICES
+from shared.topics import CLI, EPISODE, ERRORS, POLICY, POLICY_STATUS, PROGRESS, RUN, SERVICES
 from tests.integration.conftest import free_port, settings_for, start_loop_services
 
 LOOP = ["plant", "mocap", "solver", "agent"]
@@ -76,6 +77,16 @@ def test_run_without_an_agent_or_a_router_says_so(endpoint, capsys):
     nowhere = f"tcp/127.0.0.1:{free_port()}"
     assert main(["run", "--connect", nowhere, "--wait-s", "0.5"]) == 2
     _one_error_line(capsys.readouterr().err, "run: cannot open a client session connecting to", nowhere)
+
+
+def test_run_names_an_agent_that_went_away_mid_episode(bus_config, endpoint, capsys):
+    agent = Bus(bus_config, "agent")
+    agent.serve(RUN)  # takes the request and never answers
+    agent.declare_alive()
+    threading.Timer(1.0, agent.close).start()
+    assert main(["run", "--connect", endpoint, "--require", "", "--timeout-s", "60"]) == 3
+    _one_error_line(capsys.readouterr().err, "agent/run: no queryable answered after ",
+                    "before --timeout-s: the agent or the router went away")
 
 
 def test_train_job_follows_its_progress_to_the_announced_policy(services, bus, bus_config, endpoint, tmp_path,
