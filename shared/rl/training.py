@@ -8,6 +8,11 @@
 * ``config.json``: the full configuration, resolved hyperparameters, seed, versions, git revision,
   the selected checkpoint and the wall time.
 
+A run stopped before its end (Ctrl-C, a cancelled job, an error) writes no ``config.json``; it
+leaves ``interrupted.json`` (the configuration, the steps done, why it stopped, provenance), its
+weights at that step as ``interrupted.zip`` and the best validation checkpoint so far as
+``best_so_far.zip``, both loadable by ``etdeepc evaluate --policy``, beside ``curve.csv``.
+
 Checkpoint selection (``selection="validation"``) evaluates the greedy policy every
 ``validate_every`` episodes on :func:`shared.rl.curriculum.validation_references` (never the test
 circle) and keeps the best mean score; ``"last"`` keeps the final weights.
@@ -119,6 +124,34 @@ class _Validator:
         return row
 
 
+INTERRUPTED = "interrupted.json"
+
+
+def _keep_interrupted(model, meta: dict, validator: _Validator, config: TrainConfig, out_dir: Path,
+                      exc: BaseException, wall_s: float) -> None:
+    """Write what a run stopped at ``model.num_timesteps`` leaves (module docstring); a failure to
+    write it is logged, so that the exception that stopped the run is the one raised."""
+    try:
+        steps = model.num_timesteps
+        files = {"weights": "interrupted.zip", "curve": "curve.csv"}
+        save_policy(model, out_dir / files["weights"], meta | {"checkpoint": "interrupted", "timesteps": steps})
+        if validator.best is not None and validator.best_path.is_file():
+            best = type(model).load(validator.best_path, device="cpu")
+            files["best_so_far"] = "best_so_far.zip"
+            save_policy(best, out_dir / files["best_so_far"], meta | {"checkpoint": "validation", **validator.best})
+            validator.best_path.unlink()
+        record = {"config": config.model_dump(mode="json"), "steps_run": steps, "wall_s": wall_s,
+                  "stopped_by": f"{type(exc).__name__}: {exc}", "best_so_far": validator.best, "files": files,
+                  "provenance": provenance(seed=config.seed)}
+        part = out_dir / f"{INTERRUPTED}.part"
+        part.write_text(json.dumps(record, indent=2, default=str) + "\n")
+        part.replace(out_dir / INTERRUPTED)
+        log.warning("%s rho=%g seed=%d stopped at step %d of %d: its weights and best checkpoint so far are in %s",
+                    config.algo, config.rho, config.seed, steps, config.steps, out_dir)
+    except Exception:
+        log.exception("could not keep the interrupted run's files in %s", out_dir)
+
+
 def run_training(config: TrainConfig, out_dir: Path, on_progress: Callable[[int, int], None] | None = None,
                  solve: SolveFn | None = None, *, timings: Timings | None = None,
                  controller: Controller | None = None) -> Path:
@@ -153,8 +186,13 @@ def run_training(config: TrainConfig, out_dir: Path, on_progress: Callable[[int,
     callbacks = [curve, PhaseTimer(timings)]
     if on_progress is not None:
         callbacks.append(ProgressReporter(on_progress, config.steps))
+    (out_dir / INTERRUPTED).unlink(missing_ok=True)  # of an earlier run into this directory
     start = time.perf_counter()
-    model.learn(total_timesteps=config.steps, callback=CallbackList(callbacks))
+    try:
+        model.learn(total_timesteps=config.steps, callback=CallbackList(callbacks))
+    except BaseException as exc:
+        _keep_interrupted(model, meta, validator, config, out_dir, exc, time.perf_counter() - start)
+        raise
     before = timings.validation_s
     final_check = validator.check(curve.episodes, model.num_timesteps) if config.selection == "validation" else None
     timings.final_validation_s = timings.validation_s - before

@@ -80,6 +80,29 @@ def test_run_training_writes_policy_curve_and_provenance(tmp_path) -> None:
     assert meta["episode"] == record["selected"]["episode"]
 
 
+def test_an_interrupted_run_keeps_its_weights_and_best_checkpoint_and_says_where_it_stopped(tmp_path) -> None:
+    class StopError(Exception):
+        pass
+
+    def stop_at_300(done: int, _total: int) -> None:
+        if done >= 300:
+            raise StopError("asked to stop")
+
+    config = TrainConfig(algo="ppo", rho=1.0, seed=0, steps=1000, validate_every=1)
+    with pytest.raises(StopError):
+        run_training(config, tmp_path, on_progress=stop_at_300)
+    record = json.loads((tmp_path / "interrupted.json").read_text())
+    assert record["stopped_by"] == "StopError: asked to stop" and record["steps_run"] == 300
+    assert record["config"]["steps"] == 1000 and record["provenance"]["git_revision"]
+    assert record["best_so_far"]["episode"] == 1  # the one validation before the stop
+    assert record["files"] == {"weights": "interrupted.zip", "curve": "curve.csv", "best_so_far": "best_so_far.zip"}
+    assert load_policy(tmp_path / "interrupted.zip").name.startswith("ppo:")
+    assert load_policy(tmp_path / "best_so_far.zip").name.startswith("ppo:")
+    assert not (tmp_path / "config.json").exists() and not (tmp_path / "best.part.zip").exists()
+    run_training(config.model_copy(update={"steps": 200}), tmp_path)  # a finished run into the same directory
+    assert (tmp_path / "config.json").is_file() and not (tmp_path / "interrupted.json").exists()
+
+
 def test_validation_ties_go_to_the_later_checkpoint() -> None:
     assert replaces_best(-5.0, None) == (True, 1)
     best = {"val_score": -5.0, "ties": 1}
