@@ -65,8 +65,11 @@ class Recorder:
     def __init__(self, settings: RecorderSettings, bus: Bus) -> None:
         made_by = {"command": " ".join(["python -m services.recorder", *sys.argv[1:]]),
                    "git_revision": git_revision(), "versions": json.dumps(versions())}
-        self.writer = RecordingWriter(settings.out, settings.chunk_size_bytes,
-                                      {"arm_id": bus.arm_id, "key_expr": settings.key_expr, **made_by})
+        try:
+            self.writer = RecordingWriter(settings.out, settings.chunk_size_bytes,
+                                          {"arm_id": bus.arm_id, "key_expr": settings.key_expr, **made_by})
+        except OSError as exc:
+            raise InputError("out", f"{settings.out}: cannot write it ({exc.strerror or exc})") from None
         self.bus = bus
         self.lock = threading.Lock()
         self.unknown = 0

@@ -18,7 +18,7 @@ from services.recorder.service import run as run_recorder
 from services.replay.service import ReplaySettings, selected
 from services.replay.service import run as run_replay
 from shared.bus import Bus
-from shared.errors import EtdeepcError
+from shared.errors import EtdeepcError, InputError
 from shared.messages import EpisodeRequest, StatusRequest, TipPose
 from shared.recorded_episode import rebuild_episode
 from shared.recording import summarize
@@ -205,6 +205,14 @@ def test_a_recording_removed_under_the_recorder_is_reported_lost(services, bus: 
         wait_recorded(bus, 2)
     time.sleep(0.2)  # a flush or two with the file gone
     assert recorder.stop() == 2 and not out.exists()
+
+
+def test_an_output_the_recorder_cannot_write_is_named_and_left_alone(bus_config):
+    unwritable = Path("/proc/etdeepc-recording.mcap")  # no one may create a file there, not even root
+    with pytest.raises(InputError) as info:
+        run_recorder(settings_for(RecorderSettings, bus_config, out=unwritable), threading.Event())
+    assert info.value.field == "out" and "cannot write it" in str(info.value)
+    assert not unwritable.exists()
 
 
 def test_replay_refuses_what_it_cannot_replay(recorded_episode, tmp_path):
