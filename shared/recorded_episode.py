@@ -23,9 +23,10 @@ from shared.topics import DECISION, EPISODE, TIP, split_key
 
 
 def _decoded(recording: Recording, path: str, model: type,
-             undecodable: collections.Counter[str] | None = None) -> list:
+             undecodable: collections.Counter[str] | None = None,
+             unverified: collections.Counter[str] | None = None) -> list:
     """The messages on keys ending in ``path`` that decode as ``model``; the others are counted
-    per key in ``undecodable``."""
+    per key in ``undecodable``, and those decoded from a chunk that fails its CRC check in ``unverified``."""
     out = []
     for message in recording.messages:
         try:
@@ -35,6 +36,8 @@ def _decoded(recording: Recording, path: str, model: type,
             continue  # a key outside softarm/<arm>/...: not one of the agent's
         try:
             out.append(decode(model, message.data, message.key, message.encoding))
+            if unverified is not None and not message.intact:
+                unverified[message.key] += 1
         except EtdeepcError:
             if undecodable is not None:
                 undecodable[message.key] += 1  # a damaged message does not spoil the rest, but it is counted
@@ -59,6 +62,8 @@ class RebuiltEpisode:
             of a later step was recorded either.
         undecodable: decision, tip pose and summary messages that do not decode, per key (of any
             episode: a damaged message names no episode one can trust).
+        unverified: those that decode but come from a chunk that fails its CRC check, per key (of
+            any episode): their values may differ from those recorded.
         damaged: the recording's damage, as text (see :class:`shared.recording_read.Damage`).
         finished: whether the recording is a finished file.
     """
@@ -69,6 +74,7 @@ class RebuiltEpisode:
     last_step: int
     missing: str | None
     undecodable: dict[str, int] = field(default_factory=dict)
+    unverified: dict[str, int] = field(default_factory=dict)
     damaged: list[str] = field(default_factory=list)
     finished: bool = True
 
@@ -90,6 +96,10 @@ class RebuiltEpisode:
             counts = ", ".join(f"{n} on {key}" for key, n in self.undecodable.items())
             total = sum(self.undecodable.values())
             out.append(f"{total} {'message does' if total == 1 else 'messages do'} not decode ({counts})")
+        if self.unverified:
+            counts = ", ".join(f"{n} on {key}" for key, n in self.unverified.items())
+            out.append(f"{sum(self.unverified.values())} decoded messages come from chunks that fail their CRC "
+                       f"check, so their values may differ from those recorded ({counts})")
         of = f" of {self.summary.steps}" if self.summary is not None else ""
         cover = f"the log covers steps 0-{self.steps - 1}{of}"
         if self.missing is not None:
@@ -120,13 +130,15 @@ def rebuild(recording: Recording, episode: int | None = None, rho: float | None 
     if episode not in ids:
         raise EtdeepcError(f"{recording.path}: no episode {episode}; recorded: {ids}")
     undecodable: collections.Counter[str] = collections.Counter()
-    decisions = {d.step: d for d in _decoded(recording, DECISION.path, TriggerDecision, undecodable)
+    unverified: collections.Counter[str] = collections.Counter()
+    decisions = {d.step: d for d in _decoded(recording, DECISION.path, TriggerDecision, undecodable, unverified)
                  if d.episode == episode}
     poses: dict[int, TipPose] = {}
-    for pose in _decoded(recording, TIP.path, TipPose, undecodable):
+    for pose in _decoded(recording, TIP.path, TipPose, undecodable, unverified):
         if pose.episode == episode:
             poses.setdefault(pose.step, pose)
-    summaries = [s for s in _decoded(recording, EPISODE.path, EpisodeSummary, undecodable) if s.episode == episode]
+    summaries = [s for s in _decoded(recording, EPISODE.path, EpisodeSummary, undecodable, unverified)
+                 if s.episode == episode]
     summary = summaries[-1] if summaries else None
     rho = rho if rho is not None else summary.rho if summary is not None else 0.5
     steps = 0
@@ -151,7 +163,8 @@ def rebuild(recording: Recording, episode: int | None = None, rho: float | None 
         log.rewards.append(stage_reward(np.asarray(d.ref_mm, dtype=float) - y, d.solve, rho))
         log.failures += d.solve_error is not None
     return RebuiltEpisode(episode, log, summary, last_step, lacks if last_step > steps else None,
-                          dict(sorted(undecodable.items())), [str(d) for d in recording.damage], recording.finished)
+                          dict(sorted(undecodable.items())), dict(sorted(unverified.items())),
+                          [str(d) for d in recording.damage], recording.finished)
 
 
 def rebuild_episode(recording: Recording, episode: int | None = None,

@@ -122,7 +122,8 @@ def summarize(recording: Recording) -> dict[str, object]:
     ``complete`` is True only for a finished, undamaged file whose every message decodes;
     ``missing`` (None when the file has no intact statistics) counts per key the messages the
     file's statistics hold that were not read; ``undecodable`` the messages read whose payload
-    is not a valid message of their key.
+    is not a valid message of their key; ``unverified`` the messages read from chunks that fail
+    their CRC check (they may decode and still differ from what was written).
     """
     counts = collections.Counter(m.key for m in recording.messages)
     times = [m.log_time_ns for m in recording.messages]
@@ -134,6 +135,7 @@ def summarize(recording: Recording) -> dict[str, object]:
         "messages": len(recording.messages),
         "per_key": dict(sorted(counts.items())),
         "undecodable": bad,
+        "unverified": dict(sorted(collections.Counter(m.key for m in recording.messages if not m.intact).items())),
         "missing": recording.missing(),
         "damaged": [str(d) for d in recording.damage],
         "start_ns": min(times) if times else None,

@@ -35,7 +35,8 @@ from shared.mcap_records import (
 
 @dataclass(frozen=True)
 class RecordedMessage:
-    """One message of a recording."""
+    """One message of a recording; ``intact`` is False for one read from a chunk that fails its CRC
+    check, whose bytes may differ from those written."""
 
     key: str
     log_time_ns: int
@@ -43,6 +44,7 @@ class RecordedMessage:
     data: bytes
     schema: str | None
     encoding: str | None
+    intact: bool = True
 
 
 @dataclass(frozen=True)
@@ -270,7 +272,7 @@ class _Reader:
             return "log time outside the chunk's time span"
         key, schema, encoding = self.channels[channel_id]
         self.recording.messages.append(RecordedMessage(key, log_time, publish_time, body[MESSAGE.size:], schema,
-                                                       encoding))
+                                                       encoding, intact=span is None))
         return None
 
 

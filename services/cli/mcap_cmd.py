@@ -51,6 +51,9 @@ def cmd_summary(args: argparse.Namespace) -> int:
         log.warning("%s: %d %s not decode (damaged payloads?): %s", args.file, total,
                     "message does" if total == 1 else "messages do",
                     ", ".join(f"{n} on {key}" for key, n in record["undecodable"].items()))
+    if record["unverified"]:
+        log.warning("%s: %d messages come from chunks that fail their CRC check; they may differ from what was "
+                    "recorded", args.file, sum(record["unverified"].values()))
     if args.json:
         emit_json(record)
         return 0
@@ -58,6 +61,7 @@ def cmd_summary(args: argparse.Namespace) -> int:
     missing = record["missing"] or {}
     for key, count in record["per_key"].items():
         notes = [f"{n} {what}" for n, what in ((record["undecodable"].get(key, 0), "undecodable"),
+                                               (record["unverified"].get(key, 0), "unverified"),
                                                (missing.get(key, 0), "missing")) if n]
         print(f"  {count:8d}  {key}{'  (' + ', '.join(notes) + ')' if notes else ''}")
     for key in sorted(set(missing) - set(record["per_key"])):

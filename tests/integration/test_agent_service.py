@@ -205,13 +205,28 @@ def test_bad_policy_files_are_rejected_and_the_old_policy_stays(loop_without_sol
 def test_stale_or_foreign_poses_do_not_confuse_lockstep(services, bus: Bus, bus_config, dataset_file):
     start_loop_services(services, bus_config, dataset_file)
     bus.wait_alive(["plant", "mocap", "solver", "agent"], 30)
+    run = bus.client(RUN, 60)
+    clean = run.call(EpisodeRequest(steps=20, seed=1))
+    stop = threading.Event()
     with Bus(bus_config, "replay") as other:
         tips = other.publisher(TIP)
         assert tips.wait_for_subscribers(5)
-        for step in range(5):  # poses of some other episode
-            tips.put(TipPose(episode=1, step=step, x_mm=50.0, y_mm=50.0, z_mm=-50.0))
-        summary = bus.client(RUN, 60).call(EpisodeRequest(steps=20, seed=1))
-    assert summary.steps == 20 and summary.solve_failures == 0 and summary.rmse_full_mm < 40
+
+        def foreign() -> None:  # poses of another episode, for every step, all through the episode
+            while not stop.is_set():
+                for step in range(-1, 20):
+                    tips.put(TipPose(episode=clean.episode + 100, step=step, x_mm=50.0, y_mm=50.0, z_mm=-50.0))
+                time.sleep(0.002)
+
+        flood = threading.Thread(target=foreign, daemon=True)
+        flood.start()
+        try:
+            noisy = run.call(EpisodeRequest(steps=20, seed=1))
+        finally:
+            stop.set()
+            flood.join(5)
+    assert noisy.steps == 20 and noisy.solve_failures == 0
+    assert (noisy.rmse_full_mm, noisy.return_) == (clean.rmse_full_mm, clean.return_)  # lockstep: the same run
 
 
 def test_a_foreign_pose_just_after_a_lockstep_pose_does_not_hide_it(bus: Bus, bus_config):

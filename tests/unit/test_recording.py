@@ -5,6 +5,7 @@ from __future__ import annotations
 import io
 import json
 import random
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -143,9 +144,12 @@ def _chunk_offsets(data: bytes) -> list[int]:
 
 
 def test_damage_never_raises_and_never_passes_for_complete(tmp_path, episode_bytes):
-    """Seeded noise of every kind (blocks, scattered bytes, cuts): the reader keeps what it can and a
-    recording is complete only when every message came back as written."""
+    """Seeded noise of every kind (blocks, scattered bytes, cuts): the reader keeps what it can, every
+    message it calls intact was written so (a chunk that fails its CRC check marks its messages),
+    and a recording is complete only when every message came back as written."""
     written = read_recording(_write(tmp_path / "whole.mcap", episode_bytes)).messages
+    assert all(message.intact for message in written)
+    altered = 0
     for seed in range(80):
         kind = ({"block": 400}, {"scattered": 5}, {"scattered": 1}, {"cut": True})[seed % 4]
         path = _write(tmp_path / f"noise{seed}.mcap", _noise(episode_bytes, seed, **kind))
@@ -153,9 +157,12 @@ def test_damage_never_raises_and_never_passes_for_complete(tmp_path, episode_byt
         summary = summarize(recording)
         if summary["complete"]:
             assert recording.messages == written, (seed, kind)
-        else:
-            assert recording.damage or not recording.finished or summary["undecodable"], (seed, kind)
+        assert all(message in written for message in recording.messages if message.intact), (seed, kind)
+        unverified = [message for message in recording.messages if not message.intact]
+        assert sum(summary["unverified"].values()) == len(unverified), (seed, kind)
+        altered += sum(replace(message, intact=True) not in written for message in unverified)
         assert all(str(d).startswith("byte ~") for d in recording.damage)
+    assert altered > 20  # the noise does reach message payloads, and those come back marked
 
 
 def _write(path, data: bytes):
@@ -200,6 +207,25 @@ def test_a_damaged_payload_is_counted_and_the_episode_is_cut_short_there(tmp_pat
     problems = " ".join(rebuilt.problems())
     assert "1 message does not decode" in problems and "cut short: step 12 has no decision" in problems
     assert "steps 0-11 of 40" in problems
+
+
+def test_a_payload_altered_but_still_valid_is_marked_as_from_a_failing_chunk(tmp_path, episode_bytes):
+    from shared.recorded_episode import rebuild
+
+    pose = b'"episode":5,"step":12,"frame":0,"x_mm":'
+    at = episode_bytes.index(pose)  # the tip pose of step 12
+    data = bytearray(episode_bytes)
+    digit = at + len(pose) + 1
+    data[digit] = ord("1") if data[digit] != ord("1") else ord("2")  # another number: it still decodes
+    recording = read_recording(_write(tmp_path / "value.mcap", bytes(data)))
+    summary = summarize(recording)
+    assert summary["undecodable"] == {} and not summary["complete"]
+    suspect = [m for m in recording.messages if not m.intact]
+    assert any(m.key == TIP.key() and TipPose.model_validate_json(m.data).step == 12 for m in suspect)
+    assert sum(summary["unverified"].values()) == len(suspect)  # the chunk's messages, all of them
+    rebuilt = rebuild(recording)
+    assert rebuilt.complete and rebuilt.steps == STEPS  # the log is whole, but one of its values is not to be trusted
+    assert any("come from chunks that fail their CRC check" in p for p in rebuilt.problems())
 
 
 def test_a_cleanly_cut_file_is_unfinished_not_damaged(tmp_path, episode_bytes):
