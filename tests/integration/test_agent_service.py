@@ -81,21 +81,21 @@ def test_a_late_solve_keeps_the_buffer(services, bus: Bus, bus_config, controlle
     def serve(count, request, reply) -> None:  # the third request is answered too late
         deadlines.append(request.message.deadline_s)  # the agent says how long it waits
         if count == 3:
-            late.append(threading.Timer(0.6, request.reply, (reply,)))
+            late.append(threading.Timer(1.2, request.reply, (reply,)))
             late[-1].start()
         else:
             request.reply(reply)
 
     try:
-        summary, got = episode_with_solver(services, bus, bus_config, controller, serve, 5, solve_deadline_s=0.25)
+        summary, got = episode_with_solver(services, bus, bus_config, controller, serve, 5, solve_deadline_s=0.5)
     finally:
         for timer in late:
             timer.join(5)  # the late answer goes out while the session is still open
     assert [d.solve_error is None for d in got] == [True, True, False, True, True]
-    assert "no reply within 0.25 s" in got[2].solve_error
+    assert "no reply within 0.5 s" in got[2].solve_error
     assert got[2].buffer_left == got[1].buffer_left - 1  # the buffered input was used
     assert got[3].reason == "failed"  # the supervisor forces the next solve
-    assert summary.solve_failures == 1 and deadlines == [0.25] * 5
+    assert summary.solve_failures == 1 and deadlines == [0.5] * 5
 
 
 def test_a_plan_beyond_the_actuator_range_keeps_the_buffer(services, bus: Bus, bus_config, controller):

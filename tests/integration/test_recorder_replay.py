@@ -131,7 +131,10 @@ def test_recorder_process_finishes_on_sigterm_and_loses_little_when_killed(endpo
             tips.put(TipPose(frame=frame, x_mm=frame * 1e-3, y_mm=0.0, z_mm=-93.0))
         bus.publisher(DECISION)  # declared, never used: no channel appears for it
         assert wait_recorded(bus, 500) == {"softarm/arm0/mocap/tip": 500}
-        time.sleep(0.4)  # a few flush intervals: everything is on disk
+        deadline = time.monotonic() + 10
+        while len(read_recording(out).messages) < 500:  # written, now flushed: everything is on disk
+            assert time.monotonic() < deadline, "the recorder did not flush its 500 messages within 10 s"
+            time.sleep(0.05)
         os.kill(process.pid, signal.SIGTERM if how == "sigterm" else signal.SIGKILL)
         process.wait(15)
     finally:

@@ -213,7 +213,11 @@ def test_policy_files_whose_normalisation_disagrees_with_their_network_are_named
         with pytest.raises(InputError, match=needle) as info:
             load_policy(damaged)
         assert info.value.field == str(damaged)
-    assert load_policy(_with_meta(committed, tmp_path / "same.zip", lambda meta: meta)).propose(np.zeros(6)) in (0, 1)
+    original = load_policy(committed)
+    same = load_policy(_with_meta(committed, tmp_path / "same.zip", lambda meta: meta))
+    observations = np.random.default_rng(0).normal(0.0, 0.5, (50, 6))
+    actions = [same.propose(o) for o in observations]
+    assert actions == [original.propose(o) for o in observations] and len(set(actions)) == 2
 
 
 def test_an_output_path_that_is_a_file_is_named(tmp_path, capsys) -> None:

@@ -51,10 +51,10 @@ def test_evaluate_file_reference_and_its_errors(capsys, caplog, dataset_file, tm
 
 
 @pytest.mark.parametrize("args,needle", [
-    (["--policy", "threshold:abc"], "policy"),
-    (["--policy", "no/such/file.zip"], "policy"),
-    (["--backend", "fast", "--rank", "600"], "rank"),
-    (["--rank", "x"], "rank"),
+    (["--policy", "threshold:abc"], "policy: threshold 'abc' is not a number"),
+    (["--policy", "no/such/file.zip"], "policy: 'no/such/file.zip' is neither periodic, threshold:<mm> nor"),
+    (["--backend", "fast", "--rank", "600"], "rank: r = 600 exceeds the numerical rank 270"),
+    (["--rank", "x"], "rank: 'x' is neither an integer nor 'full'"),
     (["--steps", "0"], "steps"),
     (["--rho", "nan"], "rho: must be a number in [0, 1e+06]"),
     (["--rho", "-1"], "rho: must be a number in [0, 1e+06]"),
@@ -142,7 +142,7 @@ def test_the_per_step_log_is_the_file_named_with_its_provenance(capsys, dataset_
     assert _json_tail(capsys)["log"] == str(log)
     with np.load(log) as saved:
         record = json.loads(str(saved["record"]))
-    assert saved is not None and record["steps"] == 20 and record["provenance"]["command"].startswith("etdeepc")
+    assert record["steps"] == 20 and record["provenance"]["command"].startswith("etdeepc")
 
 
 def test_json_never_holds_nan(capsys):

@@ -82,7 +82,8 @@ def test_settings_a_service_could_not_run_with_are_refused_at_start(settings, ar
 
 
 def test_a_training_job_is_at_most_ten_million_steps() -> None:
-    assert TrainRequest(steps=MAX_TRAIN_STEPS).steps == TrainConfig(algo="ppo", rho=1, steps=MAX_TRAIN_STEPS).steps
+    TrainRequest(steps=MAX_TRAIN_STEPS)  # the limit itself is a valid job and a valid run
+    TrainConfig(algo="ppo", rho=1, steps=MAX_TRAIN_STEPS)
     with pytest.raises(ValidationError, match="steps"):
         TrainRequest(steps=MAX_TRAIN_STEPS + 1)
     with pytest.raises(ValidationError, match="steps"):
@@ -175,7 +176,8 @@ def test_output_paths_that_cannot_be_written_are_named_at_start(tmp_path) -> Non
 def test_an_endpoint_without_a_protocol_is_refused_naming_the_setting(field) -> None:
     with pytest.raises(ValidationError, match=f"(?s){field}.*'garbage' is not an endpoint <protocol>/<address>"):
         PlantSettings(**{field: ["tcp/10.0.0.1:7447", "garbage"]})
-    assert PlantSettings(**{field: ["tcp/[::1]:7447", "unixsock-stream//tmp/z.sock", "udp/10.0.0.1:7447#iface=eth0"]})
+    good = ["tcp/[::1]:7447", "unixsock-stream//tmp/z.sock", "udp/10.0.0.1:7447#iface=eth0"]
+    assert getattr(PlantSettings(**{field: good}), field) == good
 
 
 def test_a_group_whose_environment_variable_is_not_json_names_the_variable(monkeypatch, capsys) -> None:

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from shared import dataset as dataset_module
-from shared.dataset import Dataset, collect, ramp_and_hold_steps
+from shared.dataset import Dataset, collect
 from shared.errors import DatasetError
 
 
@@ -17,8 +17,11 @@ def test_collection_matches_the_reference_ranges(dataset):
     assert dataset.meta["seed"] == 0 and dataset.meta["fk_branches"].get("linear", 0) <= 1
 
 
-def test_commands_are_deterministic(params, dataset):
-    assert np.array_equal(ramp_and_hold_steps(params), dataset.u_steps)
+def test_the_noise_seed_changes_the_measurements_not_the_commands(params, dataset):
+    other = collect(params, seed=1)
+    assert np.array_equal(other.u_steps, dataset.u_steps)
+    noise = other.y_mm - dataset.y_mm
+    assert 0 < np.abs(noise).max() < 0.2 and other.meta["seed"] == 1  # measurement noise only (sigma 0.02 mm)
 
 
 def test_save_load_round_trip(tmp_path, dataset):

@@ -54,6 +54,7 @@ def test_fk_test_vectors(fk, params):
 def test_fast_answer_satisfies_all_eleven_equations(fk, params):
     rng = np.random.default_rng(1)
     ik = InverseKinematics(params.module)
+    checked = 0
     for _ in range(40):
         pose = rng.uniform(0.05, math.radians(60)), rng.uniform(-math.pi, math.pi)
         steps = np.rint(steps_from_lengths(ik.solve(*pose).lengths_mm, params.module, params.actuator))
@@ -64,6 +65,8 @@ def test_fast_answer_satisfies_all_eleven_equations(fk, params):
             continue
         residual = statics.fk_residuals(_full_state(solution, lengths, params.module), lengths, params.module)
         assert np.max(np.abs(residual)) < 1e-9
+        checked += 1
+    assert checked >= 30  # 38 of the 40 have a static solution
 
 
 def test_fast_agrees_with_general_solve_on_controller_like_inputs(fk, params):

@@ -23,7 +23,8 @@ def test_override_rules():
     buffer, supervisor = PlanBuffer(), Supervisor(max_reuse=24)
     assert supervisor.decide(False, buffer).reason is Reason.EMPTY
     buffer.load(_plan())
-    assert supervisor.decide(False, buffer) == supervisor.decide(False, buffer)
+    assert supervisor.decide(False, buffer).reason is Reason.SKIP
+    assert (len(buffer), buffer.reuses) == (24, 0)  # deciding takes nothing from the buffer
     assert not supervisor.decide(False, buffer).solve
     assert supervisor.decide(True, buffer).reason is Reason.POLICY
     for _ in range(24):
