@@ -90,7 +90,7 @@ def ramp_and_hold_steps(params: ArmParams) -> np.ndarray:
 
 
 def collect(params: ArmParams | None = None, seed: int = 0, effects: NonIdealEffects | None = None) -> Dataset:
-    """Run the ramp-and-hold excitation (reference-facts §2) through the twin and record it."""
+    """Run the ramp-and-hold excitation of the reference implementation through the twin and record it."""
     params = params or ArmParams()
     commands = ramp_and_hold_steps(params)
     arm = SimArm(params, effects, seed=seed)
@@ -107,7 +107,7 @@ def collect(params: ArmParams | None = None, seed: int = 0, effects: NonIdealEff
         "seed": seed,
         "version": shared.__version__,
         "rate_hz": RAMP_HOLD_RATE_HZ,
-        "excitation": "ramp-and-hold (reference-facts §2)",
+        "excitation": "ramp-and-hold (the reference implementation's breakpoints)",
         "arm": params.model_dump(mode="json"),
         "effects": (effects or NonIdealEffects()).model_dump(mode="json"),
         "fk_branches": branches,

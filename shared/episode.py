@@ -48,7 +48,7 @@ class EpisodeLog:
         }
 
     def metrics(self) -> dict[str, float | int]:
-        """The metrics of reference-facts §5 (RMSE over the last 144 steps and over all)."""
+        """The metrics of :mod:`shared.metrics` (RMSE over the last 144 steps and over all)."""
         y, r = np.array(self.y_mm), self.reference[: len(self.y_mm)]
         steps = len(y)
         return {

@@ -1,4 +1,5 @@
-"""Episode metrics (reference-facts §5) and the reward of the trigger MDP (paper §III-C)."""
+"""Episode metrics (as the reference implementation's test scripts compute them) and the reward of
+the trigger MDP (paper §III-C)."""
 
 from __future__ import annotations
 

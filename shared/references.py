@@ -1,4 +1,4 @@
-"""Reference trajectories (reference-facts §2 and §4), all as (steps, 3) tip positions in mm.
+"""Reference trajectories (those of the paper and its reference implementation), all as (steps, 3) tip positions in mm.
 
 Poses are given as (bending angle, direction) and mapped through the constant-curvature tip
 geometry; a reference never goes through the tendon statics.

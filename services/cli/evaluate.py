@@ -68,7 +68,7 @@ def warn_if_shorter_than_the_rmse_window(steps: int) -> None:
 
 
 def cmd_evaluate(args: argparse.Namespace) -> int:
-    """Run one policy on one reference and report the metrics of reference-facts §5."""
+    """Run one policy on one reference and report the metrics of :mod:`shared.metrics`."""
     policy = parse_policy(args.policy)
     reference = _reference(args)
     plot = args.plot and output_file(args.plot, "plot", PLOT_SUFFIXES)

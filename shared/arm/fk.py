@@ -1,4 +1,4 @@
-"""Forward kinematics: tendon lengths -> bending angle and direction (reference-facts §1).
+"""Forward kinematics: tendon lengths -> bending angle and direction (paper eqs. 1-5).
 
 Three solvers, tried in order, and every answer says which one produced it:
 

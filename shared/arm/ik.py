@@ -1,4 +1,4 @@
-"""Inverse kinematics: bending angle and direction -> tendon lengths (reference-facts §1).
+"""Inverse kinematics: bending angle and direction -> tendon lengths (paper eqs. 1-4, tensions >= 0).
 
 The reference minimises sum_i T_i^2 subject to equations 1-4 with T_i >= 0, then reads the lengths
 off equation 5. The minimiser leaves the tendon opposite the bending direction slack (T_j = 0),

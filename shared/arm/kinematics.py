@@ -1,4 +1,4 @@
-"""Constant-curvature tip geometry and the actuator mapping (reference-facts §1).
+"""Constant-curvature tip geometry and the actuator mapping (pulley and micro-steps of the reference set-up).
 
 The arm hangs down: the straight pose puts the tip at (0, 0, -L). A pose is the bending angle
 theta = k_b L (rad) and the bending direction g (rad).

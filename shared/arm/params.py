@@ -13,7 +13,7 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 
 class TendonModel(BaseModel):
-    """Geometry and stiffness of one soft module (reference-facts §1)."""
+    """Geometry and stiffness of one soft module (the reference implementation's constants)."""
 
     model_config = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False)
 

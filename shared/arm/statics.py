@@ -1,4 +1,4 @@
-"""The static tendon model of Qi et al. (T-Mech 2024) as used by the paper (reference-facts §1).
+"""The static tendon model of Qi et al. (T-Mech 2024) as used by the paper and its reference implementation.
 
 Unknowns: bending curvature k_b (1/mm), bending direction g (rad) and, per tendon i, the tension
 T_i (N), the entry angle t0_i (rad) and the cable-arc curvature kc_i (1/mm). With phi = L k_b,
@@ -65,7 +65,7 @@ def linear_curvature(lengths_mm: np.ndarray, module: TendonModel) -> tuple[float
 
 
 def reference_initial_guess(lengths_mm: np.ndarray, module: TendonModel) -> np.ndarray:
-    """Starting point of the reference implementation's FK solve (reference-facts §1).
+    """Starting point of the reference implementation's FK solve.
 
     Linear guess for (k_b, g); T_i = 1 N; t0_i = 0; kc_i = k_b / (1 - k_b d_i), the curvature of a
     cable that runs parallel to the backbone.

@@ -1,4 +1,4 @@
-"""Tuning of the DeePC controller (paper §IV-A, reference-facts §3)."""
+"""Tuning of the DeePC controller (paper §IV-A, and the reference implementation's settings)."""
 
 from __future__ import annotations
 

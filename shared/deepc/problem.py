@@ -1,4 +1,4 @@
-"""The regularised SVD-DeePC QP of paper eq. (7) in condensed form (reference-facts §3).
+"""The regularised SVD-DeePC QP of paper eq. (7) in condensed form, as the reference implementation poses it.
 
 With the slack sigma_y = Y_p g - y_ini eliminated into the cost, eq. (7) reads
 

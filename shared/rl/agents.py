@@ -1,4 +1,4 @@
-"""DQN, A2C and PPO from stable-baselines3, configured as reference-facts §6.
+"""DQN, A2C and PPO from stable-baselines3, configured as the reference implementation's agents (docs/rl.md).
 
 Differences from the reference implementation that SB3 imposes or that we chose are listed in
 ``docs/rl.md``: DQN's Huber loss and gradient clip, DQN's uniform-random warm-up, PPO/A2C's
@@ -88,7 +88,7 @@ ALGO_CLASSES: dict[str, type[BaseAlgorithm]] = {"dqn": DQN, "a2c": SplitRateA2C,
 
 
 def hyperparameters(algo: str, overrides: dict | None = None) -> _Hyper:
-    """The reference-facts §6 settings of ``algo`` with ``overrides`` (field names checked)."""
+    """The reference implementation's settings of ``algo`` with ``overrides`` (field names checked)."""
     model = HYPER[check_algo(algo)]
     try:
         return validated(model, overrides or {})

@@ -1,4 +1,4 @@
-"""Settings of the trigger MDP (paper §III-C, reference-facts §6): reward, references, domains.
+"""Settings of the trigger MDP (paper §III-C, and the reference implementation's settings): reward, references, domains.
 
 Every model is frozen and rejects unknown fields, so a typo in a config file names the field.
 """

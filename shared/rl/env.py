@@ -4,7 +4,7 @@ The environment composes the core's pieces and copies none of their logic: the t
 (:class:`shared.arm.twin.SimArm`), the SVD-DeePC solver and the supervisor of eq. (8) inside
 :class:`shared.trigger.loop.EventTriggeredLoop`. One step is one sample of Algorithm 1:
 
-* observation s_t = [e_t, de_t] (6,), e = r - y in mm (reference-facts §6; scaled when
+* observation s_t = [e_t, de_t] (6,), e = r - y in mm (as the reference implementation; scaled when
   normalisation is on), de = 0 at reset;
 * action a_t in {0, 1}: propose a re-solve;
 * reward R_t = -(||e_t||^2_W + rho delta_t) with W = weight I (3.33 I by default) and delta_t the action **after** the

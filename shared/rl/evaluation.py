@@ -1,4 +1,4 @@
-"""Evaluation of trigger policies on the twin (metrics of reference-facts §5)."""
+"""Evaluation of trigger policies on the twin (the metrics of :mod:`shared.metrics`)."""
 
 from __future__ import annotations
 

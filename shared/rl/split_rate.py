@@ -1,4 +1,4 @@
-"""Separate actor and critic learning rates for SB3's PPO and A2C (reference-facts §6).
+"""Separate actor and critic learning rates for SB3's PPO and A2C (as the reference implementation trains them).
 
 SB3 puts all policy parameters in one optimizer and, at every update, ``_update_learning_rate``
 overwrites the rate of every parameter group with the single ``learning_rate`` schedule. Here

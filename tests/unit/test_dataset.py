@@ -12,7 +12,7 @@ from shared.errors import DatasetError
 
 def test_collection_matches_the_reference_ranges(dataset):
     assert dataset.u_steps.shape == (1200, 3) and dataset.y_mm.shape == (1200, 3)
-    assert dataset.u_steps.min() == -1378 and dataset.u_steps.max() == 1764  # reference-facts §2
+    assert dataset.u_steps.min() == -1378 and dataset.u_steps.max() == 1764  # the reference implementation's data
     assert np.array_equal(dataset.u_steps, np.rint(dataset.u_steps))
     assert dataset.meta["seed"] == 0 and dataset.meta["fk_branches"].get("linear", 0) <= 1
 
