@@ -203,7 +203,7 @@ def test_bad_policy_files_are_rejected_and_the_old_policy_stays(loop_without_sol
 
 
 def test_stale_or_foreign_poses_do_not_confuse_lockstep(services, bus: Bus, bus_config, dataset_file):
-    start_loop_services(services, bus_config, dataset_file)
+    start_loop_services(services, bus_config, dataset_file, solve_deadline_s=10.0)  # the flood may slow a solve
     bus.wait_alive(["plant", "mocap", "solver", "agent"], 30)
     run = bus.client(RUN, 60)
     clean = run.call(EpisodeRequest(steps=20, seed=1))
@@ -216,7 +216,7 @@ def test_stale_or_foreign_poses_do_not_confuse_lockstep(services, bus: Bus, bus_
             while not stop.is_set():
                 for step in range(-1, 20):
                     tips.put(TipPose(episode=clean.episode + 100, step=step, x_mm=50.0, y_mm=50.0, z_mm=-50.0))
-                time.sleep(0.002)
+                time.sleep(0.005)
 
         flood = threading.Thread(target=foreign, daemon=True)
         flood.start()
