@@ -7,8 +7,11 @@
 #   docker compose logs -f agent
 #   docker compose down                     # the recorder gets SIGTERM and finishes its MCAP file
 #
-# Recordings and training runs land in ./runs: create it first, owned by uid 1000 (the services'
-# user). Every service connects to the router as a client (deploy/zenoh/client.json5); multicast
+# Recordings and training runs land in ./runs: create it first, writable by uid 1000 (the services'
+# user: `mkdir runs && sudo chown 1000 runs`); compose refuses to start without it. The router is
+# published on this host only: ETDEEPC_PUBLISH_ADDRESS=0.0.0.0 (or one interface's address) lets a
+# solver on another machine in, and with it anyone on that network (the router has no access
+# control, and in the hw profile a plant/command moves the arm). Every service connects to the router as a client (deploy/zenoh/client.json5); multicast
 # scouting is off everywhere. See docs/distributed.md.
 name: etdeepc
 
@@ -23,7 +26,11 @@ x-service: &service
     router:
       condition: service_healthy
   volumes:
-    - ./runs:/data/runs
+    - type: bind
+      source: ./runs
+      target: /data/runs
+      bind:
+        create_host_path: false  # one Docker would create belongs to root: the services could not write
 
 x-health: &health
   interval: 10s
@@ -40,7 +47,7 @@ services:
     volumes:
       - ./deploy/zenoh/router.json5:/etc/zenoh/router.json5:ro
     ports:
-      - "7447:7447"
+      - "${ETDEEPC_PUBLISH_ADDRESS:-127.0.0.1}:7447:7447"
     healthcheck:
       # The REST plugin answers once the router runs; the router's admin-space entry is a query
       # that no service's queryable sees.
@@ -121,6 +128,7 @@ services:
     restart: "no"
     devices:
       - /dev/ttyACM0:/dev/ttyACM0
+    group_add: [dialout]  # the serial device's group on the host
     command: [services.plant, --zenoh-config, /etc/etdeepc/zenoh/client.json5, --arm, serial,
               --serial-port, /dev/ttyACM0, --clock, wallclock, --rate-hz, "4"]
     healthcheck:

@@ -52,6 +52,18 @@ def test_compose_file_validates(profile):
         assert services["recorder"]["stop_grace_period"] == "30s"
     if profile == "hw":  # the serial bridge and the NatNet reader exit with status 2 until they are built
         assert services["plant-hw"]["restart"] == services["mocap-hw"]["restart"] == "no"
+        assert services["plant-hw"]["group_add"] == ["dialout"]  # may open the serial device
+    for spec in ours.values():  # a ./runs that Docker would create belongs to root: compose refuses instead
+        assert [(v["source"], v["target"], v["bind"].get("create_host_path", False)) for v in spec["volumes"]] == \
+            [(str(ROOT / "runs"), "/data/runs", False)]
+    assert [(p["host_ip"], p["published"]) for p in services["router"]["ports"]] == [("127.0.0.1", "7447")]
+
+
+def test_the_router_is_published_beyond_this_host_only_when_asked(monkeypatch):
+    monkeypatch.setenv("ETDEEPC_PUBLISH_ADDRESS", "0.0.0.0")
+    done = compose("config", "--format", "json")
+    assert done.returncode == 0, done.stderr
+    assert [p["host_ip"] for p in json.loads(done.stdout)["services"]["router"]["ports"]] == ["0.0.0.0"]
 
 
 def test_every_compose_service_command_and_environment_are_valid_settings(monkeypatch):
