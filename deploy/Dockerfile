@@ -10,10 +10,12 @@ ENV PYTHONDONTWRITEBYTECODE=1 \
 
 WORKDIR /src
 COPY pyproject.toml README.md ./
+COPY deploy/constraints.txt ./deploy/
 COPY shared ./shared
 COPY services ./services
 # CPU wheels of torch: the trigger networks are tiny and the image stays a fraction of the CUDA size.
-RUN pip install --extra-index-url https://download.pytorch.org/whl/cpu . \
+# The constraints hold every package at the version the tests ran against.
+RUN pip install --extra-index-url https://download.pytorch.org/whl/cpu -c deploy/constraints.txt . \
     && useradd --create-home --uid 1000 etdeepc \
     && mkdir -p /data/runs && chown -R etdeepc /data
 

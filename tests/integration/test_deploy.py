@@ -6,8 +6,10 @@ from __future__ import annotations
 import importlib.util
 import json
 import os
+import re
 import subprocess
 import sys
+import tomllib
 from pathlib import Path
 
 import pytest
@@ -129,6 +131,20 @@ def test_the_router_config_answers_the_healthcheck_query_from_its_admin_space():
 def test_dockerfile_installs_the_project_and_runs_services():
     text = (ROOT / "deploy" / "Dockerfile").read_text()
     assert "FROM python:3.11" in text and "pip install" in text and 'ENTRYPOINT ["python", "-m"]' in text
+
+
+def test_the_constraints_hold_every_pin_of_the_project_and_the_image_installs_with_them():
+    def pins(lines: list[str]) -> dict[str, str]:
+        named = (line.split("==") for line in lines if line and not line.startswith("#"))
+        return {re.sub(r"[-_.]+", "-", name).lower(): version for name, version in named}
+
+    project = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]
+    wanted = pins(project["dependencies"] + project["optional-dependencies"]["dev"])
+    constraints = pins((ROOT / "deploy" / "constraints.txt").read_text().splitlines())
+    assert {name: constraints.get(name) for name in wanted} == wanted  # `python3 dev.py freeze` after a change
+    assert len(constraints) > len(wanted)  # the indirect ones too
+    assert "-c deploy/constraints.txt" in (ROOT / "deploy" / "Dockerfile").read_text()
+    assert "!deploy/constraints.txt" in (ROOT / "deploy" / "Dockerfile.dockerignore").read_text().splitlines()
 
 
 @pytest.mark.parametrize("service", [s for s in SERVICES])
