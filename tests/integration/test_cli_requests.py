@@ -7,6 +7,7 @@ import argparse
 import importlib.metadata
 import json
 import threading
+import time
 import tomllib
 from pathlib import Path
 
@@ -135,6 +136,9 @@ def test_train_job_names_an_agent_rejection_and_a_silent_agent(bus_config, tmp_p
         assert agent_verdict(session, statuses, policy, 5.0)["alive"] is False
         agent.declare_alive()
         session.wait_alive(["agent"], 10)
+        deadline = time.monotonic() + 10
+        while "agent" not in session.alive():  # a loaded machine may answer the liveliness query late
+            assert time.monotonic() < deadline, "the agent's token is not found by a liveliness query"
         assert verdict_line(agent_verdict(session, statuses, policy, 0.2), 0.2) == \
             "agent: no verdict within 0.2 s (--verdict-s)"
         publisher = agent.publisher(POLICY_STATUS)
