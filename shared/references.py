@@ -118,9 +118,12 @@ def from_csv(path: Path, params: ArmParams) -> np.ndarray:
             missing = {"x_mm", "y_mm", "z_mm"} - set(reader.fieldnames or [])
             if missing:
                 raise InputError(str(path), f"missing column(s) {sorted(missing)}; need x_mm,y_mm,z_mm")
-            rows = []
+            rows, last = [], reader.line_num
             for row in reader:
                 where = f"{path} line {reader.line_num}"
+                if reader.line_num != last + 1:  # the reader skips blank lines: later rows would move a step
+                    raise InputError(f"{path} line {last + 1}", "blank line; each line after the header is one step")
+                last = reader.line_num
                 if len(rows) == MAX_EPISODE_STEPS:
                     raise InputError(str(path), f"more than {MAX_EPISODE_STEPS} rows")
                 named = len(reader.fieldnames)

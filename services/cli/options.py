@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -94,15 +95,24 @@ def output_file(path: Path, field: str, suffixes: tuple[str, ...]) -> Path:
         path.parent.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise InputError(field, f"cannot create the directory {path.parent} ({exc.strerror})") from None
+    try:
+        tempfile.TemporaryFile(dir=path.parent).close()
+    except OSError as exc:
+        raise InputError(field, f"{path}: cannot write in {path.parent} ({exc.strerror or exc})") from None
     return path
 
 
 def output_dir(path: Path | str, field: str) -> Path:
-    """``path`` as a directory to write into: absent or a directory; a file there is an
-    :class:`InputError` naming ``field``."""
+    """``path`` as a directory to write into, created and checked before any work: a file there,
+    or a directory that cannot be created or written, is an :class:`InputError` naming ``field``."""
     path = Path(path)
     if path.exists() and not path.is_dir():
         raise InputError(field, f"{path} is a file, not a directory")
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+        tempfile.TemporaryFile(dir=path).close()
+    except OSError as exc:
+        raise InputError(field, f"{path}: cannot write there ({exc.strerror or exc})") from None
     return path
 
 

@@ -25,7 +25,7 @@ from shared.arm.params import ArmParams
 from shared.controller import Controller
 from shared.episode import twin_episode
 from shared.errors import InputError
-from shared.messages import MAX_RHO
+from shared.messages import MAX_RHO, MAX_TRAIN_STEPS
 from shared.provenance import provenance
 from shared.references import circle
 from shared.rl.agents import Algo
@@ -33,7 +33,7 @@ from shared.rl.config import validated
 from shared.rl.env import default_controller
 from shared.rl.evaluation import mean_metrics
 from shared.rl.policy_io import load_policy
-from shared.rl.training import TrainConfig, run_training
+from shared.rl.training import MAX_TRAIN_SEED, TrainConfig, run_training
 
 log = logging.getLogger(__name__)
 
@@ -48,8 +48,9 @@ class SweepConfig(BaseModel):
     algos: list[Algo] = Field(["dqn", "a2c", "ppo"], min_length=1, description="algorithms")
     rhos: list[Annotated[float, Field(gt=0, le=MAX_RHO)]] = Field([0.1, 0.5, 1.0], min_length=1,
                                                                   description="trigger prices (> 0)")
-    seeds: list[int] = Field([0, 1, 2, 3, 4], min_length=1, description="training seeds")
-    steps: int = Field(50_000, ge=1, description="environment steps per run")
+    seeds: list[Annotated[int, Field(ge=0, le=MAX_TRAIN_SEED)]] = Field([0, 1, 2, 3, 4], min_length=1,
+                                                                        description="training seeds")
+    steps: int = Field(50_000, ge=1, le=MAX_TRAIN_STEPS, description="environment steps per run")
     eval_seeds: list[int] = Field([0, 1, 2, 3, 4], min_length=1, description="noise seeds of test episodes")
     clarabel_algos: list[Algo] = Field(["ppo"], description="algorithms also timed with the Clarabel backend")
     train: dict[str, Any] = Field(default_factory=dict, description="further TrainConfig fields for every cell")

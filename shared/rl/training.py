@@ -48,6 +48,9 @@ from shared.trigger.loop import SolveFn
 log = logging.getLogger(__name__)
 
 
+MAX_TRAIN_SEED = 2**32 - 1  # stable-baselines3 seeds numpy's global generator, which takes 32 bits
+
+
 class TrainConfig(BaseModel):
     """Everything that defines a training run (recorded in ``config.json``)."""
 
@@ -55,7 +58,7 @@ class TrainConfig(BaseModel):
 
     algo: Algo = Field(description="dqn | a2c | ppo")
     rho: float = Field(gt=0, le=MAX_RHO, description="price of one solve in the reward")
-    seed: int = Field(0, ge=0, description="seed of the networks, exploration, references and noise")
+    seed: int = Field(0, ge=0, le=MAX_TRAIN_SEED, description="seed of the networks, exploration, references and noise")
     steps: int = Field(50_000, ge=1, le=MAX_TRAIN_STEPS,
                        description="environment steps (250 episodes of 200 by default); PPO and "
                        "A2C train whole n_steps rollouts, so they round up (config.json: steps_run)")
@@ -186,7 +189,8 @@ def run_training(config: TrainConfig, out_dir: Path, on_progress: Callable[[int,
     callbacks = [curve, PhaseTimer(timings)]
     if on_progress is not None:
         callbacks.append(ProgressReporter(on_progress, config.steps))
-    (out_dir / INTERRUPTED).unlink(missing_ok=True)  # of an earlier run into this directory
+    for stale in (INTERRUPTED, "interrupted.zip", "best_so_far.zip"):  # of an earlier run into this directory
+        (out_dir / stale).unlink(missing_ok=True)
     start = time.perf_counter()
     try:
         model.learn(total_timesteps=config.steps, callback=CallbackList(callbacks))

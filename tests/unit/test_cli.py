@@ -104,6 +104,9 @@ def test_bad_input_gives_one_clear_line(capsys, dataset_file, args, needle):
     (["run", "--require", "plant,bogus"], "--require: unknown service 'bogus'"),
     (["train-job", "--steps", "0"], "--steps: must be >= 1"),
     (["train-job", "--rho", "-1"], "rho: Input should be greater than or equal to 0"),
+    (["train", "--algo", "ppo", "--rho", "1", "--seed", "4294967296"], "seed: Input should be less than or equal to"),
+    (["sweep", "--seeds", "4294967296"], "seeds.0: Input should be less than or equal to 4294967295"),
+    (["evaluate", "--plot", "/proc/etdeepc.png"], "plot: /proc/etdeepc.png: cannot write in /proc"),
 ])
 def test_bad_input_is_refused_before_any_work(capsys, tmp_path, argv, needle):
     out = {"collect": ["--out", str(tmp_path / "d.npz")], "sweep": ["--out", str(tmp_path / "sweep")],
@@ -113,6 +116,13 @@ def test_bad_input_is_refused_before_any_work(capsys, tmp_path, argv, needle):
     err = capsys.readouterr().err
     assert needle in err and "Traceback" not in err and len(err.strip().splitlines()) == 1
     assert not (tmp_path / "d.npz").exists() and not list(tmp_path.glob("*/*"))
+
+
+@pytest.mark.parametrize("argv", [["train", "--algo", "ppo", "--rho", "1"], ["sweep"], ["figures"]])
+def test_an_output_directory_that_cannot_be_written_is_named_before_any_work(capsys, argv):
+    assert main([*argv, "--out", "/proc/etdeepc"]) == 2  # not even root may write there
+    err = capsys.readouterr().err
+    assert err.startswith("etdeepc: error: out: /proc/etdeepc: cannot write there") and len(err.splitlines()) == 1
 
 
 def test_up_refuses_the_directory_of_an_earlier_run_before_starting_anything(capsys, tmp_path):

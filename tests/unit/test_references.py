@@ -11,7 +11,7 @@ import pytest
 from shared import references
 from shared.errors import InputError
 from shared.metrics import rmse_mm
-from shared.references import by_name, check_workspace, circle, multistep, preview, ramp_and_hold_poses
+from shared.references import by_name, check_workspace, circle, from_csv, multistep, preview, ramp_and_hold_poses
 
 
 def test_circle(params):
@@ -83,6 +83,15 @@ def test_file_reference(tmp_path, params):
     binary.write_bytes(b"x_mm,y_mm,z_mm\n\xff\xfe\x00,0,0\n")
     with pytest.raises(InputError, match="not a UTF-8 CSV"):
         by_name(f"file:{binary}", params)
+
+
+def test_a_blank_line_inside_a_reference_file_is_named_not_skipped(tmp_path, params):
+    path = tmp_path / "gap.csv"
+    path.write_text("x_mm,y_mm,z_mm\n0,0,-93\n\n0,0,-93\n\n")  # one blank line inside, one at the end
+    with pytest.raises(InputError, match=r"gap.csv line 3: blank line"):
+        from_csv(path, params)
+    path.write_text("x_mm,y_mm,z_mm\n0,0,-93\n0,0,-93\n\n")  # a trailing one ends no step early
+    assert from_csv(path, params).shape == (2, 3)
 
 
 def test_a_reference_is_not_read_from_a_pipe_or_a_device(tmp_path, params):
