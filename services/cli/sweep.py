@@ -11,10 +11,13 @@ finished cells are kept and an earlier table is left as it was.
 from __future__ import annotations
 
 import argparse
+import ctypes
 import json
 import logging
 import math
 import multiprocessing
+import os
+import signal
 import sys
 from concurrent.futures import Future, ProcessPoolExecutor, as_completed
 from pathlib import Path
@@ -31,9 +34,22 @@ from shared.rl.config import check_algo, validated
 log = logging.getLogger(__name__)
 
 
-def _worker_init(level: int) -> None:
+def _die_with(parent: int) -> None:
+    """Linux: have the kernel send this worker SIGTERM when the sweep's process dies, so that a
+    killed sweep leaves no worker training on (and racing a rerun for a cell's directory)."""
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        libc.prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+    except (OSError, AttributeError):  # not Linux: a killed sweep's workers end with their current task
+        return
+    if os.getppid() != parent:  # it died before the request was made
+        os.kill(os.getpid(), signal.SIGTERM)
+
+
+def _worker_init(level: int, parent: int) -> None:
     import torch
 
+    _die_with(parent)
     logging.basicConfig(level=level, format="%(levelname)s %(processName)s %(name)s: %(message)s", stream=sys.stderr)
     torch.set_num_threads(1)
 
@@ -48,7 +64,13 @@ def _cached(path: Path, **settings: object) -> dict | None:
     """A baseline file made with ``settings`` (each a key of the file), else None."""
     if not path.is_file():
         return None
-    found = json.loads(path.read_text())
+    try:
+        found = json.loads(path.read_text())
+    except (ValueError, UnicodeDecodeError):
+        found = None
+    if not isinstance(found, dict):
+        log.warning("%s is not a baseline file of etdeepc sweep (damaged?): computing it again", path)
+        return None
 
     def same(key: str, value: object) -> bool:
         got = found.get(key)
@@ -102,7 +124,7 @@ def _run_pool(sweep, out: Path, clarabel_seeds: list[int], jobs: int) -> tuple[l
     context = multiprocessing.get_context("spawn")
     level = logging.getLogger().getEffectiveLevel()
     with ProcessPoolExecutor(max_workers=jobs, mp_context=context, initializer=_worker_init,
-                             initargs=(level,)) as pool:
+                             initargs=(level, os.getpid())) as pool:
         futures: dict[Future, str] = {pool.submit(_cell_task, cell, sweep, out): cell.name for cell in grid}
         for seed in clarabel_seeds:
             futures[pool.submit(_periodic_task, seed, "clarabel", data_seed, out)] = f"periodic_clarabel_seed{seed}"

@@ -90,7 +90,12 @@ def finished(directory: Path, config: TrainConfig) -> dict | None:
     path = directory / "result.json"
     if not path.is_file():
         return None
-    result = json.loads(path.read_text())
+    try:
+        result = json.loads(path.read_text())
+    except (ValueError, UnicodeDecodeError):
+        result = None
+    if not isinstance(result, dict) or not isinstance(result.get("train_config", {}), dict):
+        raise InputError(str(path), "is not a cell result of etdeepc sweep (damaged?); delete it to run the cell again")
     wanted, found = config.model_dump(mode="json"), result.get("train_config") or {}
     if found != wanted:
         differ = ", ".join(f"{k} {found.get(k, '(absent)')!r} there, {wanted.get(k, '(absent)')!r} now"
@@ -109,8 +114,11 @@ def write_json(path: Path, record: dict) -> None:
 
 
 def evaluated_as(result: dict) -> dict[str, list[int]]:
-    """Noise seeds per backend that a cell's ``result.json`` was evaluated on (see :meth:`Cell.evaluation`)."""
-    return {"fast": result["fast"]["seeds"], "clarabel": result["clarabel"]["seeds"] if "clarabel" in result else []}
+    """Noise seeds per backend that a cell's ``result.json`` was evaluated on (see :meth:`Cell.evaluation`);
+    none for a backend whose entry is missing or malformed, so that the cell is evaluated again."""
+    def seeds(entry: object) -> list[int]:
+        return entry.get("seeds", []) if isinstance(entry, dict) else []
+    return {"fast": seeds(result.get("fast")), "clarabel": seeds(result.get("clarabel"))}
 
 
 def check_cells(sweep: SweepConfig, out: Path) -> int:

@@ -5,6 +5,10 @@ from __future__ import annotations
 import csv
 import json
 import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -12,7 +16,9 @@ import pytest
 from services.cli.main import main
 from shared.errors import InputError
 from shared.rl import table
-from shared.rl.sweep import Cell, SweepConfig, finished
+from shared.rl.sweep import Cell, SweepConfig, evaluated_as, finished
+
+ROOT = Path(__file__).resolve().parents[2]
 
 
 def _tiny(out, eval_seeds: str = "0") -> list[str]:
@@ -68,6 +74,53 @@ def test_a_cell_done_with_another_configuration_is_refused(tmp_path) -> None:
     assert finished(directory, other) is not None
     with pytest.raises(InputError, match=r"another configuration \(steps 1000 there, 2000 now\)"):
         finished(directory, cell.train_config(SweepConfig(steps=2000)))
+
+
+@pytest.mark.parametrize("text", ['{"train_config": {"algo": "pp', '{"train_config": 5}', "[]", "\udcff"])
+def test_a_damaged_cell_result_is_named(tmp_path, text) -> None:
+    directory = tmp_path / "runs" / "ppo_rho0.5_seed0"
+    directory.mkdir(parents=True)
+    (directory / "result.json").write_text(text, errors="surrogateescape")
+    with pytest.raises(InputError, match="is not a cell result of etdeepc sweep") as info:
+        finished(directory, Cell("ppo", 0.5, 0).train_config(SweepConfig()))
+    assert info.value.field == str(directory / "result.json")
+
+
+def test_a_cell_result_without_its_evaluation_is_evaluated_again_and_a_damaged_baseline_recomputed(tmp_path):
+    from services.cli.sweep import _cached
+
+    assert evaluated_as({"train_config": {}, "fast": "?"}) == {"fast": [], "clarabel": []}
+    baseline = tmp_path / "threshold_rho1.json"
+    baseline.write_text("{broken")
+    assert _cached(baseline, rho=1.0) is None
+    baseline.write_text(json.dumps({"rho": 1.0, "threshold_mm": 0.3}))
+    assert _cached(baseline, rho=1.0) == {"rho": 1.0, "threshold_mm": 0.3}
+
+
+def test_a_killed_sweep_takes_its_workers_with_it(tmp_path) -> None:
+    sweep = subprocess.Popen([sys.executable, "-m", "services.cli.main", "sweep", "--algos", "ppo", "--rhos", "1",
+                              "--seeds", "0-3", "--steps", "20000", "--clarabel-seeds", "none", "--eval-seeds", "0",
+                              "--jobs", "2", "--out", str(tmp_path)], cwd=ROOT, stderr=subprocess.DEVNULL)
+    children = Path(f"/proc/{sweep.pid}/task/{sweep.pid}/children")
+    deadline = time.monotonic() + 120
+    while not (tmp_path / "runs" / "ppo_rho1_seed1").is_dir():  # both workers are training
+        assert time.monotonic() < deadline and sweep.poll() is None, "the sweep's workers did not start"
+        time.sleep(0.2)
+    workers = [int(pid) for pid in children.read_text().split()]
+    sweep.kill()
+    sweep.wait(10)
+
+    def running(pid: int) -> bool:
+        try:
+            return Path(f"/proc/{pid}/stat").read_text().split(") ")[1][0] != "Z"  # not a zombie
+        except (FileNotFoundError, IndexError):
+            return False
+
+    deadline = time.monotonic() + 30
+    while alive := [pid for pid in workers if running(pid)]:
+        assert time.monotonic() < deadline, f"worker(s) {alive} still run after the sweep was killed"
+        time.sleep(0.2)
+    assert len(workers) >= 2
 
 
 def test_a_stale_cell_or_a_bad_setting_stops_the_sweep_before_any_work(tmp_path, capsys) -> None:
