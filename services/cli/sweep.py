@@ -191,10 +191,14 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     clarabel_seeds = [] if args.clarabel_seeds == "none" else parse_seeds(args.clarabel_seeds, "clarabel_seeds")
     out = output_dir(args.out, "out")
     done = check_cells(sweep, out)
-    log.info("%d of %d cells already done as asked", done, len(sweep.algos) * len(sweep.rhos) * len(sweep.seeds))
-    out.mkdir(parents=True, exist_ok=True)
+    grid = len(sweep.algos) * len(sweep.rhos) * len(sweep.seeds)
+    log.info("%d of %d cells already done as asked", done, grid)
+    jobs = min(args.jobs, grid + len(clarabel_seeds))  # one process per task at most
+    if jobs > (cpus := os.cpu_count() or 1):
+        log.warning("--jobs %d on %d CPU(s): every job is a process training on a CPU of its own, about 0.4 GB "
+                    "each; more jobs than CPUs only share them", jobs, cpus)
     with sigterm_interrupts():  # stops the workers too, as Ctrl-C does
-        results, periodic_clarabel, failures = _run_pool(sweep, out, clarabel_seeds, args.jobs)
+        results, periodic_clarabel, failures = _run_pool(sweep, out, clarabel_seeds, jobs)
     if failures:
         raise EtdeepcError(f"{len(failures)} task(s) failed: {', '.join(failures)}; the finished cells are kept "
                            f"and no table was written (rerun to retry them)")
@@ -212,13 +216,34 @@ def cmd_sweep(args: argparse.Namespace) -> int:
               f"Clarabel (noise seed {sweep.eval_seeds[0]} for RL rows). Checkpoints selected on validation "
               "circles, never on the test circle.")
     made_by = provenance(seeds=sweep.seeds)  # before the tables are rewritten, which would make the tree dirty
-    (out / "table1.md").write_text(table.markdown(rows, found, header))
-    (out / "table1.csv").write_text(table.csv_text(rows))
     record = {"rows": rows, "checks": found, "sweep": sweep.model_dump(mode="json"),
               "clarabel_seeds": clarabel_seeds, "provenance": made_by}
-    (out / "table1.json").write_text(json.dumps(record, indent=2) + "\n")
+    _warn_if_another_grid(out / "table1.json", record["sweep"])
+    _write_together({out / "table1.md": table.markdown(rows, found, header), out / "table1.csv": table.csv_text(rows),
+                     out / "table1.json": json.dumps(record, indent=2) + "\n"})
     print((out / "table1.md").read_text())
     return 0
+
+
+def _warn_if_another_grid(path: Path, sweep: dict) -> None:
+    """Say so when the table about to be replaced described another sweep (its cells stay on disk)."""
+    try:
+        before = json.loads(path.read_text()).get("sweep")
+    except (OSError, ValueError, AttributeError):
+        return
+    if before is not None and before != sweep:
+        keys = sorted(key for key in set(before) | set(sweep) if before.get(key) != sweep.get(key))
+        differ = ", ".join(f"{key} {before.get(key)!r} -> {sweep.get(key)!r}" for key in keys)
+        log.warning("%s described another sweep (%s); its table is replaced, its cells stay in runs/", path, differ)
+
+
+def _write_together(files: dict[Path, str]) -> None:
+    """Write every file aside first, then rename them into place: a kill while they are written leaves
+    whole files (the old ones, or the new ones once renamed), never half of one."""
+    for path, text in files.items():
+        path.with_name(path.name + ".part").write_text(text)
+    for path in files:
+        path.with_name(path.name + ".part").replace(path)
 
 
 def register(sub: argparse._SubParsersAction) -> None:

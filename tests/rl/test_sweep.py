@@ -26,7 +26,7 @@ def _tiny(out, eval_seeds: str = "0") -> list[str]:
             "--eval-seeds", eval_seeds, "--clarabel-seeds", "none", "--jobs", "2", "--out", str(out)]
 
 
-def test_tiny_sweep_writes_table_and_resumes(tmp_path, capsys) -> None:
+def test_tiny_sweep_writes_table_and_resumes(tmp_path, capsys, caplog) -> None:
     argv = _tiny(tmp_path)
     assert main(argv) == 0
     record = json.loads((tmp_path / "table1.json").read_text())
@@ -44,7 +44,10 @@ def test_tiny_sweep_writes_table_and_resumes(tmp_path, capsys) -> None:
     assert (tmp_path / "runs" / "ppo_rho0.5_seed0" / "result.json").stat().st_mtime_ns == stamp
     cell = tmp_path / "runs" / "ppo_rho1_seed0"
     trained = (cell / "policy.zip").stat().st_mtime_ns
-    assert main(_tiny(tmp_path, "0,1")) == 0  # other test seeds: evaluated, not retrained
+    with caplog.at_level("WARNING", logger="services.cli.sweep"):
+        assert main(_tiny(tmp_path, "0,1")) == 0  # other test seeds: evaluated, not retrained
+    assert "described another sweep (eval_seeds [0] -> [0, 1])" in caplog.text  # the table it replaces
+    assert not list(tmp_path.glob("*.part"))
     result = json.loads((cell / "result.json").read_text())
     assert result["fast"]["seeds"] == [0, 1] and len(result["fast"]["runs"]) == 2
     assert (cell / "policy.zip").stat().st_mtime_ns == trained
