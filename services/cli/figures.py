@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import logging
 import re
 from pathlib import Path
 
@@ -25,6 +26,8 @@ from shared.provenance import provenance
 from shared.references import circle, multistep
 from shared.trigger.policies import PeriodicPolicy, ThresholdPolicy
 from shared.trigger.tuning import tune_threshold
+
+log = logging.getLogger(__name__)
 
 RUN_NAME = re.compile(r"^(dqn|a2c|ppo)_rho([0-9.]+)_seed(\d+)$")
 
@@ -61,6 +64,8 @@ def cmd_figures(args: argparse.Namespace) -> int:
     rhos = sorted(rho for algo, rho, seed in runs if algo == "ppo" and seed == args.seed)
     if args.compare_rho is not None and args.compare_rho not in rhos:  # before any work
         raise InputError("compare_rho", f"no PPO run with rho={args.compare_rho:g} (have {rhos})")
+    curves = _training_curves(runs)  # every input is read before the episodes run
+    _check_data_seed(runs, args.data_seed)
     controller = default_controller(args.data_seed)
     params = ArmParams()
     ppo = {rho: load_policy(d / "policy.zip") for (algo, rho, seed), d in sorted(runs.items())
@@ -72,10 +77,6 @@ def cmd_figures(args: argparse.Namespace) -> int:
                 for rho, policy in ppo.items()}
         written.append(plot(logs, out / name, f"PPO-based RL-ET-DeePC, {name[5:-4].replace('_', ' ')} "
                                               f"(noise seed {args.seed})"))
-    curves: dict[str, dict[float, list[Path]]] = {}
-    for (algo, rho, _), directory in runs.items():
-        if (directory / "curve.csv").is_file():
-            curves.setdefault(algo, {}).setdefault(rho, []).append(directory / "curve.csv")
     written.append(rl_plots.training_curves(curves, out / "training_curves.png"))
     rho = args.compare_rho if args.compare_rho is not None else max(ppo)
     reference = circle(params)
@@ -102,6 +103,36 @@ def cmd_figures(args: argparse.Namespace) -> int:
               f"+- {stats['rmse_mm'][1]:.4f} mm  (noise seeds {seeds})")
     print("\n".join(str(p) for p in written))
     return 0
+
+
+def _check_data_seed(runs: dict[tuple[str, float, int], Path], data_seed: int) -> None:
+    """Refuse runs trained on another data set than the one the figures' episodes would use."""
+    for directory in runs.values():
+        try:
+            trained = json.loads((directory / "config.json").read_text())["config"]["data_seed"]
+        except (OSError, ValueError, KeyError, TypeError):
+            continue  # a run without its record: nothing to compare
+        if trained != data_seed:
+            raise InputError("data_seed", f"{directory} was trained on the data set of seed {trained}, the figures "
+                                          f"would run on seed {data_seed}'s: pass --data-seed {trained}")
+
+
+def _training_curves(runs: dict[tuple[str, float, int], Path]) -> dict[str, dict[float, list[dict]]]:
+    """The runs' training curves per algorithm and rho; where runs of one rho differ in length (another
+    --steps), only the longest are kept, and the others are named in a warning."""
+    found: dict[str, dict[float, list[tuple[Path, dict]]]] = {}
+    for (algo, rho, _), directory in sorted(runs.items()):
+        if (path := directory / "curve.csv").is_file():
+            found.setdefault(algo, {}).setdefault(rho, []).append((path, rl_plots.read_curve(path)))
+    curves: dict[str, dict[float, list[dict]]] = {}
+    for algo, by_rho in found.items():
+        for rho, tables in by_rho.items():
+            longest = max(len(curve["timesteps"]) for _, curve in tables)
+            if shorter := [str(path) for path, curve in tables if len(curve["timesteps"]) < longest]:
+                log.warning("%s rho=%g: %s end(s) before the other runs' %d episodes and are left out of the "
+                            "training curves", algo, rho, ", ".join(shorter), longest)
+            curves.setdefault(algo, {})[rho] = [curve for _, curve in tables if len(curve["timesteps"]) == longest]
+    return curves
 
 
 def _mean_std(runs: list[dict]) -> dict[str, list[float]]:

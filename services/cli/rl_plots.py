@@ -14,6 +14,7 @@ import numpy as np  # noqa: E402
 
 from shared.arm.kinematics import pose_from_tip  # noqa: E402
 from shared.episode import EpisodeLog  # noqa: E402
+from shared.errors import InputError  # noqa: E402
 
 COLORS = plt.rcParams["axes.prop_cycle"].by_key()["color"]
 
@@ -33,9 +34,24 @@ def _trigger_rows(fig, grid, start: int, logs: Mapping[str, EpisodeLog], share) 
     ax.set_xlabel("step (0.25 s)")
 
 
-def _read_csv(path: Path) -> list[dict[str, str]]:
-    with Path(path).open(newline="") as handle:
-        return list(csv.DictReader(handle))
+CURVE_COLUMNS = ("timesteps", "raw_return", "trigger_rate")
+
+
+def read_curve(path: Path) -> dict[str, np.ndarray]:
+    """The :data:`CURVE_COLUMNS` of a training curve (``curve.csv``, one row per episode), each (episodes,);
+    an :class:`InputError` naming the file when it cannot be read as one."""
+    try:
+        with Path(path).open(newline="") as handle:
+            rows = list(csv.DictReader(handle))
+        curve = {key: np.array([float(row[key]) for row in rows]) for key in CURVE_COLUMNS}
+    except (OSError, UnicodeDecodeError, csv.Error) as exc:
+        raise InputError(str(path), f"cannot read it ({exc})") from None
+    except (KeyError, TypeError, ValueError):
+        raise InputError(str(path), f"not a training curve: a row without a number in {', '.join(CURVE_COLUMNS)}") \
+            from None
+    if not rows:
+        raise InputError(str(path), "a training curve without episodes")
+    return curve
 
 
 def _save(fig, path: Path) -> Path:
@@ -83,22 +99,19 @@ def multistep_poses(logs: Mapping[str, EpisodeLog], path: Path, title: str) -> P
     return _save(fig, path)
 
 
-def training_curves(curves: Mapping[str, Mapping[float, Sequence[Path]]], path: Path) -> Path:
-    """Episode return and trigger rate against steps: one column per algorithm, mean +- std over seeds per rho."""
+def training_curves(curves: Mapping[str, Mapping[float, Sequence[dict[str, np.ndarray]]]], path: Path) -> Path:
+    """Episode return and trigger rate against steps: one column per algorithm, mean +- std over seeds
+    per rho, from :func:`read_curve`'s curves (those of one rho of equal length)."""
     algos = list(curves)
     fig, axes = plt.subplots(2, len(algos), figsize=(5 * len(algos), 7), squeeze=False, layout="constrained")
     for j, algo in enumerate(algos):
-        for k, (rho, files) in enumerate(sorted(curves[algo].items())):
-            tables = [_read_csv(f) for f in files]
-            n = min(len(t) for t in tables)
-            if n == 0:
-                continue
-            steps = np.array([float(r["timesteps"]) for r in tables[0][:n]])
+        for k, (rho, runs) in enumerate(sorted(curves[algo].items())):
+            steps = runs[0]["timesteps"]
             for i, key in enumerate(("raw_return", "trigger_rate")):
-                values = np.array([[float(r[key]) for r in t[:n]] for t in tables])
+                values = np.array([run[key] for run in runs])
                 mean, std = values.mean(axis=0), values.std(axis=0)
                 axes[i, j].plot(steps, mean, color=COLORS[k % len(COLORS)], lw=1,
-                                label=f"rho={rho:g} ({len(files)} seeds)")
+                                label=f"rho={rho:g} ({len(runs)} seeds)")
                 axes[i, j].fill_between(steps, mean - std, mean + std, color=COLORS[k % len(COLORS)], alpha=0.2)
         axes[0, j].set_title(algo.upper())
         axes[0, j].set_ylabel("episode return")

@@ -222,3 +222,32 @@ def test_ppo_at_rho_one_must_trigger_at_most_40_percent_within_035_mm(trigger, r
     found = table.checks([_row("PPO", 0.5, 50.0, 0.2), _row("PPO", 1.0, trigger, rmse)])
     check = found["PPO rho=1.0 <= 40 % triggers, RMSE <= 0.35 mm"]
     assert check["passed"] is passed and (check["trigger_pct"], check["rmse_mm"]) == (trigger, rmse)
+
+
+def _curve(directory: Path, episodes: int, data_seed: int = 0) -> Path:
+    directory.mkdir(parents=True)
+    rows = [f"{k},{200 * k},-300,-300,0.5" for k in range(1, episodes + 1)]
+    (directory / "curve.csv").write_text("\n".join(["episode,timesteps,return,raw_return,trigger_rate", *rows]) + "\n")
+    (directory / "config.json").write_text(json.dumps({"config": {"data_seed": data_seed}}))
+    return directory
+
+
+def test_figures_read_every_curve_first_and_keep_runs_of_one_length(tmp_path, caplog) -> None:
+    from services.cli.figures import _check_data_seed, _training_curves
+
+    runs = {("ppo", 1.0, seed): _curve(tmp_path / f"ppo_rho1_seed{seed}", 250 if seed < 2 else 2) for seed in range(3)}
+    with caplog.at_level("WARNING", logger="services.cli.figures"):
+        curves = _training_curves(runs)
+    assert [len(c["timesteps"]) for c in curves["ppo"][1.0]] == [250, 250]  # not cut to the short run's 2
+    assert "ppo_rho1_seed2/curve.csv end(s) before the other runs' 250 episodes" in caplog.text
+    (runs["ppo", 1.0, 1] / "curve.csv").write_text("episode,timesteps,return,raw_return,trigger_rate\n1,200,-")
+    with pytest.raises(InputError, match="a row without a number") as info:
+        _training_curves(runs)
+    assert info.value.field == str(runs["ppo", 1.0, 1] / "curve.csv")
+    (runs["ppo", 1.0, 1] / "curve.csv").write_text("")
+    with pytest.raises(InputError, match="without episodes"):
+        _training_curves(runs)
+    _check_data_seed(runs, 0)
+    with pytest.raises(InputError, match="trained on the data set of seed 0, .* pass --data-seed 0") as info:
+        _check_data_seed(runs, 3)
+    assert info.value.field == "data_seed"
