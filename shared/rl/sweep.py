@@ -11,9 +11,13 @@ PPO the decision time is also measured with the Clarabel backend (the paper's co
 
 from __future__ import annotations
 
+import contextlib
+import fcntl
 import functools
 import json
 import logging
+import os
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Annotated, Any
@@ -24,7 +28,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from shared.arm.params import ArmParams
 from shared.controller import Controller
 from shared.episode import twin_episode
-from shared.errors import InputError
+from shared.errors import EtdeepcError, InputError
 from shared.messages import MAX_RHO, MAX_TRAIN_STEPS
 from shared.provenance import provenance
 from shared.references import circle
@@ -148,9 +152,31 @@ def evaluate_policy(policy, rho: float, seeds: list[int], backend: str = "fast",
             "seeds": seeds, "backend": backend}
 
 
+@contextlib.contextmanager
+def _working_on(directory: Path) -> Iterator[None]:
+    """Hold ``directory``'s lock (the directory itself, so no lock file is left behind) while a cell
+    is worked on; another sweep on the same cell is an :class:`EtdeepcError` (the lock goes with its
+    holder's process, however it ends)."""
+    directory.mkdir(parents=True, exist_ok=True)
+    handle = os.open(directory, os.O_RDONLY)
+    try:
+        try:
+            fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            raise EtdeepcError(f"{directory}: another sweep is working on this cell") from None
+        yield
+    finally:
+        os.close(handle)
+
+
 def run_cell(cell: Cell, sweep: SweepConfig, out: Path) -> dict:
     """Train (unless done) and evaluate (unless done so) one cell; writes and returns its ``result.json``."""
     directory = Path(out) / "runs" / cell.name
+    with _working_on(directory):
+        return _run_cell(cell, sweep, directory)
+
+
+def _run_cell(cell: Cell, sweep: SweepConfig, directory: Path) -> dict:
     config = cell.train_config(sweep)
     done = finished(directory, config)
     seeds = cell.evaluation(sweep)

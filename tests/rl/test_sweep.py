@@ -251,3 +251,22 @@ def test_figures_read_every_curve_first_and_keep_runs_of_one_length(tmp_path, ca
     with pytest.raises(InputError, match="trained on the data set of seed 0, .* pass --data-seed 0") as info:
         _check_data_seed(runs, 3)
     assert info.value.field == "data_seed"
+
+
+def test_a_cell_another_sweep_works_on_is_refused_and_left_alone(tmp_path) -> None:
+    import fcntl
+    import os
+
+    from shared.errors import EtdeepcError
+    from shared.rl.sweep import run_cell
+
+    directory = tmp_path / "runs" / "ppo_rho1_seed0"
+    directory.mkdir(parents=True)
+    holder = os.open(directory, os.O_RDONLY)  # as a running sweep's worker holds it
+    try:
+        fcntl.flock(holder, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        with pytest.raises(EtdeepcError, match="another sweep is working on this cell"):
+            run_cell(Cell("ppo", 1.0, 0), SweepConfig(steps=200), tmp_path)
+        assert list(directory.iterdir()) == []
+    finally:
+        os.close(holder)
