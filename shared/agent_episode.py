@@ -80,12 +80,13 @@ def run_remote_episode(ports: AgentPorts, policy: TriggerPolicy, plan: EpisodePl
     loop = EventTriggeredLoop(remote, config)
     decided: list[tuple[int, StepOutcome]] = []  # the step whose command goes out next
 
-    failed_at: list[int] = []  # the first failed solve is logged, the others counted (solve_failures)
+    failure_logged = False  # the first failed solve is logged, the others counted (solve_failures)
 
     def hold(t: int, outcome: StepOutcome) -> None:
+        nonlocal failure_logged
         decided.append((t, outcome))
-        if outcome.solve_error is not None and not failed_at:
-            failed_at.append(t)
+        if outcome.solve_error is not None and not failure_logged:
+            failure_logged = True
             log.warning("episode %d: the solve of step %d failed (%s); the plan buffer or the last command supplies "
                         "the inputs, and later failures of this episode are only counted", episode, t,
                         outcome.solve_error)
