@@ -9,7 +9,7 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
-from shared.messages import MAX_WAIT_S
+from shared.messages import WaitSeconds
 from shared.topics import DEFAULT_ARM, check_arm_id
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
@@ -40,8 +40,7 @@ class BusConfig(BaseModel):
     connect: list[str] = Field([DEFAULT_ENDPOINT], description="endpoints to connect to, e.g. tcp/host:7447")
     listen: list[str] = Field([], description="endpoints to listen on (routers and peers)")
     multicast_scouting: bool = Field(False, description="discover peers by UDP multicast (off: explicit endpoints)")
-    connect_timeout_s: float = Field(10.0, gt=0, le=MAX_WAIT_S,
-                                     description="give up connecting to the router after this long, s")
+    connect_timeout_s: WaitSeconds = Field(10.0, description="give up connecting to the router after this long, s")
     zenoh_config: Path | None = Field(None, description="Zenoh JSON5 file applied before the options above")
     arm_id: str = Field(DEFAULT_ARM, description="arm the keys belong to: softarm/<arm_id>/...")
     io_threads: int = Field(0, ge=0, description=IO_THREADS_HELP)

@@ -9,7 +9,7 @@ Floats survive the JSON round trip bit for bit (shortest repr), which the lockst
 from __future__ import annotations
 
 import time
-from typing import Literal
+from typing import Annotated, Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
@@ -24,6 +24,7 @@ MAX_RHO = 1e6
 # The longest timeout, deadline or wait any setting or message may give, s (11.6 days): beyond
 # about 9e9 s Python's waits overflow, and beyond about 2e19 s Zenoh's do.
 MAX_WAIT_S = 1e6
+WaitSeconds = Annotated[float, Field(gt=0, le=MAX_WAIT_S)]  # every timeout, deadline and wait, s
 
 
 def now_ns() -> int:
@@ -88,9 +89,8 @@ class SolveRequest(Message):
     u_ini_steps: list[Vec3] = Field(description="past inputs u_{t-T_ini}..u_{t-1} (T_ini rows), steps")
     y_ini_mm: list[Vec3] = Field(description="past outputs y_{t-T_ini}..y_{t-1} (T_ini rows), mm")
     ref_mm: list[Vec3] = Field(description="reference r_t..r_{t+N-1} (N rows), mm")
-    deadline_s: float | None = Field(None, gt=0, le=MAX_WAIT_S,
-                                     description="how long the caller waits for the reply, s; a replica drops a "
-                                     "request that has waited that long in its queue")
+    deadline_s: WaitSeconds | None = Field(None, description="how long the caller waits for the reply, s; a replica "
+                                           "drops a request that has waited that long in its queue")
 
 
 class SolveReply(Message):

@@ -33,6 +33,7 @@ from shared.messages import (
     EpisodeSummary,
     PolicyAnnouncement,
     PolicyStatus,
+    WaitSeconds,
 )
 from shared.policy_spec import parse_policy
 from shared.policy_swap import SwitchablePolicy
@@ -61,15 +62,13 @@ class AgentSettings(SingleWorkerSettings):
     settle_s: float | None = Field(None, ge=0, le=MAX_WAIT_S,
                                    description="wall clock: wait after a command before reading the "
                                    "pose, s (default: 0.1 s or half the period, whichever is shorter)")
-    solve_deadline_s: float = Field(1.0, gt=0, le=MAX_WAIT_S,
-                                    description="a solve not answered by then counts as failed, s")
-    pose_timeout_s: float = Field(5.0, gt=0, le=MAX_WAIT_S,
-                                  description="give up an episode when the plant is silent this long, s")
+    solve_deadline_s: WaitSeconds = Field(1.0, description="a solve not answered by then counts as failed, s")
+    pose_timeout_s: WaitSeconds = Field(5.0, description="give up an episode when the plant is silent this long, s")
     t_ini: int = Field(20, ge=1, description="past window T_ini of the solver's data model")
     horizon: int = Field(25, ge=2, description="prediction horizon N of the solver's data model")
     autostart: int = Field(0, ge=0, description="episodes to run on start-up, once `require` are alive")
     require: list[ServiceName] = Field(["plant", "mocap", "solver"], description="services awaited before autostart")
-    peer_timeout_s: float = Field(60.0, gt=0, le=MAX_WAIT_S, description="how long to wait for `require`, s")
+    peer_timeout_s: WaitSeconds = Field(60.0, description="how long to wait for `require`, s")
     exit_when_done: bool = Field(False, description="exit after the autostart episodes")
 
     @model_validator(mode="after")

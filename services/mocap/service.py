@@ -19,7 +19,7 @@ from pydantic_settings import SettingsConfigDict
 from services.shell import POLL_S, SingleWorkerSettings, declare_ready
 from shared.bus import open_bus
 from shared.errors import EtdeepcError
-from shared.messages import MAX_WAIT_S, ArmState, TipPose, Vec3
+from shared.messages import ArmState, TipPose, Vec3, WaitSeconds
 from shared.topics import STATE, TIP
 
 log = logging.getLogger(__name__)
@@ -32,7 +32,7 @@ class MocapSettings(SingleWorkerSettings):
 
     source: Literal["twin", "natnet"] = Field("twin", description="where frames come from")
     offset_mm: Vec3 = Field((0.0, 0.0, 0.0), description="calibration offset added to every frame, mm")
-    stale_after_s: float = Field(2.0, gt=0, le=MAX_WAIT_S, description="warn when no frame arrived for this long, s")
+    stale_after_s: WaitSeconds = Field(2.0, description="warn when no frame arrived for this long, s")
     natnet_group: str = Field("239.255.42.99", description="NatNet multicast group of the OptiTrack server")
     natnet_data_port: int = Field(1511, gt=0, lt=65536, description="NatNet data port (UDP)")
     natnet_command_port: int = Field(1510, gt=0, lt=65536, description="NatNet command port (UDP)")

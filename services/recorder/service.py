@@ -28,7 +28,7 @@ from shared.bus_session import checked_key_expr
 from shared.channels import FifoChannel
 from shared.codec import MessageError, decode
 from shared.errors import InputError
-from shared.messages import MAX_WAIT_S, RecorderStatus, StatusRequest
+from shared.messages import RecorderStatus, StatusRequest, WaitSeconds
 from shared.provenance import git_revision, versions
 from shared.recording import RecordingWriter
 from shared.topics import ALL_KEYS, RECORDER_STATUS, UnknownKeyError, model_for_key
@@ -50,8 +50,7 @@ class RecorderSettings(ServiceSettings):
                       description="MCAP file to write, a new one (default runs/recording-<UTC time>.mcap)")
     key_expr: str = Field(ALL_KEYS, description="what to record (a Zenoh key expression)")
     chunk_size_bytes: int = Field(32 * 1024, ge=1024, description="MCAP chunk size, bytes")
-    flush_interval_s: float = Field(0.5, gt=0, le=MAX_WAIT_S,
-                                    description="longest time a message waits before reaching the file, s")
+    flush_interval_s: WaitSeconds = Field(0.5, description="longest time a message waits before reaching the file, s")
 
     @field_validator("key_expr")
     @classmethod

@@ -24,7 +24,7 @@ from services.shell import ServiceSettings, declare_ready
 from shared.bus import open_bus
 from shared.codec import encoding_of
 from shared.errors import EtdeepcError
-from shared.messages import MAX_WAIT_S
+from shared.messages import WaitSeconds
 from shared.recording_read import RecordedMessage, read_recording
 from shared.topics import POLICY, ServiceName, UnknownKeyError, key_matches, model_for_key, topic_for_key
 
@@ -40,7 +40,7 @@ class ReplaySettings(ServiceSettings):
     speed: float = Field(1.0, ge=0, description="1 = real time, >1 faster, 0 = as fast as possible")
     keys: list[str] = Field([], description="key expressions to replay (default: every known key but trainer/policy)")
     wait_for: list[ServiceName] = Field([], description="services whose liveliness tokens must be present first")
-    peer_timeout_s: float = Field(60.0, gt=0, le=MAX_WAIT_S, description="how long to wait for `wait_for`, s")
+    peer_timeout_s: WaitSeconds = Field(60.0, description="how long to wait for `wait_for`, s")
 
 
 def selected(messages: list[RecordedMessage], patterns: list[str]) -> tuple[list[RecordedMessage], set[str], int]:

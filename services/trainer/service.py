@@ -32,13 +32,13 @@ from services.trainer.job import JobCancelledError, JobSpec, run_job
 from shared.bus import Client, Publisher, Request, open_bus
 from shared.errors import EtdeepcError
 from shared.messages import (
-    MAX_WAIT_S,
     PolicyAnnouncement,
     SolveReply,
     SolveRequest,
     TrainAccepted,
     TrainProgress,
     TrainRequest,
+    WaitSeconds,
 )
 from shared.policy_swap import sha256_of
 from shared.topics import POLICY, PROGRESS, SOLVE, TRAIN
@@ -61,8 +61,7 @@ class TrainerSettings(ServiceSettings):
     max_jobs: int = Field(1, ge=1, description="jobs running at once, each in a process of its own (a seed "
                                                "gives the same run however many run; a process adds about 4 s "
                                                "of start-up to its job); more are refused as busy")
-    solve_deadline_s: float = Field(1.0, gt=0, le=MAX_WAIT_S,
-                                    description="deadline of a remote solve during training, s")
+    solve_deadline_s: WaitSeconds = Field(1.0, description="deadline of a remote solve during training, s")
     horizon: int = Field(25, ge=2, description="prediction horizon N of the solver's data model")
     max_solve_failures: int = Field(
         200, ge=1, description="remote solves failing in a row (200: a whole episode) after which a job fails")
