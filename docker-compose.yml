@@ -11,8 +11,10 @@
 # user: `mkdir runs && sudo chown 1000 runs`); compose refuses to start without it. The router is
 # published on this host only: ETDEEPC_PUBLISH_ADDRESS=0.0.0.0 (or one interface's address) lets a
 # solver on another machine in, and with it anyone on that network (the router has no access
-# control, and in the hw profile a plant/command moves the arm). Every service connects to the router as a client (deploy/zenoh/client.json5); multicast
-# scouting is off everywhere. See docs/distributed.md.
+# control, and in the hw profile a plant/command moves the arm). Every service connects to the
+# router as a client (deploy/zenoh/client.json5); multicast scouting is off everywhere. Build with
+# TORCH_INDEX_URL set to an index of torch's CPU wheels (see deploy/Dockerfile). See
+# docs/distributed.md.
 name: etdeepc
 
 x-service: &service
@@ -20,6 +22,8 @@ x-service: &service
   build:
     context: .
     dockerfile: deploy/Dockerfile
+    args:  # an index serving torch's CPU wheels; unset, the image gets the default index's CUDA build
+      TORCH_INDEX_URL: ${TORCH_INDEX_URL:-}
   restart: unless-stopped
   init: true
   depends_on:

@@ -13,9 +13,13 @@ COPY pyproject.toml README.md ./
 COPY deploy/constraints.txt ./deploy/
 COPY shared ./shared
 COPY services ./services
-# CPU wheels of torch: the trigger networks are tiny and the image stays a fraction of the CUDA size.
+# The trigger networks are tiny, so torch's CPU build is all the image needs, a fraction of the CUDA
+# build's size. Give the address of an index that serves torch's CPU wheels (PyTorch publishes one)
+# as --build-arg TORCH_INDEX_URL=... (compose passes the variable of that name on); without it pip
+# takes torch from the default index, which on Linux x86-64 is the CUDA build.
 # The constraints hold every package at the version the tests ran against.
-RUN pip install --extra-index-url https://download.pytorch.org/whl/cpu -c deploy/constraints.txt . \
+ARG TORCH_INDEX_URL=
+RUN pip install ${TORCH_INDEX_URL:+--extra-index-url "$TORCH_INDEX_URL"} -c deploy/constraints.txt . \
     && useradd --create-home --uid 1000 etdeepc \
     && mkdir -p /data/runs && chown -R etdeepc /data
 

@@ -37,7 +37,8 @@ def compose(*args: str, file: Path = ROOT / "docker-compose.yml") -> subprocess.
 
 
 @pytest.mark.parametrize("profile", [None, "sim", "hw"])
-def test_compose_file_validates(profile):
+def test_compose_file_validates(profile, monkeypatch):
+    monkeypatch.delenv("TORCH_INDEX_URL", raising=False)
     done = compose(*(["--profile", profile] if profile else []), "config", "--format", "json")
     assert done.returncode == 0, done.stderr
     services = json.loads(done.stdout)["services"]
@@ -45,7 +46,7 @@ def test_compose_file_validates(profile):
     assert services["router"]["healthcheck"]["test"][-1].endswith("/@/*/router")  # reaches no service
     ours = {name: spec for name, spec in services.items() if name != "router"}
     assert all(spec["image"] == "etdeepc:0.1.0" and spec["build"]["dockerfile"] == "deploy/Dockerfile"
-               for spec in ours.values())
+               and spec["build"]["args"] == {"TORCH_INDEX_URL": ""} for spec in ours.values())
     assert all("healthcheck" in spec for spec in ours.values())
     expected = {None: set(), "sim": {"plant", "mocap", "solver", "agent", "recorder", "trainer"},
                 "hw": {"plant-hw", "mocap-hw", "solver", "agent-hw", "recorder"}}[profile]
@@ -131,6 +132,15 @@ def test_the_router_config_answers_the_healthcheck_query_from_its_admin_space():
 def test_dockerfile_installs_the_project_and_runs_services():
     text = (ROOT / "deploy" / "Dockerfile").read_text()
     assert "FROM python:3.11" in text and "pip install" in text and 'ENTRYPOINT ["python", "-m"]' in text
+    assert "ARG TORCH_INDEX_URL=" in text and "://" not in text  # the CPU wheels' index is the builder's choice
+
+
+def test_compose_passes_the_torch_index_on_to_the_build(monkeypatch):
+    monkeypatch.setenv("TORCH_INDEX_URL", "http://wheels.invalid/cpu")
+    done = compose("--profile", "sim", "config", "--format", "json")
+    assert done.returncode == 0, done.stderr
+    assert {spec["build"]["args"]["TORCH_INDEX_URL"] for name, spec in json.loads(done.stdout)["services"].items()
+            if name != "router"} == {"http://wheels.invalid/cpu"}
 
 
 def test_the_constraints_hold_every_pin_of_the_project_and_the_image_installs_with_them():
