@@ -22,6 +22,7 @@ from shared.arm.kinematics import steps_from_lengths
 from shared.arm.params import ArmParams
 from shared.arm.twin import SimArm
 from shared.errors import DatasetError
+from shared.files import part_of
 from shared.progress import progress
 from shared.references import RAMP_HOLD_RATE_HZ, ramp_and_hold_poses
 
@@ -48,7 +49,7 @@ class Dataset:
         """Write ``path`` (.npz) atomically: a crash never leaves a half-written file."""
         path = Path(path)
         path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(path.name + ".part")
+        tmp = part_of(path)
         with tmp.open("wb") as handle:
             np.savez(handle, u_steps=self.u_steps, y_mm=self.y_mm, meta=json.dumps(self.meta))
         tmp.replace(path)

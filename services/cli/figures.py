@@ -22,6 +22,7 @@ from services.cli.options import output_dir, parse_seeds, seed_arg
 from shared.arm.params import ArmParams
 from shared.episode import twin_episode
 from shared.errors import InputError
+from shared.files import write_text_atomically
 from shared.provenance import provenance
 from shared.references import circle, multistep
 from shared.trigger.policies import PeriodicPolicy, ThresholdPolicy
@@ -97,7 +98,7 @@ def cmd_figures(args: argparse.Namespace) -> int:
     record = {"figures": [str(p) for p in written], "equal_rate": summary, "eval_seeds": seeds,
               "threshold_mm": tuned["threshold_mm"], "runs": sorted(str(d) for d in runs.values()),
               "provenance": provenance(seed=args.seed)}
-    (out / "figures.json").write_text(json.dumps(record, indent=2) + "\n")
+    write_text_atomically(out / "figures.json", json.dumps(record, indent=2) + "\n")
     for name, stats in summary.items():
         print(f"{name:<24} trigger {100 * stats['trigger_rate'][0]:5.1f} %  RMSE {stats['rmse_mm'][0]:.4f} "
               f"+- {stats['rmse_mm'][1]:.4f} mm  (noise seeds {seeds})")

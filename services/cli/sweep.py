@@ -28,6 +28,7 @@ from services.cli.options import output_dir, parse_seeds
 from services.cli.processes import sigterm_interrupts
 from services.cli.train import add_train_options, check_rho
 from shared.errors import EtdeepcError, InputError
+from shared.files import write_together
 from shared.provenance import provenance
 from shared.rl.config import check_algo, validated
 
@@ -219,7 +220,7 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     record = {"rows": rows, "checks": found, "sweep": sweep.model_dump(mode="json"),
               "clarabel_seeds": clarabel_seeds, "provenance": made_by}
     _warn_if_another_grid(out / "table1.json", record["sweep"])
-    _write_together({out / "table1.md": table.markdown(rows, found, header), out / "table1.csv": table.csv_text(rows),
+    write_together({out / "table1.md": table.markdown(rows, found, header), out / "table1.csv": table.csv_text(rows),
                      out / "table1.json": json.dumps(record, indent=2) + "\n"})
     print((out / "table1.md").read_text())
     return 0
@@ -235,15 +236,6 @@ def _warn_if_another_grid(path: Path, sweep: dict) -> None:
         keys = sorted(key for key in set(before) | set(sweep) if before.get(key) != sweep.get(key))
         differ = ", ".join(f"{key} {before.get(key)!r} -> {sweep.get(key)!r}" for key in keys)
         log.warning("%s described another sweep (%s); its table is replaced, its cells stay in runs/", path, differ)
-
-
-def _write_together(files: dict[Path, str]) -> None:
-    """Write every file aside first, then rename them into place: a kill while they are written leaves
-    whole files (the old ones, or the new ones once renamed), never half of one."""
-    for path, text in files.items():
-        path.with_name(path.name + ".part").write_text(text)
-    for path in files:
-        path.with_name(path.name + ".part").replace(path)
 
 
 def register(sub: argparse._SubParsersAction) -> None:

@@ -36,6 +36,7 @@ from services.cli.options import (
 from services.cli.processes import ProcessGroup, sigterm_interrupts
 from shared.bus import Bus, open_router
 from shared.errors import EtdeepcError, InputError
+from shared.files import write_text_atomically
 from shared.messages import EpisodeRequest, EpisodeSummary
 from shared.provenance import provenance
 from shared.topics import RUN
@@ -192,7 +193,7 @@ def cmd_up(args: argparse.Namespace) -> int:
     for key in REPORTED:
         log.info("%-16s %s", key, record[key])
     record = record | {"provenance": provenance(seed=args.seed)}
-    (Path(record["run_dir"]) / "result.json").write_text(json.dumps(record, indent=2) + "\n")
+    write_text_atomically(Path(record["run_dir"]) / "result.json", json.dumps(record, indent=2) + "\n")
     if args.json:
         emit_json(record)
     else:

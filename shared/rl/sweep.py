@@ -29,6 +29,7 @@ from shared.arm.params import ArmParams
 from shared.controller import Controller
 from shared.episode import twin_episode
 from shared.errors import EtdeepcError, InputError
+from shared.files import write_text_atomically
 from shared.messages import MAX_RHO, MAX_TRAIN_STEPS
 from shared.provenance import provenance
 from shared.references import circle
@@ -111,10 +112,7 @@ def finished(directory: Path, config: TrainConfig) -> dict | None:
 
 def write_json(path: Path, record: dict) -> None:
     """Write ``record`` to ``path`` atomically (a killed sweep never leaves half a file)."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    part = path.with_name(path.name + ".part")
-    part.write_text(json.dumps(record, indent=2) + "\n")
-    part.replace(path)
+    write_text_atomically(path, json.dumps(record, indent=2) + "\n")
 
 
 def evaluated_as(result: dict) -> dict[str, list[int]]:

@@ -34,6 +34,7 @@ from stable_baselines3.common.callbacks import CallbackList
 
 from shared.controller import Controller
 from shared.errors import InputError
+from shared.files import write_text_atomically
 from shared.messages import MAX_RHO, MAX_TRAIN_STEPS
 from shared.provenance import provenance
 from shared.rl.agents import Algo, hyperparameters, make_model
@@ -146,9 +147,7 @@ def _keep_interrupted(model, meta: dict, validator: _Validator, config: TrainCon
         record = {"config": config.model_dump(mode="json"), "steps_run": steps, "wall_s": wall_s,
                   "stopped_by": f"{type(exc).__name__}: {exc}", "best_so_far": validator.best, "files": files,
                   "provenance": provenance(seed=config.seed)}
-        part = out_dir / f"{INTERRUPTED}.part"
-        part.write_text(json.dumps(record, indent=2, default=str) + "\n")
-        part.replace(out_dir / INTERRUPTED)
+        write_text_atomically(out_dir / INTERRUPTED, json.dumps(record, indent=2, default=str) + "\n")
         log.warning("%s rho=%g seed=%d stopped at step %d of %d: its weights and best checkpoint so far are in %s",
                     config.algo, config.rho, config.seed, steps, config.steps, out_dir)
     except Exception:
@@ -217,7 +216,7 @@ def run_training(config: TrainConfig, out_dir: Path, on_progress: Callable[[int,
               "timings": timings.summary(), "files": {"policy": policy_path.name, "final": "final.zip",
                                                       "curve": "curve.csv"},
               "provenance": provenance(seed=config.seed)}
-    (out_dir / "config.json").write_text(json.dumps(record, indent=2, default=str) + "\n")
+    write_text_atomically(out_dir / "config.json", json.dumps(record, indent=2, default=str) + "\n")
     log.info("%s rho=%g seed=%d: %d steps in %.1f s, selected %s", config.algo, config.rho, config.seed,
              model.num_timesteps, timings.total_s, record["selected"])
     return policy_path
