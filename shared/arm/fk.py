@@ -1,4 +1,7 @@
-"""Forward kinematics: tendon lengths -> bending angle and direction (paper eqs. 1-5).
+"""Forward kinematics: tendon lengths -> bending angle and direction.
+
+Equations 1-5 are the static tendon model of Qi et al. (IEEE/ASME T-Mech 2024) that the paper's
+simulator uses, numbered as in docs/core.md (the paper's own eqs. 1-5 are the data model).
 
 Three solvers, tried in order, and every answer says which one produced it:
 

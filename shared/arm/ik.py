@@ -1,4 +1,6 @@
-"""Inverse kinematics: bending angle and direction -> tendon lengths (paper eqs. 1-4, tensions >= 0).
+"""Inverse kinematics: bending angle and direction -> tendon lengths (static model, eqs. 1-4, tensions >= 0).
+
+The equations are those of :mod:`shared.arm.fk` (Qi et al.'s static model, numbered as in docs/core.md).
 
 The reference minimises sum_i T_i^2 subject to equations 1-4 with T_i >= 0, then reads the lengths
 off equation 5. The minimiser leaves the tendon opposite the bending direction slack (T_j = 0),

@@ -14,6 +14,9 @@ from shared.deepc.problem import DeePCProblem
 from shared.errors import SolverError
 
 _OK = {clarabel.SolverStatus.Solved}
+# A bound counts as active within this distance (scaled units): the interior-point solution stops
+# about 1e-6 inside a bound it holds at the default tolerance, past a tighter count's reach.
+ACTIVE_TOL = 1e-5
 
 
 class ClarabelSolver:
@@ -51,6 +54,6 @@ class ClarabelSolver:
         cfg, model = problem.config, problem.model
         u = (model.uf @ g).reshape(cfg.horizon, model.m) * cfg.u_scale_steps
         y = (model.yf @ g).reshape(cfg.horizon, model.p) * cfg.y_scale_mm
-        u_act, y_act = problem.active_bounds(g, tol=1e-7)
+        u_act, y_act = problem.active_bounds(g, tol=ACTIVE_TOL)
         return Plan(u, y, int(u_act.sum() + y_act.sum()), self.name, int(solution.iterations),
                     g if want_g else None)

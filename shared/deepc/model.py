@@ -1,4 +1,4 @@
-"""SVD-reduced Hankel data model (paper eqs. 2-5).
+"""SVD-reduced Hankel data model (paper eqs. 2, 4-6).
 
 The stacked Hankel H = [H_L(u); H_L(y)] of the data is factorised H = W Sigma V^T and truncated
 to rank r: H_bar = H V_1 = W_1 Sigma_1, so every trajectory the model admits is H_bar g_bar with

@@ -17,8 +17,9 @@ class Plan:
         y_mm: (N, p) predicted outputs in mm.
         active_bounds: input/output bounds active at the optimum, a diagnostic whose count is the
             backend's: the fast solver counts the bounds with a nonzero multiplier, Clarabel the
-            bounds met within 1e-7 (scaled units), so a bound that holds with a zero multiplier
-            counts for Clarabel only.
+            bounds met within ``ACTIVE_TOL`` = 1e-5 (scaled units: an interior-point solution
+            stops about 1e-6 inside a bound it holds), so a bound that holds with a zero multiplier,
+            or is within 1e-5 of holding, counts for Clarabel only.
         backend: name of the solver that produced it.
         iterations: active-set or interior-point iterations (0 for the explicit map).
         g: (r,) optimal reduced decision vector, when the caller asked for it.

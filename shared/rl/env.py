@@ -4,11 +4,14 @@ The environment composes the core's pieces and copies none of their logic: the t
 (:class:`shared.arm.twin.SimArm`), the SVD-DeePC solver and the supervisor of eq. (8) inside
 :class:`shared.trigger.loop.EventTriggeredLoop`. One step is one sample of Algorithm 1:
 
-* observation s_t = [e_t, de_t] (6,), e = r - y in mm (as the reference implementation; scaled when
-  normalisation is on), de = 0 at reset;
+* observation s_t = [e_{t-1}, de_{t-1}] (6,), the error e = r - y in mm of the last sample and its
+  change (as the reference implementation; scaled when normalisation is on), de = 0 at reset (the
+  timing of :mod:`shared.trigger.loop`);
 * action a_t in {0, 1}: propose a re-solve;
-* reward R_t = -(||e_t||^2_W + rho delta_t) with W = weight I (3.33 I by default) and delta_t the action **after** the
-  override, so forced solves (empty buffer, N - 1 reuses, failed solve) are paid for;
+* reward R_t = -(||e_t||^2_W + rho delta_t) with e_t = r_t - y_t of the sample that this step's
+  command produced (the next observation's error, so the action weighs on it), W = weight I
+  (3.33 I by default) and delta_t the action **after** the override, so forced solves (empty
+  buffer, N - 1 reuses, failed solve) are paid for;
 * episodes of ``episode_steps`` (200) samples end by truncation only.
 """
 

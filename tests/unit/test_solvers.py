@@ -57,6 +57,8 @@ def test_fast_matches_tight_clarabel_in_objective_and_kkt(controller, reference_
     if name == "active":
         assert fast.active_bounds > 0 and np.max(fast.u_steps) == pytest.approx(1200.0, abs=1e-6)
         assert fast.iterations > 0
+        # Clarabel at its default tolerance stops just inside the bound: its count finds it all the same
+        assert ClarabelSolver(problem).solve(u_ini, y_ini, ref).active_bounds == fast.active_bounds
     else:
         assert fast.active_bounds == 0 and fast.iterations == 0
 
