@@ -19,7 +19,7 @@ from shared.arm.effects import NonIdealEffects
 from shared.arm.fk import FKBranch
 from shared.arm.ik import InverseKinematics
 from shared.arm.kinematics import steps_from_lengths
-from shared.arm.params import ArmParams
+from shared.arm.params import Actuator, ArmParams
 from shared.arm.twin import SimArm
 from shared.errors import DatasetError
 from shared.files import part_of
@@ -29,6 +29,7 @@ from shared.references import RAMP_HOLD_RATE_HZ, ramp_and_hold_poses
 log = logging.getLogger(__name__)
 
 FORMAT = "etdeepc-dataset/1"
+MAX_ABS_Y_MM = 1000.0  # a tip position over a metre from the base is no measurement of this arm (L = 93 mm)
 
 
 @dataclass(frozen=True)
@@ -56,11 +57,15 @@ class Dataset:
         return path
 
     @classmethod
-    def load(cls, path: Path) -> Dataset:
-        """Read and check a data set written by :meth:`save`."""
+    def load(cls, path: Path, max_abs_steps: float = Actuator().max_abs_steps) -> Dataset:
+        """Read and check a data set written by :meth:`save`: (T, 3) finite samples, inputs within
+        +-``max_abs_steps`` and tip positions within +-``MAX_ABS_Y_MM``; :class:`DatasetError` otherwise."""
         path = Path(path)
         try:
-            with np.load(path, allow_pickle=False) as data:
+            archive = np.load(path, allow_pickle=False)
+            if not isinstance(archive, np.lib.npyio.NpzFile):
+                raise DatasetError(f"{path}: one .npy array, not an .npz archive of a data set")
+            with archive as data:
                 u, y, meta = data["u_steps"], data["y_mm"], json.loads(str(data["meta"]))
         except FileNotFoundError:
             raise DatasetError(f"{path}: no such data set file") from None
@@ -77,7 +82,22 @@ class Dataset:
             raise DatasetError(f"{path}: u_steps {u.shape} and y_mm {y.shape} must both be (T, 3)")
         if not (np.all(np.isfinite(u)) and np.all(np.isfinite(y))):
             raise DatasetError(f"{path}: non-finite samples")
+        if len(u) and np.max(np.abs(u)) > max_abs_steps:
+            raise DatasetError(f"{path}: u_steps reaches {np.max(np.abs(u)):.6g} steps, beyond the actuator "
+                               f"range +-{max_abs_steps:g}")
+        if len(y) and np.max(np.abs(y)) > MAX_ABS_Y_MM:
+            raise DatasetError(f"{path}: y_mm reaches {np.max(np.abs(y)):.6g} mm from the base, beyond "
+                               f"+-{MAX_ABS_Y_MM:g} mm: not tip positions in mm of this arm")
         return cls(u, y, meta)
+
+
+def is_dataset_file(path: Path) -> bool:
+    """Whether ``path`` is an .npz archive holding a data set's arrays (however damaged otherwise)."""
+    try:
+        with zipfile.ZipFile(path) as archive:
+            return {"u_steps.npy", "y_mm.npy"} <= set(archive.namelist())
+    except (OSError, zipfile.BadZipFile):
+        return False
 
 
 def ramp_and_hold_steps(params: ArmParams) -> np.ndarray:

@@ -22,6 +22,7 @@ from services.cli.options import (
 )
 from services.cli.plots import plot_episodes
 from shared.arm.params import ArmParams
+from shared.dataset import is_dataset_file
 from shared.episode import EpisodeLog, twin_episode
 from shared.errors import InputError
 from shared.metrics import RMSE_WINDOW, rmse_window
@@ -73,6 +74,10 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     reference = _reference(args)
     plot = args.plot and output_file(args.plot, "plot", PLOT_SUFFIXES)
     save = args.save and output_file(args.save, "save", (".npz",))
+    if save and is_dataset_file(save):  # an episode log written over it would lose the data set
+        read_here = args.dataset is not None and save.resolve() == Path(args.dataset).resolve()
+        raise InputError("save", f"{save} is a data set{' (the --dataset of this run)' if read_here else ''}; "
+                                 "choose another file for the episode log")
     controller = controller_from_args(args)
     run = twin_episode(controller, policy, reference, args.seed, args.rho, show_progress=True)
     metrics = run.metrics()

@@ -35,6 +35,7 @@ from services.cli.options import (
 )
 from services.cli.processes import ProcessGroup, sigterm_interrupts
 from shared.bus import Bus, open_router
+from shared.dataset import Dataset
 from shared.errors import EtdeepcError, InputError
 from shared.files import write_text_atomically
 from shared.messages import EpisodeRequest, EpisodeSummary
@@ -121,9 +122,9 @@ def check_args(args: argparse.Namespace) -> None:
     if args.out_dir is not None and any(output_dir(args.out_dir, "out_dir").glob("*")):
         # its logs, services.json and recording would be overwritten before the recorder refused
         raise InputError("out_dir", f"{args.out_dir} is not empty (an earlier run?); name a new directory")
-    if args.dataset is not None and not args.dataset.is_file():
-        raise InputError("dataset", f"{args.dataset}: no such file")
     check_data_source(args.dataset, args.data_seed)
+    if args.dataset is not None:  # read once here: a bad file is named before any service starts
+        Dataset.load(args.dataset)
 
 
 def run_up(args: argparse.Namespace) -> dict:

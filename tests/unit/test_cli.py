@@ -3,6 +3,7 @@
 import json
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -153,6 +154,17 @@ def test_the_per_step_log_is_the_file_named_with_its_provenance(capsys, dataset_
     with np.load(log) as saved:
         record = json.loads(str(saved["record"]))
     assert record["steps"] == 20 and record["provenance"]["command"].startswith("etdeepc")
+
+
+def test_the_per_step_log_never_replaces_a_data_set(capsys, dataset_file, tmp_path):
+    before = Path(dataset_file).read_bytes()
+    assert main(["evaluate", "--dataset", dataset_file, "--steps", "5", "--save", dataset_file]) == 2
+    assert f"save: {dataset_file} is a data set (the --dataset of this run)" in capsys.readouterr().err
+    other = tmp_path / "other.npz"
+    other.write_bytes(before)
+    assert main(["evaluate", "--dataset", dataset_file, "--steps", "5", "--save", str(other)]) == 2
+    assert f"save: {other} is a data set; choose another file" in capsys.readouterr().err
+    assert Path(dataset_file).read_bytes() == before == other.read_bytes()
 
 
 def test_json_never_holds_nan(capsys):

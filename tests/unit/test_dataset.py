@@ -72,3 +72,20 @@ def test_outputs_of_another_length_than_the_inputs_are_refused(tmp_path):
     np.savez(path, u_steps=np.zeros((10, 3)), y_mm=np.zeros((9, 3)), meta=json.dumps({"format": "etdeepc-dataset/1"}))
     with pytest.raises(DatasetError, match=r"must both be \(T, 3\)"):
         Dataset.load(path)
+
+
+def test_a_single_npy_array_under_an_npz_name_is_refused(tmp_path):
+    path = tmp_path / "plain.npz"
+    with path.open("wb") as handle:
+        np.save(handle, np.zeros((10, 3)))
+    with pytest.raises(DatasetError, match="one .npy array, not an .npz archive"):
+        Dataset.load(path)
+
+
+@pytest.mark.parametrize(("scale_u", "shift_y", "match"), [(10.0, 0.0, "u_steps reaches 17640 steps"),
+                                                             (1e200, 0.0, "u_steps reaches 1.764e"),
+                                                             (1.0, 1e6, r"y_mm reaches 1\.0000\de\+06 mm")])
+def test_samples_out_of_the_arms_range_are_refused(tmp_path, dataset, scale_u, shift_y, match):
+    scaled = Dataset(dataset.u_steps * scale_u, dataset.y_mm + shift_y, dataset.meta)
+    with pytest.raises(DatasetError, match=match):
+        Dataset.load(scaled.save(tmp_path / "scaled.npz"))
