@@ -4,7 +4,9 @@ Writes into ``--out``: ``fig3_rho_effect.png`` (error and triggers per rho on th
 ``fig4_multistep.png`` (the unseen multi-step in bending angle and direction, with triggers),
 ``training_curves.png``, ``path3d.png`` (periodic, PPO and threshold against the circle) and
 ``learned_vs_threshold.png`` (PPO and the threshold tuned to its trigger rate), plus
-``figures.json`` with the numbers shown and the provenance.
+``figures.json`` with the numbers shown and the provenance. The set is drawn aside first and
+replaces an earlier call's figures only once all of it is drawn: an interrupted call leaves the
+old set as it was.
 """
 
 from __future__ import annotations
@@ -13,6 +15,7 @@ import argparse
 import json
 import logging
 import re
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -30,6 +33,7 @@ from shared.trigger.tuning import tune_threshold
 
 log = logging.getLogger(__name__)
 
+STAGE = ".figures.part"  # the directory in --out where a call draws its set before it replaces the last
 RUN_NAME = re.compile(r"^(dqn|a2c|ppo)_rho([0-9.]+)_seed(\d+)$")
 
 
@@ -56,10 +60,6 @@ def _source(args: argparse.Namespace) -> dict[tuple[str, float, int], Path]:
 
 def cmd_figures(args: argparse.Namespace) -> int:
     """Write the RL figures (see the module docstring) from PPO runs and all training curves."""
-    from shared.rl.env import default_controller
-    from shared.rl.policy_io import load_policy
-
-    out = output_dir(args.out, "out")
     runs = _source(args)
     seeds = parse_seeds(args.eval_seeds, "eval_seeds")
     rhos = sorted(rho for algo, rho, seed in runs if algo == "ppo" and seed == args.seed)
@@ -67,6 +67,31 @@ def cmd_figures(args: argparse.Namespace) -> int:
         raise InputError("compare_rho", f"no PPO run with rho={args.compare_rho:g} (have {rhos})")
     curves = _training_curves(runs)  # every input is read before the episodes run
     _check_data_seed(runs, args.data_seed)
+    out = output_dir(args.out, "out")
+    stage = out / STAGE
+    shutil.rmtree(stage, ignore_errors=True)  # a set an earlier, interrupted call left half drawn
+    stage.mkdir()
+    try:
+        summary, record = _draw(args, runs, curves, seeds, stage)
+        # the whole set is drawn: only now does it replace the figures of an earlier call
+        record["figures"] = [str(path.replace(out / path.name)) for path in record["figures"]]
+        write_text_atomically(out / "figures.json", json.dumps(record, indent=2) + "\n")
+    finally:
+        shutil.rmtree(stage, ignore_errors=True)
+    for name, stats in summary.items():
+        print(f"{name:<24} trigger {100 * stats['trigger_rate'][0]:5.1f} %  RMSE {stats['rmse_mm'][0]:.4f} "
+              f"+- {stats['rmse_mm'][1]:.4f} mm  (noise seeds {seeds})")
+    print("\n".join(record["figures"]))
+    return 0
+
+
+def _draw(args: argparse.Namespace, runs: dict[tuple[str, float, int], Path], curves: dict, seeds: list[int],
+          into: Path) -> tuple[dict, dict]:
+    """Run the episodes and draw every figure into ``into``; returns (the equal-rate summary, the
+    record of figures.json with the figures' paths there)."""
+    from shared.rl.env import default_controller
+    from shared.rl.policy_io import load_policy
+
     controller = default_controller(args.data_seed)
     params = ArmParams()
     ppo = {rho: load_policy(d / "policy.zip") for (algo, rho, seed), d in sorted(runs.items())
@@ -76,9 +101,12 @@ def cmd_figures(args: argparse.Namespace) -> int:
                                   ("fig4_multistep.png", multistep(params), rl_plots.multistep_poses)):
         logs = {f"PPO rho={rho:g}": twin_episode(controller, policy, reference, args.seed, rho)
                 for rho, policy in ppo.items()}
-        written.append(plot(logs, out / name, f"PPO-based RL-ET-DeePC, {name[5:-4].replace('_', ' ')} "
-                                              f"(noise seed {args.seed})"))
-    written.append(rl_plots.training_curves(curves, out / "training_curves.png"))
+        written.append(plot(logs, into / name, f"PPO-based RL-ET-DeePC, {name[5:-4].replace('_', ' ')} "
+                                               f"(noise seed {args.seed})"))
+    if curves:
+        written.append(rl_plots.training_curves(curves, into / "training_curves.png"))
+    else:
+        log.warning("none of the runs has a training curve (curve.csv): training_curves.png is not drawn")
     rho = args.compare_rho if args.compare_rho is not None else max(ppo)
     reference = circle(params)
     learned = [twin_episode(controller, ppo[rho], reference, s, rho).metrics() for s in seeds]
@@ -92,18 +120,13 @@ def cmd_figures(args: argparse.Namespace) -> int:
                                                                     threshold))}
     title = f"equal trigger rate ({100 * rate:.1f} % vs {100 * tuned['trigger_rate']:.1f} %)"
     written.append(rl_plots.equal_rate(logs, {k: v["rmse_mm"] for k, v in summary.items()},
-                                       out / "learned_vs_threshold.png", title))
+                                       into / "learned_vs_threshold.png", title))
     logs = {"periodic": twin_episode(controller, PeriodicPolicy(), reference, args.seed, rho)} | logs
-    written.append(rl_plots.path_3d(logs, out / "path3d.png", f"circle, noise seed {args.seed}"))
-    record = {"figures": [str(p) for p in written], "equal_rate": summary, "eval_seeds": seeds,
+    written.append(rl_plots.path_3d(logs, into / "path3d.png", f"circle, noise seed {args.seed}"))
+    record = {"figures": written, "equal_rate": summary, "eval_seeds": seeds,
               "threshold_mm": tuned["threshold_mm"], "runs": sorted(str(d) for d in runs.values()),
               "provenance": provenance(seed=args.seed)}
-    write_text_atomically(out / "figures.json", json.dumps(record, indent=2) + "\n")
-    for name, stats in summary.items():
-        print(f"{name:<24} trigger {100 * stats['trigger_rate'][0]:5.1f} %  RMSE {stats['rmse_mm'][0]:.4f} "
-              f"+- {stats['rmse_mm'][1]:.4f} mm  (noise seeds {seeds})")
-    print("\n".join(str(p) for p in written))
-    return 0
+    return summary, record
 
 
 def _check_data_seed(runs: dict[tuple[str, float, int], Path], data_seed: int) -> None:
@@ -125,6 +148,8 @@ def _training_curves(runs: dict[tuple[str, float, int], Path]) -> dict[str, dict
     for (algo, rho, _), directory in sorted(runs.items()):
         if (path := directory / "curve.csv").is_file():
             found.setdefault(algo, {}).setdefault(rho, []).append((path, rl_plots.read_curve(path)))
+    if missing := [str(d) for d in sorted(runs.values()) if not (d / "curve.csv").is_file()]:
+        log.warning("no curve.csv in %s: left out of the training curves", ", ".join(missing))
     curves: dict[str, dict[float, list[dict]]] = {}
     for algo, by_rho in found.items():
         for rho, tables in by_rho.items():

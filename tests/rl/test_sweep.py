@@ -26,7 +26,7 @@ def _tiny(out, eval_seeds: str = "0") -> list[str]:
             "--eval-seeds", eval_seeds, "--clarabel-seeds", "none", "--jobs", "2", "--out", str(out)]
 
 
-def test_tiny_sweep_writes_table_and_resumes(tmp_path, capsys, caplog) -> None:
+def test_tiny_sweep_writes_table_and_resumes(tmp_path, capsys, caplog, monkeypatch) -> None:
     argv = _tiny(tmp_path)
     assert main(argv) == 0
     record = json.loads((tmp_path / "table1.json").read_text())
@@ -64,8 +64,28 @@ def test_tiny_sweep_writes_table_and_resumes(tmp_path, capsys, caplog) -> None:
     assert main(["-q", "figures", "--runs", str(tmp_path / "runs"), "--out", str(figures), "--eval-seeds", "0"]) == 0
     for name in ("fig3_rho_effect", "fig4_multistep", "training_curves", "path3d", "learned_vs_threshold"):
         assert (figures / f"{name}.png").stat().st_size > 10_000, name
-    shown = json.loads((figures / "figures.json").read_text())["equal_rate"]
-    assert len(shown) == 2 and all(0 < v["rmse_mm"][0] < 1 for v in shown.values())
+    record = json.loads((figures / "figures.json").read_text())
+    assert len(record["equal_rate"]) == 2 and all(0 < v["rmse_mm"][0] < 1 for v in record["equal_rate"].values())
+    assert sorted(record["figures"]) == sorted(str(p) for p in figures.glob("*.png"))
+    assert sorted(p.name for p in figures.iterdir()) == sorted([*(Path(f).name for f in record["figures"]),
+                                                               "figures.json"])  # nothing drawn aside is left
+
+    def interrupted(*_args, **_kwargs):
+        raise KeyboardInterrupt
+
+    before = {p.name: (p.read_bytes(), p.stat().st_mtime_ns) for p in figures.iterdir()}
+    monkeypatch.setattr("services.cli.rl_plots.path_3d", interrupted)  # the last figure of the set
+    assert main(["-q", "figures", "--runs", str(tmp_path / "runs"), "--out", str(figures), "--eval-seeds", "0"]) == 130
+    assert {p.name: (p.read_bytes(), p.stat().st_mtime_ns) for p in figures.iterdir()} == before  # the earlier set
+    monkeypatch.undo()
+    for curve in (tmp_path / "runs").glob("*/curve.csv"):
+        curve.unlink()
+    with caplog.at_level("WARNING", logger="services.cli.figures"):
+        assert main(["-q", "figures", "--runs", str(tmp_path / "runs"), "--out", str(tmp_path / "bare"),
+                     "--eval-seeds", "0"]) == 0
+    assert "training_curves.png is not drawn" in caplog.text and "no curve.csv in" in caplog.text
+    assert (tmp_path / "bare" / "fig3_rho_effect.png").is_file()
+    assert not (tmp_path / "bare" / "training_curves.png").exists()
 
 
 def test_a_cell_done_with_another_configuration_is_refused(tmp_path) -> None:
