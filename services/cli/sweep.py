@@ -97,9 +97,12 @@ def sweep_config(args: argparse.Namespace):
     """The :class:`SweepConfig` the options describe."""
     from shared.rl.sweep import SweepConfig
 
-    algos = [check_algo(a.strip()) for a in args.algos.split(",") if a.strip()]
+    for field in ("algos", "rhos"):  # as --seeds: an empty item is a typo, not a value to skip
+        if any(not item.strip() for item in getattr(args, field).split(",")):
+            raise InputError(field, f"{getattr(args, field)!r} has an empty item")
+    algos = [check_algo(a.strip()) for a in args.algos.split(",")]
     try:
-        rhos = [float(r) for r in args.rhos.split(",") if r.strip()]
+        rhos = [float(r) for r in args.rhos.split(",")]
     except ValueError:
         raise InputError("rhos", f"{args.rhos!r} is not a comma-separated list of numbers") from None
     rhos = [check_rho(r) for r in rhos]

@@ -30,15 +30,15 @@ __all__ = ["ALGOS", "ALGO_CLASSES", "HYPER", "A2CHyper", "Algo", "DQNHyper", "PP
 class _Hyper(BaseModel):
     model_config = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False)
 
-    hidden: int = Field(128, ge=1, description="width of the one hidden layer (ReLU)")
+    hidden: int = Field(128, ge=1, le=4096, description="width of the one hidden layer (ReLU)")
     gamma: float = Field(0.98, gt=0, lt=1, description="discount factor")
 
 
 class _ActorCriticHyper(_Hyper):
-    actor_lr: float = Field(1e-3, gt=0, description="actor (softmax policy) learning rate")
-    critic_lr: float = Field(1e-2, gt=0, description="critic learning rate")
+    actor_lr: float = Field(1e-3, gt=0, le=1, description="actor (softmax policy) learning rate")
+    critic_lr: float = Field(1e-2, gt=0, le=1, description="critic learning rate")
     gae_lambda: float = Field(0.95, ge=0, le=1, description="GAE lambda")
-    n_steps: int = Field(200, ge=2, description="rollout length per update (one episode)")
+    n_steps: int = Field(200, ge=2, le=100_000, description="rollout length per update (one episode)")
     fast_rollout: bool = Field(True, description="lean rollout forward, same law as SB3's (speed only)")
     ortho_init: bool = Field(True, description="SB3's orthogonal init (False: PyTorch's default, as the reference)")
 
@@ -46,9 +46,9 @@ class _ActorCriticHyper(_Hyper):
 class PPOHyper(_ActorCriticHyper):
     """PPO: clip 0.2, GAE 0.95, 10 full-batch epochs per 200-step rollout, no entropy bonus."""
 
-    clip_range: float = Field(0.2, gt=0, description="PPO ratio clip")
-    n_epochs: int = Field(10, ge=1, description="epochs per update")
-    batch_size: int = Field(200, ge=2, description="minibatch size (= n_steps: full batch)")
+    clip_range: float = Field(0.2, gt=0, le=10, description="PPO ratio clip")
+    n_epochs: int = Field(10, ge=1, le=1000, description="epochs per update")
+    batch_size: int = Field(200, ge=2, le=100_000, description="minibatch size (= n_steps: full batch)")
     ent_coef: float = Field(0.0, ge=0, description="entropy bonus (none in the reference)")
     normalize_advantage: bool = Field(False, description="advantage normalisation (off in the reference)")
     max_grad_norm: float | None = Field(None, gt=0, description="gradient-norm clip; None = none (reference)")
@@ -73,11 +73,11 @@ class A2CHyper(_ActorCriticHyper):
 class DQNHyper(_Hyper):
     """DQN: lr 2e-3, epsilon 0.02, replay 5000 (starts at 500), batch 64, target sync every 10 updates."""
 
-    learning_rate: float = Field(2e-3, gt=0, description="Adam learning rate")
+    learning_rate: float = Field(2e-3, gt=0, le=1, description="Adam learning rate")
     epsilon: float = Field(0.02, ge=0, le=1, description="constant exploration rate (0 at test)")
-    buffer_size: int = Field(5000, ge=1, description="replay capacity (transitions)")
+    buffer_size: int = Field(5000, ge=1, le=10_000_000, description="replay capacity (transitions)")
     learning_starts: int = Field(500, ge=0, description="transitions before the first update")
-    batch_size: int = Field(64, ge=1, description="minibatch size")
+    batch_size: int = Field(64, ge=1, le=100_000, description="minibatch size")
     target_update_interval: int = Field(10, ge=1, description="updates between target syncs (one update per step)")
     train_freq: int = Field(1, ge=1, description="env steps per update")
     max_grad_norm: float | None = Field(10.0, gt=0, description="gradient-norm clip (SB3 default; None = none)")

@@ -33,7 +33,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from stable_baselines3.common.callbacks import CallbackList
 
 from shared.controller import Controller
-from shared.errors import InputError
+from shared.errors import EtdeepcError, InputError
 from shared.files import write_text_atomically
 from shared.messages import MAX_RHO, MAX_TRAIN_STEPS
 from shared.provenance import provenance
@@ -131,6 +131,11 @@ class _Validator:
 INTERRUPTED = "interrupted.json"
 
 
+def _weights_finite(model) -> bool:
+    """Whether every weight of ``model``'s networks is finite (a diverged update leaves NaN or inf)."""
+    return all(bool(th.isfinite(p).all()) for p in model.policy.parameters())
+
+
 def _keep_interrupted(model, meta: dict, validator: _Validator, config: TrainConfig, out_dir: Path,
                       exc: BaseException, wall_s: float) -> None:
     """Write what a run stopped at ``model.num_timesteps`` leaves (module docstring); a failure to
@@ -195,6 +200,10 @@ def run_training(config: TrainConfig, out_dir: Path, on_progress: Callable[[int,
         model.learn(total_timesteps=config.steps, callback=CallbackList(callbacks))
     except BaseException as exc:
         _keep_interrupted(model, meta, validator, config, out_dir, exc, time.perf_counter() - start)
+        if isinstance(exc, Exception) and not _weights_finite(model):
+            raise EtdeepcError(f"{config.algo} rho={config.rho:g} seed={config.seed}: training diverged at step "
+                               f"{model.num_timesteps} (the network weights are no longer finite); lower the "
+                               f"learning rates (hyper {hyper.model_dump()})") from None
         raise
     before = timings.validation_s
     final_check = validator.check(curve.episodes, model.num_timesteps) if config.selection == "validation" else None

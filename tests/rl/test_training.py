@@ -16,7 +16,7 @@ from stable_baselines3 import PPO
 from services.cli.main import main
 from shared.arm.params import ArmParams
 from shared.episode import twin_episode as episode
-from shared.errors import InputError
+from shared.errors import EtdeepcError, InputError
 from shared.references import circle
 from shared.rl.agents import hyperparameters, make_model
 from shared.rl.env import SoftArmTriggerEnv
@@ -312,3 +312,21 @@ def test_a_normalised_run_selects_on_the_return_it_trains_on(tmp_path) -> None:
             env.step(int(policy.propose(env.loop.observation)))
         returns.append(env.episode_stats()["return"])
     assert selected["val_score"] == pytest.approx(np.mean(returns), rel=1e-9)
+
+
+def test_a_run_whose_weights_stop_being_finite_is_called_diverged(tmp_path, monkeypatch) -> None:
+    from shared.rl import training
+
+    made = []
+    real = training.make_model
+    monkeypatch.setattr(training, "make_model", lambda *args, **kwargs: made.append(real(*args, **kwargs)) or made[-1])
+
+    def poison_at_300(done: int, _total: int) -> None:  # what an update with a far too large step leaves
+        if done >= 300:
+            with torch.no_grad():
+                next(made[0].policy.parameters()).fill_(float("nan"))
+
+    config = TrainConfig(algo="ppo", rho=1.0, seed=0, steps=1000)
+    with pytest.raises(EtdeepcError, match=r"ppo rho=1 seed=0: training diverged at step 3\d\d .*lower the learning"):
+        run_training(config, tmp_path, on_progress=poison_at_300)
+    assert json.loads((tmp_path / "interrupted.json").read_text())["steps_run"] >= 300
