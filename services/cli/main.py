@@ -13,7 +13,7 @@ from pathlib import Path
 from pydantic import ValidationError
 
 from services.cli import alive, bench, collect, evaluate, figures, mcap_cmd, run_episode, sweep, train, train_job, up
-from services.cli.processes import Terminated
+from services.cli.processes import Terminated, sigterm_interrupts
 from shared.errors import EtdeepcError
 from shared.validate import first_problem
 
@@ -59,7 +59,8 @@ def main(argv: list[str] | None = None) -> int:
     level = logging.DEBUG if args.verbose else logging.WARNING if args.quiet else logging.INFO
     logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s", stream=sys.stderr)
     try:
-        return args.func(args)
+        with sigterm_interrupts():  # SIGTERM unwinds as Ctrl-C does: a training run keeps what it reached
+            return args.func(args)
     except EtdeepcError as exc:
         print(f"etdeepc: error: {exc}", file=sys.stderr)
         return 2
@@ -73,6 +74,8 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt as exc:  # Ctrl-C, or SIGTERM where a command turns it into one
         terminated = isinstance(exc, Terminated)
         print(f"etdeepc: {'terminated' if terminated else 'interrupted'}", file=sys.stderr)
+        if argv is None:  # the process ends now: a second Ctrl-C must not break its exit handlers
+            signal.signal(signal.SIGINT, signal.SIG_IGN)
         return 128 + (signal.SIGTERM if terminated else signal.SIGINT)
 
 

@@ -25,7 +25,6 @@ from pathlib import Path
 from tqdm import tqdm
 
 from services.cli.options import output_dir, parse_seeds
-from services.cli.processes import sigterm_interrupts
 from services.cli.train import add_train_options, check_rho
 from shared.errors import EtdeepcError, InputError
 from shared.files import write_together
@@ -201,8 +200,7 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     if jobs > (cpus := os.cpu_count() or 1):
         log.warning("--jobs %d on %d CPU(s): every job is a process training on a CPU of its own, about 0.4 GB "
                     "each; more jobs than CPUs only share them", jobs, cpus)
-    with sigterm_interrupts():  # stops the workers too, as Ctrl-C does
-        results, periodic_clarabel, failures = _run_pool(sweep, out, clarabel_seeds, jobs)
+    results, periodic_clarabel, failures = _run_pool(sweep, out, clarabel_seeds, jobs)  # SIGTERM stops them too
     if failures:
         raise EtdeepcError(f"{len(failures)} task(s) failed: {', '.join(failures)}; the finished cells are kept "
                            f"and no table was written (rerun to retry them)")

@@ -33,7 +33,7 @@ from services.cli.options import (
     positive_int,
     seed_arg,
 )
-from services.cli.processes import ProcessGroup, sigterm_interrupts
+from services.cli.processes import ProcessGroup
 from shared.bus import Bus, open_router
 from shared.dataset import Dataset
 from shared.errors import EtdeepcError, InputError
@@ -189,8 +189,7 @@ def _report(args: argparse.Namespace, summary: EpisodeSummary, run_dir: Path, ex
 
 def cmd_up(args: argparse.Namespace) -> int:
     """Run the distributed system once (see the module docstring)."""
-    with sigterm_interrupts():  # unwinds through the group, which stops all
-        record = run_up(args)
+    record = run_up(args)  # SIGTERM unwinds through the group, which stops all
     for key in REPORTED:
         log.info("%-16s %s", key, record[key])
     record = record | {"provenance": provenance(seed=args.seed)}

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import csv
 import json
+import signal
 import zipfile
 from pathlib import Path
 
@@ -330,3 +331,22 @@ def test_a_run_whose_weights_stop_being_finite_is_called_diverged(tmp_path, monk
     with pytest.raises(EtdeepcError, match=r"ppo rho=1 seed=0: training diverged at step 3\d\d .*lower the learning"):
         run_training(config, tmp_path, on_progress=poison_at_300)
     assert json.loads((tmp_path / "interrupted.json").read_text())["steps_run"] >= 300
+
+
+def test_sigterm_stops_a_training_run_as_ctrl_c_does(tmp_path, monkeypatch) -> None:
+    from shared.rl import training
+
+    def terminated_at_300(done: int, _total: int) -> None:
+        if done >= 300:
+            signal.raise_signal(signal.SIGTERM)  # main() turns it into an interrupt: pytest lives on
+
+    real = training.run_training
+    monkeypatch.setattr(training, "run_training",
+                        lambda config, out, on_progress=None, **kw: real(config, out, terminated_at_300, **kw))
+    default = signal.getsignal(signal.SIGTERM)
+    out = tmp_path / "run"
+    assert main(["-q", "train", "--algo", "ppo", "--rho", "1", "--steps", "1000", "--out", str(out)]) == 143
+    record = json.loads((out / "interrupted.json").read_text())
+    assert record["stopped_by"].startswith("Terminated") and record["steps_run"] >= 300
+    assert (out / "interrupted.zip").is_file() and not (out / "config.json").exists()
+    assert signal.getsignal(signal.SIGTERM) == default
