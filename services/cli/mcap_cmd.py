@@ -41,11 +41,15 @@ def _state(record: dict) -> str:
 
 def cmd_summary(args: argparse.Namespace) -> int:
     """Messages per key, duration and the episodes of a recording."""
-    from shared.recorded_episode import episodes_in
+    from shared.recorded_episode import episodes_in, unsummarised
     from shared.recording import decoded_metadata, summarize
 
     recording = _recording(args.file)
-    record = summarize(recording) | {"episodes": episodes_in(recording), "metadata": decoded_metadata(recording)}
+    record = summarize(recording) | {"episodes": episodes_in(recording), "unsummarised": unsummarised(recording),
+                                     "metadata": decoded_metadata(recording)}
+    if record["unsummarised"]:
+        log.warning("%s: episode(s) %s have no summary: the recording holds only their start (stopped during "
+                    "them?)", args.file, ", ".join(map(str, record["unsummarised"])))
     if record["undecodable"]:
         total = sum(record["undecodable"].values())
         log.warning("%s: %d %s not decode (damaged payloads?): %s", args.file, total,
@@ -67,7 +71,8 @@ def cmd_summary(args: argparse.Namespace) -> int:
     for key in sorted(set(missing) - set(record["per_key"])):
         print(f"  {0:8d}  {key}  ({missing[key]} missing)")
     if record["episodes"]:
-        print(f"episodes: {', '.join(str(e) for e in record['episodes'])}")
+        cut = set(record["unsummarised"])
+        print(f"episodes: {', '.join(f'{e} (no summary)' if e in cut else str(e) for e in record['episodes'])}")
     for damage in record["damaged"]:
         print(f"damaged at {damage}")
     return 0

@@ -236,7 +236,8 @@ def _warn_if_another_grid(path: Path, sweep: dict) -> None:
     if before is not None and before != sweep:
         keys = sorted(key for key in set(before) | set(sweep) if before.get(key) != sweep.get(key))
         differ = ", ".join(f"{key} {before.get(key)!r} -> {sweep.get(key)!r}" for key in keys)
-        log.warning("%s described another sweep (%s); its table is replaced, its cells stay in runs/", path, differ)
+        log.warning("%s describes another sweep (%s): this sweep replaces it when it finishes; its cells stay in "
+                    "runs/", path, differ)
 
 
 def register(sub: argparse._SubParsersAction) -> None:

@@ -46,7 +46,7 @@ def test_tiny_sweep_writes_table_and_resumes(tmp_path, capsys, caplog, monkeypat
     trained = (cell / "policy.zip").stat().st_mtime_ns
     with caplog.at_level("WARNING", logger="services.cli.sweep"):
         assert main(_tiny(tmp_path, "0,1")) == 0  # other test seeds: evaluated, not retrained
-    assert "described another sweep (eval_seeds [0] -> [0, 1])" in caplog.text  # the table it replaces
+    assert "describes another sweep (eval_seeds [0] -> [0, 1]): this sweep replaces it when" in caplog.text
     assert not list(tmp_path.glob("*.part"))
     result = json.loads((cell / "result.json").read_text())
     assert result["fast"]["seeds"] == [0, 1] and len(result["fast"]["runs"]) == 2

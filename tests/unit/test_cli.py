@@ -226,8 +226,9 @@ def test_a_file_that_is_not_a_recording_is_named(capsys, tmp_path):
     assert f"{fake}: not an MCAP file" in capsys.readouterr().err
 
 
-def _episode_recording(path, steps: int = 40, chunk_size_bytes: int = 1024):
-    """A finished recording of one lockstep episode (id 7): decisions, tip poses, summary."""
+def _episode_recording(path, steps: int = 40, chunk_size_bytes: int = 1024, summary: bool = True):
+    """A finished recording of one lockstep episode (id 7): decisions, tip poses, summary (unless not
+    ``summary``: the agent was stopped during the episode, the recorder after it)."""
     from shared.codec import encode
     from shared.messages import EpisodeSummary, TipPose, TriggerDecision
     from shared.recording import RecordingWriter
@@ -240,10 +241,11 @@ def _episode_recording(path, steps: int = 40, chunk_size_bytes: int = 1024):
             buffer_left=0, motor_steps=(t, 0.0, 0.0), ref_mm=(1.0, 0.0, -93.0))), 10 * t)
         writer.write(TIP.key(), encode(TipPose(episode=7, step=t, x_mm=1.0 - 0.5 ** t, y_mm=0.0, z_mm=-93.0)),
                      10 * t + 1)
-    writer.write(EPISODE.key(), encode(EpisodeSummary(
-        episode=7, policy="threshold:0.3", reference="circle", seed=0, rho=1.0, clock="lockstep", steps=steps,
-        rmse_mm=0.0, rmse_full_mm=0.0, trigger_rate=0.3, decision_time_s=0.0, return_=0.0, solves=14,
-        solve_failures=0, wall_time_s=1.0)), 10 * steps)
+    if summary:
+        writer.write(EPISODE.key(), encode(EpisodeSummary(
+            episode=7, policy="threshold:0.3", reference="circle", seed=0, rho=1.0, clock="lockstep", steps=steps,
+            rmse_mm=0.0, rmse_full_mm=0.0, trigger_rate=0.3, decision_time_s=0.0, return_=0.0, solves=14,
+            solve_failures=0, wall_time_s=1.0)), 10 * steps)
     writer.close()
     return path
 
@@ -296,6 +298,19 @@ def test_mcap_plot_of_a_recording_stopped_during_its_episode(capsys, caplog, tmp
     assert main(["mcap", "plot", str(path), "--json", "--out", str(tmp_path / "p.png")]) == 0
     whole = _json_tail(capsys)
     assert whole["steps"] == 40 and whole["episode_complete"] and whole["problems"] == []
+
+
+def test_mcap_summary_names_an_episode_the_recording_holds_only_the_start_of(capsys, caplog, tmp_path):
+    whole = _episode_recording(tmp_path / "whole.mcap")
+    assert main(["mcap", "summary", str(whole), "--json"]) == 0
+    assert _json_tail(capsys)["unsummarised"] == [] and "no summary" not in caplog.text
+    stopped = _episode_recording(tmp_path / "stopped.mcap", steps=18, summary=False)
+    assert main(["mcap", "summary", str(stopped), "--json"]) == 0
+    record = _json_tail(capsys)
+    assert record["finished"] and record["episodes"] == [7] and record["unsummarised"] == [7]
+    assert "episode(s) 7 have no summary" in caplog.text
+    assert main(["mcap", "summary", str(stopped)]) == 0
+    assert "episodes: 7 (no summary)" in capsys.readouterr().out
 
 
 def test_mcap_summary_of_a_directory_says_so(capsys, tmp_path):
