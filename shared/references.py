@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import csv
 import math
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -86,8 +87,10 @@ def ramp_and_hold_poses() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return t[1:], np.radians(theta[1:]), np.radians(direction[1:])
 
 
-def check_workspace(reference: np.ndarray, params: ArmParams, field: str = "reference") -> np.ndarray:
-    """Raise :class:`InputError` naming the first row that lies off the reachable tip surface.
+def check_workspace(reference: np.ndarray, params: ArmParams, field: str = "reference",
+                    where: Callable[[int], str] | None = None) -> np.ndarray:
+    """Raise :class:`InputError` naming the first row that lies off the reachable tip surface
+    (as ``where(row)``, by default ``"<field> row <row>"``).
 
     Returns the reference as a float array (steps, 3) mm.
     """
@@ -95,10 +98,11 @@ def check_workspace(reference: np.ndarray, params: ArmParams, field: str = "refe
     if len(reference) == 0:
         raise InputError(field, "no rows")
     for row, point in enumerate(reference):
-        distance, theta = workspace_distance(point, params)
-        if distance > params.workspace_tol_mm or theta > params.max_bending_rad:
+        with np.errstate(over="ignore", invalid="ignore"):  # a point light-years away is simply off the surface
+            distance, theta = workspace_distance(point, params)
+        if not distance <= params.workspace_tol_mm or theta > params.max_bending_rad:
             raise InputError(
-                f"{field} row {row}",
+                where(row) if where else f"{field} row {row}",
                 f"{point.round(3).tolist()} mm is outside the workspace "
                 f"(bending {math.degrees(theta):.1f} deg, max {math.degrees(params.max_bending_rad):.0f}; "
                 f"{distance:.2f} mm off the tip surface, tolerance {params.workspace_tol_mm})",
@@ -118,7 +122,7 @@ def from_csv(path: Path, params: ArmParams) -> np.ndarray:
             missing = {"x_mm", "y_mm", "z_mm"} - set(reader.fieldnames or [])
             if missing:
                 raise InputError(str(path), f"missing column(s) {sorted(missing)}; need x_mm,y_mm,z_mm")
-            rows, last = [], reader.line_num
+            rows, lines, last = [], [], reader.line_num
             for row in reader:
                 where = f"{path} line {reader.line_num}"
                 if reader.line_num != last + 1:  # the reader skips blank lines: later rows would move a step
@@ -133,16 +137,20 @@ def from_csv(path: Path, params: ArmParams) -> np.ndarray:
                     given = sum(value is not None for value in row.values())
                     raise InputError(where, f"{given} fields, the header names {named}")
                 try:
-                    rows.append([float(row["x_mm"]), float(row["y_mm"]), float(row["z_mm"])])
+                    point = {name: float(row[name]) for name in ("x_mm", "y_mm", "z_mm")}
                 except ValueError:
                     raise InputError(where, f"not a number in {row}") from None
+                if bad := [name for name, value in point.items() if not math.isfinite(value)]:
+                    raise InputError(where, f"{bad[0]} is {row[bad[0]].strip()}, not a finite number")
+                rows.append(list(point.values()))
+                lines.append(reader.line_num)
     except OSError as exc:
         raise InputError(str(path), f"cannot read reference file ({exc.strerror})") from None
     except (UnicodeDecodeError, csv.Error) as exc:
         raise InputError(str(path), f"not a UTF-8 CSV file ({exc})") from None
     if not rows:
         raise InputError(str(path), "no rows")
-    return check_workspace(np.array(rows), params, field=str(path))
+    return check_workspace(np.array(rows), params, field=str(path), where=lambda row: f"{path} line {lines[row]}")
 
 
 def by_name(spec: str, params: ArmParams, steps: int = EPISODE_STEPS) -> np.ndarray:

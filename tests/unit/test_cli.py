@@ -48,7 +48,7 @@ def test_evaluate_file_reference_and_its_errors(capsys, caplog, dataset_file, tm
     bad = tmp_path / "bad.csv"
     bad.write_text("x_mm,y_mm,z_mm\n0,0,-93\n0,0,-50\n")
     assert main(["evaluate", "--reference", f"file:{bad}", "--dataset", dataset_file]) == 2
-    assert "row 1" in capsys.readouterr().err
+    assert f"{bad} line 3: [0.0, 0.0, -50.0] mm is outside the workspace" in capsys.readouterr().err
 
 
 @pytest.mark.parametrize("args,needle", [

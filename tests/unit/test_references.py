@@ -58,7 +58,7 @@ def test_file_reference(tmp_path, params):
     assert np.allclose(by_name(f"file:{good}", params), rows, atol=1e-8)
     bad = tmp_path / "bad.csv"
     bad.write_text("x_mm,y_mm,z_mm\n0,0,-93\n80,0,-20\n")
-    with pytest.raises(InputError, match="row 1.*outside the workspace"):
+    with pytest.raises(InputError, match=r"bad.csv line 3: \[80.0, 0.0, -20.0\] mm is outside the workspace"):
         by_name(f"file:{bad}", params)
     missing = tmp_path / "cols.csv"
     missing.write_text("x,y,z\n0,0,-93\n")
@@ -83,6 +83,18 @@ def test_file_reference(tmp_path, params):
     binary.write_bytes(b"x_mm,y_mm,z_mm\n\xff\xfe\x00,0,0\n")
     with pytest.raises(InputError, match="not a UTF-8 CSV"):
         by_name(f"file:{binary}", params)
+
+
+@pytest.mark.parametrize(("row", "needle"), [("0,nan,-93", "line 3: y_mm is nan, not a finite number"),
+                                             ("0,0,-inf", "line 3: z_mm is -inf, not a finite number"),
+                                             ("1e300,0,-93", "line 3: [1e+300, 0.0, -93.0] mm is outside the workspace")])
+def test_every_bad_value_of_a_reference_file_is_named_by_its_line(tmp_path, params, recwarn, row, needle):
+    path = tmp_path / "ref.csv"
+    path.write_text(f"x_mm,y_mm,z_mm\n0,0,-93\n{row}\n0,0,-93\n")
+    with pytest.raises(InputError) as info:
+        from_csv(path, params)
+    assert str(info.value) == f"{path} {needle}" or str(info.value).startswith(f"{path} {needle} ")
+    assert not [w for w in recwarn if issubclass(w.category, RuntimeWarning)]  # no numpy overflow noise
 
 
 def test_a_blank_line_inside_a_reference_file_is_named_not_skipped(tmp_path, params):
