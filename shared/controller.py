@@ -13,6 +13,7 @@ from shared.deepc.model import HankelModel, build_model
 from shared.deepc.plan import Solver
 from shared.deepc.problem import DeePCProblem
 from shared.deepc.solvers import make_solver
+from shared.errors import InputError
 from shared.trigger.loop import EventTriggeredLoop
 
 log = logging.getLogger(__name__)
@@ -47,7 +48,12 @@ def load_dataset(path: Path | None, data_seed: int = 0, arm: ArmParams | None = 
 def build_controller(dataset: Dataset, config: DeePCConfig | None = None, backend: str = "fast") -> Controller:
     """Hankel model, SVD reduction, QP matrices and the chosen backend, built once."""
     config = config or DeePCConfig()
-    model = build_model(dataset.u_steps, dataset.y_mm, config)
+    try:
+        model = build_model(dataset.u_steps, dataset.y_mm, config)
+    except InputError as exc:
+        if dataset.path is None:
+            raise
+        raise InputError(exc.field, f"{exc.message} (data set {dataset.path})") from None
     log.info("Hankel %dx%d, numerical rank %d, kept r = %d", 2 * 3 * config.depth,
              len(dataset.u_steps) - config.depth + 1, model.rank, model.r)
     problem = DeePCProblem(model)

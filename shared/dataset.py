@@ -40,11 +40,13 @@ class Dataset:
         u_steps: (T, 3) integer motor positions applied.
         y_mm: (T, 3) measured tip positions.
         meta: provenance (format, seed, parameters, version, rate, FK branch counts).
+        path: the file it was read from (None for one collected in this process).
     """
 
     u_steps: np.ndarray
     y_mm: np.ndarray
     meta: dict = field(default_factory=dict)
+    path: Path | None = field(default=None, compare=False)
 
     def save(self, path: Path) -> Path:
         """Write ``path`` (.npz) atomically: a crash never leaves a half-written file."""
@@ -88,7 +90,7 @@ class Dataset:
         if len(y) and np.max(np.abs(y)) > MAX_ABS_Y_MM:
             raise DatasetError(f"{path}: y_mm reaches {np.max(np.abs(y)):.6g} mm from the base, beyond "
                                f"+-{MAX_ABS_Y_MM:g} mm: not tip positions in mm of this arm")
-        return cls(u, y, meta)
+        return cls(u, y, meta, path)
 
 
 def is_dataset_file(path: Path) -> bool:

@@ -24,11 +24,13 @@ class InputError(EtdeepcError, ValueError):
 
     Attributes:
         field: name of the offending argument or file column.
+        message: what is wrong with it.
     """
 
     def __init__(self, field: str, message: str) -> None:
         super().__init__(f"{field}: {message}")
         self.field = field
+        self.message = message
 
 
 class DatasetError(EtdeepcError):

@@ -9,6 +9,7 @@ backend starts from the previous instance's active set).
 
 from __future__ import annotations
 
+import logging
 import math
 import time
 from dataclasses import dataclass
@@ -25,6 +26,8 @@ from shared.errors import SolverError
 from shared.progress import progress
 from shared.references import circle, multistep, tips_from_poses
 from shared.trigger.policies import PeriodicPolicy
+
+log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
@@ -93,6 +96,8 @@ def bench_solver(controller: Controller, clarabel_max: int = 60, seeds: tuple[in
     results: dict[str, dict[str, list[float]]] = {"fast": {"closed": [], "active": []},
                                                   "clarabel": {"closed": [], "active": []}}
     gaps, du, feas, kkt = [], [], [], []
+    log.info("timing %d + %d solves of each backend, and Clarabel (about a second each) on up to %d of each kind",
+             len(closed), len(active), clarabel_max)
     for kind, instances in (("closed", [i for i, _ in closed]), ("active", active)):
         for inst in progress(instances, desc=f"fast ({kind})", unit="solve"):
             results["fast"][kind].append(time_solve(fast, inst)[0])

@@ -103,6 +103,9 @@ def _episode(router: Bus, group: ProcessGroup, request: EpisodeRequest, timeout_
     while worker.is_alive():
         worker.join(0.2)
         group.check()
+    if isinstance(result.get("error"), TimeoutError):
+        raise EtdeepcError(f"the episode did not end within --episode-timeout-s {timeout_s:g} s ({result['error']}); "
+                           f"the services' logs are in {group.log_dir}") from None
     if "error" in result:
         raise result["error"]  # type: ignore[misc]
     return result["summary"]  # type: ignore[return-value]

@@ -15,6 +15,7 @@ import pytest
 from services.cli.evaluate import REPORTED
 from shared.arm.params import ArmParams
 from shared.arm.twin import SimArm
+from shared.dataset import Dataset
 from shared.episode import run_episode
 from shared.policy_spec import parse_policy
 from shared.references import circle
@@ -92,11 +93,31 @@ def test_up_stops_every_child_on_ctrl_c(tmp_path, dataset_file):
     assert not gone(pids), f"left running after Ctrl-C: {gone(pids)}"
 
 
-def test_up_reports_a_service_that_fails_to_start(tmp_path):
-    run_dir, junk = tmp_path / "run", tmp_path / "junk.npz"
-    junk.write_bytes(b"not a data set")  # a file, so up starts the services; the solver cannot read it
-    done = subprocess.run([*ETDEEPC, "up", "--no-trainer", "--dataset", str(junk), "--out-dir", str(run_dir)],
+def test_up_reports_a_service_that_fails_to_start(tmp_path, dataset):
+    run_dir, short = tmp_path / "run", tmp_path / "short.npz"
+    # a readable data set, so up starts the services, but too short for the solver's Hankel matrix
+    Dataset(dataset.u_steps[:30], dataset.y_mm[:30], dataset.meta).save(short)
+    done = subprocess.run([*ETDEEPC, "up", "--no-trainer", "--dataset", str(short), "--out-dir", str(run_dir)],
                           cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert done.returncode == 2
-    assert "solver exited with status 2" in done.stderr and "junk.npz" in done.stderr
+    assert "solver exited with status 2" in done.stderr and f"(data set {short})" in done.stderr
+    assert not gone(json.loads((run_dir / "services.json").read_text())["pids"])
+
+
+def test_up_names_an_unreadable_data_set_before_starting_any_service(tmp_path):
+    run_dir, junk = tmp_path / "run", tmp_path / "junk.npz"
+    junk.write_bytes(b"not a data set")
+    done = subprocess.run([*ETDEEPC, "up", "--no-trainer", "--dataset", str(junk), "--out-dir", str(run_dir)],
+                          cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert done.returncode == 2 and f"{junk}: not a readable etdeepc data set" in done.stderr
+    assert not (run_dir / "services.json").exists()
+
+
+def test_up_names_the_episode_timeout_it_ran_out_of(tmp_path, dataset_file):
+    run_dir = tmp_path / "run"
+    done = subprocess.run([*ETDEEPC, "up", "--no-trainer", "--steps", "5000", "--episode-timeout-s", "0.5",
+                           "--dataset", str(dataset_file), "--out-dir", str(run_dir)],
+                          cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert done.returncode == 2
+    assert "the episode did not end within --episode-timeout-s 0.5 s" in done.stderr
     assert not gone(json.loads((run_dir / "services.json").read_text())["pids"])

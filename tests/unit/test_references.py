@@ -85,9 +85,11 @@ def test_file_reference(tmp_path, params):
         by_name(f"file:{binary}", params)
 
 
-@pytest.mark.parametrize(("row", "needle"), [("0,nan,-93", "line 3: y_mm is nan, not a finite number"),
-                                             ("0,0,-inf", "line 3: z_mm is -inf, not a finite number"),
-                                             ("1e300,0,-93", "line 3: [1e+300, 0.0, -93.0] mm is outside the workspace")])
+@pytest.mark.parametrize(("row", "needle"), [
+    ("0,nan,-93", "line 3: y_mm is nan, not a finite number"),
+    ("0,0,-inf", "line 3: z_mm is -inf, not a finite number"),
+    ("1e300,0,-93", "line 3: [1e+300, 0.0, -93.0] mm is outside the workspace"),
+])
 def test_every_bad_value_of_a_reference_file_is_named_by_its_line(tmp_path, params, recwarn, row, needle):
     path = tmp_path / "ref.csv"
     path.write_text(f"x_mm,y_mm,z_mm\n0,0,-93\n{row}\n0,0,-93\n")
