@@ -16,6 +16,7 @@ from services.cli.options import (
     controller_from_args,
     emit_json,
     key_values,
+    non_negative_float,
     output_file,
     parse_seeds,
     seed_arg,
@@ -188,7 +189,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("compare", help="periodic vs threshold vs learned triggers over several seeds",
                        description=cmd_compare.__doc__)
     p.add_argument("--policy", action="append", default=[], help="extra policy (repeatable): a policy file")
-    p.add_argument("--threshold", type=float, default=0.235, help="threshold of the baseline in mm (default 0.235)")
+    p.add_argument("--threshold", type=non_negative_float, default=0.235,
+                   help="threshold of the baseline in mm (default 0.235)")
     p.add_argument("--seeds", default="0-4", help="seeds, e.g. 0-4 or 0,2,5 (default 0-4)")
     add_episode_options(p)
     p.add_argument("--plot", type=Path, default=None, help="write the comparison plot here (.png, .pdf or .svg)")

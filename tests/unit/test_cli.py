@@ -87,6 +87,7 @@ def test_bad_input_gives_one_clear_line(capsys, dataset_file, args, needle):
     (["sweep", "--algos", "ppo,ppo"], "algos: 'ppo,ppo' names a value twice"),
     (["sweep", "--rhos", "1,1.0"], "rhos: '1,1.0' names a value twice"),
     (["sweep", "--rhos", "0.5,,1"], "rhos: '0.5,,1' has an empty item"),
+    (["compare", "--threshold", "nan"], "--threshold: must be a number >= 0"),
     (["sweep", "--algos", "ppo,"], "algos: 'ppo,' has an empty item"),
     (["train", "--algo", "ppo", "--rho", "1", "--hyper", '{"actor_lr": 1e20}'],
      "hyper.actor_lr: Input should be less than or equal to 1"),
