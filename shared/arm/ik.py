@@ -23,6 +23,7 @@ from shared.errors import InputError
 
 _TENSION_TOL_N = 1e-9
 _RESIDUAL_TOL = 1e-10
+_CONVERGED_RESIDUAL_TOL = 1e-6  # relative moment residual a converged fsolve answer must also meet
 # Below this bending angle the exact equations lose their accuracy to round-off (their moment
 # residuals do not shrink with k_b) and the small-curvature limit is used; it agrees with the
 # exact answer to 1e-7 steps up to 1e-3 rad.
@@ -138,7 +139,9 @@ class InverseKinematics:
         with np.errstate(all="ignore"):
             pair, _, ier, _ = fsolve(moments, np.zeros(2), full_output=True, xtol=1e-14)
             residual = moments(pair)
-        if ier != 1 and not np.max(np.abs(residual)) < _RESIDUAL_TOL * m.bending_stiffness_n_mm2 * kb:
+        # fsolve's "converged" (ier 1) only says its steps became small: a stall off a root says it too
+        tol = _CONVERGED_RESIDUAL_TOL if ier == 1 else _RESIDUAL_TOL
+        if not np.max(np.abs(residual)) < tol * m.bending_stiffness_n_mm2 * kb:
             return None
         t0 = np.empty(3)
         t0[slack] = t_slack

@@ -87,3 +87,14 @@ def test_first_order_limit_meets_the_exact_solve(ik, params):
         exact = steps_from_lengths(ik.solve(theta, g).lengths_mm, m, params.actuator)
         limit = steps_from_lengths(ik.solve(theta * (1 - 1e-12), g).lengths_mm, m, params.actuator)
         assert limit == pytest.approx(exact, abs=1e-7)
+
+
+def test_a_stalled_fsolve_that_calls_itself_converged_is_no_answer(ik, monkeypatch):
+    from shared.arm import ik as ik_module
+
+    def stalled(func, x0, **_kwargs):  # steps became small (ier 1) at a point that is no root
+        return np.asarray(x0, dtype=float), {}, 1, "The relative error between two consecutive iterates is small"
+
+    monkeypatch.setattr(ik_module, "fsolve", stalled)
+    with pytest.raises(InputError, match="no tendon state realises theta"):
+        ik.solve(math.radians(45.0), 0.3)
