@@ -23,11 +23,23 @@ def parse_policy(spec: str) -> TriggerPolicy:
             raise InputError("policy", f"threshold {text!r} is not a number (use threshold:<mm>)") from None
         return _named(ThresholdPolicy, value)
     path = Path(spec)
-    if not path.is_file():
-        raise InputError("policy", f"{spec!r} is neither periodic, threshold:<mm> nor an existing policy file")
+    try:
+        exists = path.is_file()
+    except (OSError, ValueError) as exc:  # a name the OS refuses to look up: too long, a NUL byte
+        raise InputError("policy", f"{_shown(spec)} is no file name this system accepts ({exc.strerror or exc})") \
+            from None
+    if not exists:
+        raise InputError("policy", f"{_shown(spec)} is neither periodic, threshold:<mm> nor an existing policy file")
     from shared.rl.policy_io import load_policy  # torch is imported only when a learned policy is used
 
     return _named(load_policy, path)
+
+
+def _shown(spec: str, limit: int = 80) -> str:
+    """``spec`` quoted for a message, its middle cut out when it is long."""
+    if len(spec) <= limit:
+        return repr(spec)
+    return f"{spec[:limit // 2]!r}...{spec[-limit // 2:]!r} ({len(spec)} characters)"
 
 
 def _named(build, argument) -> TriggerPolicy:

@@ -98,9 +98,9 @@ class SwitchablePolicy:
         Never raises."""
         sets = self._sets
         file = Path(path)
-        if not file.is_file():
-            return Offer(path, False, "no such file")
         try:
+            if not file.is_file():  # raises on a name the OS refuses (too long, a NUL byte)
+                return Offer(path, False, "no such file")
             if sha256 is not None and sha256_of(file) != sha256:
                 return Offer(path, False, "SHA-256 differs from the announcement (incomplete or altered file)")
             policy = self._load(str(file))

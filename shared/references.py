@@ -114,6 +114,8 @@ def from_csv(path: Path, params: ArmParams) -> np.ndarray:
     """Read a reference CSV with header ``x_mm,y_mm,z_mm`` (one row per step, at most
     :data:`MAX_EPISODE_STEPS`; UTF-8, a byte-order mark allowed) and check it. Only a regular file is read:
     a device or a pipe (``/dev/zero``, a FIFO) could block the reader or fill its memory."""
+    if "\x00" in str(path):
+        raise InputError("reference", f"{str(path)!r}: a file name cannot hold a NUL byte")
     try:
         if Path(path).exists() and not Path(path).is_file():
             raise InputError(str(path), "not a regular file")

@@ -174,7 +174,8 @@ class Agent:
                 log.info("policy %s accepted (%s rho %g seed %d); in use from the next step", announcement.path,
                          announcement.algorithm, announcement.rho, announcement.seed)
             else:
-                log.warning("policy %s rejected: %s; keeping %s", announcement.path, offer.reason, self.policy.name)
+                log.warning("policy %s rejected: %s; keeping %s", announcement.path[:200], offer.reason,
+                            self.policy.next_name)
             self.statuses.put(PolicyStatus(path=announcement.path, accepted=offer.accepted,
                                            active_policy=self.policy.next_name, reason=offer.reason))
 

@@ -54,6 +54,7 @@ def test_evaluate_file_reference_and_its_errors(capsys, caplog, dataset_file, tm
 @pytest.mark.parametrize("args,needle", [
     (["--policy", "threshold:abc"], "policy: threshold 'abc' is not a number"),
     (["--policy", "no/such/file.zip"], "policy: 'no/such/file.zip' is neither periodic, threshold:<mm> nor"),
+    (["--policy", "p" * 5000], "(5000 characters) is no file name this system accepts (File name too long)"),
     (["--backend", "fast", "--rank", "600"], "rank: r = 600 exceeds the numerical rank 270"),
     (["--rank", "x"], "rank: 'x' is neither an integer nor 'full'"),
     (["--steps", "0"], "steps"),

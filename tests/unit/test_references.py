@@ -175,3 +175,10 @@ def test_references_beyond_the_bending_limit_are_refused(params):
     with pytest.raises(InputError, match=r"bending 65\.0 deg, max 60") as info:
         check_workspace(circle(params, 10, theta_rad=math.radians(65.0)), params)
     assert info.value.field == "reference row 0"
+
+
+def test_a_file_name_the_system_refuses_is_an_input_error(params):
+    with pytest.raises(InputError, match="a file name cannot hold a NUL byte"):
+        by_name("file:a\x00b.csv", params)
+    with pytest.raises(InputError, match="File name too long"):
+        by_name("file:" + "x" * 5000 + ".csv", params)

@@ -235,6 +235,9 @@ def test_switchable_policy_validates_before_it_swaps(tmp_path):
 
     policy = SwitchablePolicy(PeriodicPolicy(), load)
     assert not policy.offer(str(tmp_path / "none.zip")).accepted
+    too_long = policy.offer("p" * 5000 + ".zip")  # a name the OS refuses to look up: a rejection, not a raise
+    assert not too_long.accepted and "File name too long" in too_long.reason
+    assert not policy.offer(str(tmp_path / "a\x00b.zip")).accepted
     assert "SHA-256" in policy.offer(str(good), "0" * 64).reason
     assert "not a policy" in policy.offer(str(bad)).reason
     assert policy.name == "periodic" and policy.propose(np.zeros(6)) is True
