@@ -27,7 +27,7 @@ from shared.bus_session import BusError, open_session, zenoh_config
 from shared.channels import Channel, FifoChannel, LatestChannel
 from shared.codec import MessageError, decode, encode
 from shared.messages import Message, ServiceError
-from shared.topics import DEFAULT_ARM, ERRORS, QueryTopic, Topic, alive_key, alive_pattern, service_of_alive_key
+from shared.topics import ALONE, DEFAULT_ARM, ERRORS, QueryTopic, Topic, alive_key, alive_pattern, service_of_alive_key
 
 log = logging.getLogger(__name__)
 
@@ -229,8 +229,15 @@ class Bus:
 
 
 def open_bus(config: BusConfig, service: str) -> Bus:
-    """Open ``service``'s session (``config`` may be a service's settings object)."""
-    return Bus(config.bus_config(), service)
+    """Open ``service``'s session (``config`` may be a service's settings object). A service of
+    which an arm has one at a time (:data:`shared.topics.ALONE`) is refused, with a
+    :class:`BusError`, while another one's token is alive on its arm."""
+    bus = Bus(config.bus_config(), service)
+    if service in ALONE and service in bus.alive():
+        bus.close()
+        raise BusError(service, f"another {service} is alive on arm {bus.arm_id}: a second one would "
+                                f"{ALONE[service]}; stop that one first, or give this one another --arm-id")
+    return bus
 
 
 def open_router(listen: list[str], arm_id: str = DEFAULT_ARM, io_threads: int = 0) -> Bus:

@@ -21,6 +21,10 @@ ALL_KEYS = f"{ROOT}/**"
 ServiceName = Literal["router", "plant", "mocap", "solver", "agent", "recorder", "replay", "trainer"]
 SERVICES: tuple[ServiceName, ...] = get_args(ServiceName)
 CLI = "cli"  # the sessions of the commands that talk to a deployment: an error key, no liveliness token
+# Services of which one arm has one at a time, and what a second one would do (solvers may have replicas).
+ALONE: dict[str, str] = {"plant": "answer every reset and command too, with its own arm",
+                         "agent": "run every episode request too, and both would command the plant",
+                         "mocap": "publish every tip pose a second time"}
 _ARM_ID = re.compile(r"^[A-Za-z0-9_-]+$")
 
 M = TypeVar("M", bound=m.Message)

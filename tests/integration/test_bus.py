@@ -254,3 +254,23 @@ def test_the_router_service_forwards_a_burst_without_closing_a_link(tmp_path, mo
                 received.append(pose.step)
         group.check()
         assert received == list(range(count)), f"{len(received)} of {count} arrived:\n{group.log_tail('router')}"
+
+
+@pytest.mark.parametrize("service", ["plant", "agent", "mocap"])
+def test_a_second_plant_agent_or_mocap_on_an_arm_is_refused_while_the_first_is_alive(bus_config, service):
+    from shared.bus import open_bus
+    from shared.bus_session import BusError
+
+    first = open_bus(bus_config, service)
+    first.declare_alive()
+    try:
+        with pytest.raises(BusError, match=f"^{service}: another {service} is alive on arm arm0: a second one would"):
+            open_bus(bus_config, service)
+        with open_bus(bus_config.model_copy(update={"arm_id": "arm1"}), service):
+            pass  # another arm's is welcome
+        with open_bus(bus_config, "solver") as one, open_bus(bus_config, "solver"):  # replicas are welcome
+            one.declare_alive()
+    finally:
+        first.close()
+    with open_bus(bus_config, service):  # once the first has gone, its place is free
+        pass
