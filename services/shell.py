@@ -25,7 +25,7 @@ from pydantic_settings import BaseSettings, CliApp, SettingsConfigDict, Settings
 
 from services.cpu_latency import CPU_LATENCY_HELP, cpu_latency_request
 from shared.bus import Bus, Request, Server
-from shared.bus_config import IO_THREADS_HELP, BusConfig
+from shared.bus_config import IO_THREADS_HELP, MAX_IO_THREADS, BusConfig
 from shared.errors import EtdeepcError, InputError, SolverError
 from shared.validate import first_problem
 
@@ -52,7 +52,7 @@ class SingleWorkerSettings(ServiceSettings):
     """Settings of a service alone in its process whose threads never hold the GIL for long
     (router, plant, mocap, solver, agent): one Zenoh worker by default, the fewest hand-offs."""
 
-    io_threads: int = Field(1, ge=0, description=IO_THREADS_HELP)
+    io_threads: int = Field(1, ge=0, le=MAX_IO_THREADS, description=IO_THREADS_HELP)
 
 
 def parse_settings(cls: type[S], argv: list[str] | None = None) -> S:

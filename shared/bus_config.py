@@ -18,6 +18,7 @@ _ENDPOINT = re.compile(r"^[a-z][a-z0-9-]*/\S+$")  # <protocol>/<address>[?<metad
 # Zenoh's runtimes handed over to "app". Sending ("tx") keeps its own pool: a routing task that
 # blocks on a full send queue must not sit on the only thread that can drain that queue.
 _HANDED_OVER = ("rx", "acc", "net")
+MAX_IO_THREADS = 64  # more threads than that only cost memory (and the OS may refuse them)
 IO_THREADS_HELP = ("worker threads of one pool that runs Zenoh's receive, accept, network and application work in "
                    "this process (fewest thread hand-offs per message; sending keeps its own pool; only for "
                    "processes whose other threads never hold the GIL for long); 0: Zenoh's default pools. Applies "
@@ -43,7 +44,7 @@ class BusConfig(BaseModel):
     connect_timeout_s: WaitSeconds = Field(10.0, description="give up connecting to the router after this long, s")
     zenoh_config: Path | None = Field(None, description="Zenoh JSON5 file applied before the options above")
     arm_id: str = Field(DEFAULT_ARM, description="arm the keys belong to: softarm/<arm_id>/...")
-    io_threads: int = Field(0, ge=0, description=IO_THREADS_HELP)
+    io_threads: int = Field(0, ge=0, le=MAX_IO_THREADS, description=IO_THREADS_HELP)
     shared_memory: bool = Field(False, description=SHARED_MEMORY_HELP)
 
     @field_validator("arm_id")

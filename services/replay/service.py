@@ -17,7 +17,7 @@ import threading
 import time
 from pathlib import Path
 
-from pydantic import Field
+from pydantic import Field, field_validator
 from pydantic_settings import SettingsConfigDict
 
 from services.shell import ServiceSettings, declare_ready
@@ -30,6 +30,8 @@ from shared.topics import POLICY, ServiceName, UnknownKeyError, key_matches, mod
 
 log = logging.getLogger(__name__)
 
+MIN_SPEED = 1e-3  # slower than this, a recording of minutes would take weeks (and the waits overflow)
+
 
 class ReplaySettings(ServiceSettings):
     """Settings of the replay service (env prefix ETDEEPC_REPLAY_)."""
@@ -37,7 +39,15 @@ class ReplaySettings(ServiceSettings):
     model_config = SettingsConfigDict(env_prefix="ETDEEPC_REPLAY_", cli_prog_name="python -m services.replay")
 
     file: Path = Field(description="MCAP recording to replay")
-    speed: float = Field(1.0, ge=0, description="1 = real time, >1 faster, 0 = as fast as possible")
+    speed: float = Field(1.0, ge=0, le=1e6, description="1 = real time, >1 faster, 0 = as fast as possible "
+                                                         f"(else at least {MIN_SPEED:g})")
+
+    @field_validator("speed")
+    @classmethod
+    def _not_nearly_still(cls, value: float) -> float:
+        if 0 < value < MIN_SPEED:
+            raise ValueError(f"0 (as fast as possible) or at least {MIN_SPEED:g} (1000 times slower than recorded)")
+        return value
     keys: list[str] = Field([], description="key expressions to replay (default: every known key but trainer/policy)")
     wait_for: list[ServiceName] = Field([], description="services whose liveliness tokens must be present first")
     peer_timeout_s: WaitSeconds = Field(60.0, description="how long to wait for `wait_for`, s")

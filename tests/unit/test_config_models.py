@@ -11,6 +11,7 @@ from pydantic_settings import SettingsError
 from services.agent.service import AgentSettings
 from services.plant.service import PlantSettings
 from services.recorder.service import RecorderSettings
+from services.replay.service import ReplaySettings
 from services.shell import main
 from services.solver.service import SolverSettings
 from services.trainer.service import TrainerSettings
@@ -73,6 +74,8 @@ def test_service_seeds_refuse_negative_values_at_start(settings, option, field, 
     (TrainerSettings, ["--solve-deadline-s", "1e20"], "solve_deadline_s"),
     (RecorderSettings, ["--key-expr", "softarm//tip"], "key_expr"),
     (RecorderSettings, ["--key-expr", "softarm/**/**"], "key_expr"),
+    (PlantSettings, ["--io-threads", "100000"], "io_threads"),  # Zenoh panics when the OS refuses the threads
+    (ReplaySettings, ["--file", "x.mcap", "--speed", "1e-300"], "speed"),  # its waits overflowed
 ])
 def test_settings_a_service_could_not_run_with_are_refused_at_start(settings, argv, field, capsys) -> None:
     assert main(settings, lambda _settings, _stop: 0, argv) == 2
