@@ -25,6 +25,9 @@ MAX_RHO = 1e6
 # about 9e9 s Python's waits overflow, and beyond about 2e19 s Zenoh's do.
 MAX_WAIT_S = 1e6
 WaitSeconds = Annotated[float, Field(gt=0, le=MAX_WAIT_S)]  # every timeout, deadline and wait, s
+MAX_ID = 2**63 - 1  # episode ids and seeds fit a signed 64-bit integer, as JSON readers elsewhere hold them
+EpisodeId = Annotated[int, Field(ge=0, le=MAX_ID)]
+Seed = Annotated[int, Field(ge=0, le=MAX_ID)]
 
 
 def now_ns() -> int:
@@ -45,7 +48,7 @@ class Message(BaseModel):
 class TipPose(Message):
     """Tip position of the arm (``mocap/tip``), in the arm frame (straight pose at z = -L)."""
 
-    episode: int = Field(0, description="episode the pose belongs to (0 when free running)")
+    episode: EpisodeId = Field(0, description="episode the pose belongs to (0 when free running)")
     step: int | None = Field(None, ge=-1, description="index of the command it answers; -1 = start pose")
     frame: int = Field(0, ge=0, description="frame counter of the mocap source")
     x_mm: float
@@ -58,7 +61,7 @@ class TipPose(Message):
 class ArmCommand(Message):
     """Absolute motor command for the three tendons (``plant/command``)."""
 
-    episode: int = 0
+    episode: EpisodeId = 0
     step: int = Field(ge=0, description="index t of the control step")
     motor_steps: Vec3 = Field(description="absolute motor positions u_t, steps")
 
@@ -66,7 +69,7 @@ class ArmCommand(Message):
 class ArmState(Message):
     """What the plant applied, and (twin only) the simulated tip measurement (``plant/state``)."""
 
-    episode: int = 0
+    episode: EpisodeId = 0
     step: int = Field(ge=-1, description="index of the command applied; -1 = reset")
     motor_steps: Vec3 = Field(description="applied absolute motor positions, steps")
     sim_tip_mm: Vec3 | None = Field(None, description="twin's noisy tip measurement, mm (None on hardware)")
@@ -78,8 +81,8 @@ class ArmState(Message):
 class ResetRequest(Message):
     """Request to return the plant to its start pose (``plant/reset``)."""
 
-    episode: int = 0
-    seed: int | None = Field(None, ge=0, description="measurement-noise seed of the episode")
+    episode: EpisodeId = 0
+    seed: Seed | None = Field(None, description="measurement-noise seed of the episode")
 
 
 class SolveRequest(Message):
@@ -120,7 +123,7 @@ class ErrorReply(Message):
 class TriggerDecision(Message):
     """What the agent did at one step (``agent/decision``)."""
 
-    episode: int = 0
+    episode: EpisodeId = 0
     step: int = Field(ge=0)
     policy: str
     proposed: bool = Field(description="a_t of the policy")
@@ -141,17 +144,17 @@ class EpisodeRequest(Message):
                                "using it afterwards, as it does a policy the trainer announces")
     reference: str | None = Field(None, description="circle | multistep | file:<path.csv>")
     steps: int | None = Field(None, ge=1, le=MAX_EPISODE_STEPS)
-    seed: int | None = Field(None, ge=0)
+    seed: Seed | None = None
     rho: float | None = Field(None, ge=0, le=MAX_RHO)
 
 
 class EpisodeSummary(Message):
     """Metrics of a finished episode (``agent/episode``), the keys of ``etdeepc evaluate --json``."""
 
-    episode: int = 0
+    episode: EpisodeId = 0
     policy: str
     reference: str
-    seed: int | None
+    seed: Seed | None
     rho: float
     clock: Literal["lockstep", "wallclock"]
     steps: int = Field(ge=0)
@@ -173,7 +176,7 @@ class PolicyAnnouncement(Message):
     sha256: str = Field(pattern=r"^[0-9a-f]{64}$", description="SHA-256 of the file's bytes")
     algorithm: str
     rho: float
-    seed: int
+    seed: Seed
     steps: int = Field(ge=0)
 
 
@@ -191,7 +194,7 @@ class TrainRequest(Message):
 
     algorithm: str = Field("ppo", description="dqn | a2c | ppo")
     rho: float = Field(0.5, ge=0, le=MAX_RHO)
-    seed: int = Field(0, ge=0)
+    seed: Seed = 0
     steps: int = Field(50_000, ge=1, le=MAX_TRAIN_STEPS, description="environment steps")
     remote_solver: bool = Field(False, description="solve DeePC through the solver service")
 

@@ -9,6 +9,7 @@ damaged place becomes a :class:`Damage` saying what was lost. Damaged bytes neve
 from __future__ import annotations
 
 import collections
+import dataclasses
 import io
 import zlib
 from dataclasses import dataclass, field
@@ -131,7 +132,8 @@ class _Reader:
         self.data = data
         self.recording = Recording(path)
         self.schemas: dict[int, str] = {}
-        self.channels: dict[int, tuple[str, str | None, str | None]] = {}
+        self.channels: dict[int, tuple[str, int, str | None]] = {}  # id -> (key, schema id, encoding)
+        self.unnamed: list[tuple[int, int]] = []  # (message index, schema id) of messages read before their schema
         self.counts: dict[int, int] | None = None  # messages per channel id, from the statistics record
 
     def read(self) -> Recording:
@@ -155,6 +157,9 @@ class _Reader:
             for channel, n in self.counts.items():
                 expected[self.channels[channel][0] if channel in self.channels else f"<channel {channel}>"] += n
             self.recording.expected = dict(expected)
+        for index, schema_id in self.unnamed:  # a schema record read after the channel's first messages
+            if (name := self.schemas.get(schema_id)) is not None:
+                self.recording.messages[index] = dataclasses.replace(self.recording.messages[index], schema=name)
         return self.recording
 
     def _damaged(self, offset: int, what: str) -> None:
@@ -257,8 +262,7 @@ class _Reader:
             self.schemas.setdefault(schema.id, schema.name)
         else:
             channel = Channel.read(stream)
-            self.channels.setdefault(channel.id, (channel.topic, self.schemas.get(channel.schema_id),
-                                                  channel.metadata.get("encoding")))
+            self.channels.setdefault(channel.id, (channel.topic, channel.schema_id, channel.metadata.get("encoding")))
 
     def _message(self, body: bytes, span: tuple[int, int] | None = None) -> str | None:
         """Keep one message; returns why it is not kept: its channel is unknown, or (``span``
@@ -270,7 +274,10 @@ class _Reader:
             return "on a channel no readable channel record defines"
         if span is not None and not span[0] <= log_time <= span[1]:
             return "log time outside the chunk's time span"
-        key, schema, encoding = self.channels[channel_id]
+        key, schema_id, encoding = self.channels[channel_id]
+        schema = self.schemas.get(schema_id)
+        if schema is None and schema_id:
+            self.unnamed.append((len(self.recording.messages), schema_id))
         self.recording.messages.append(RecordedMessage(key, log_time, publish_time, body[MESSAGE.size:], schema,
                                                        encoding, intact=span is None))
         return None

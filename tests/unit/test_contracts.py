@@ -114,11 +114,19 @@ def test_bad_payloads_raise_message_error(payload, encoding, match):
         decode(m.TipPose, payload, "softarm/arm0/mocap/tip", encoding)
 
 
+@pytest.mark.parametrize("seed", [b"-1", b"9223372036854775808", b"1" + b"0" * 400])
 @pytest.mark.parametrize("model", [m.ResetRequest, m.EpisodeRequest, m.TrainRequest])
-def test_a_negative_seed_is_an_invalid_request(model):
-    """Refused as a request naming the field, not a numpy error inside the plant's handler."""
+def test_a_seed_below_0_or_beyond_64_bits_is_an_invalid_request(model, seed):
+    """Refused as a request naming the field, not a numpy error inside the plant's handler, nor a
+    401-digit number sent on to every reader of the episode's messages."""
     with pytest.raises(MessageError, match="seed"):
-        decode(model, b'{"seed": -1}', "softarm/arm0/request", None)
+        decode(model, b'{"seed": ' + seed + b"}", "softarm/arm0/request", None)
+
+
+def test_episode_ids_fit_64_bits():
+    assert decode(m.ResetRequest, b'{"episode": 9223372036854775807}', "softarm/arm0/plant/reset", None).episode
+    with pytest.raises(MessageError, match="episode"):
+        decode(m.ResetRequest, b'{"episode": 9223372036854775808}', "softarm/arm0/plant/reset", None)
 
 
 def test_bus_config_defaults_to_a_client_without_multicast():
