@@ -14,6 +14,7 @@ held commands, and announces nothing; so does a job whose process dies (its exit
 from __future__ import annotations
 
 import contextlib
+import json
 import logging
 import multiprocessing
 import signal
@@ -30,7 +31,7 @@ from pydantic_settings import SettingsConfigDict
 from services.shell import ServiceSettings, answer_requests, declare_ready, make_dir
 from services.trainer.job import JobCancelledError, JobSpec, run_job
 from shared.bus import Client, Publisher, Request, open_bus
-from shared.errors import EtdeepcError
+from shared.errors import EtdeepcError, InputError
 from shared.messages import (
     PolicyAnnouncement,
     SolveReply,
@@ -90,11 +91,10 @@ class Trainer:
         job = request.message
         try:
             config = TrainConfig(algo=job.algorithm, rho=job.rho, seed=job.seed, steps=job.steps)
-        except ValidationError as exc:
+        except ValidationError as exc:  # reported, logged and answered as every rejected request is
             first = exc.errors()[0]
             field = ".".join(str(p) for p in first["loc"])
-            request.fail("input", first["msg"], _REQUEST_FIELD.get(field, field))
-            return
+            raise InputError(_REQUEST_FIELD.get(field, field), first["msg"]) from None
         with self.lock:
             if len(self.running) >= self.settings.max_jobs:
                 request.fail("busy", f"{len(self.running)} job(s) running: {', '.join(sorted(self.running))}")
@@ -136,7 +136,7 @@ class Trainer:
             with self.lock:
                 self.running.discard(job_id)
         _, kind, message, trace = outcome
-        self._report_failure(job_id, config, kind, message, trace, reached)
+        self._report_failure(job_id, config, kind, message, trace, steps_run(out_dir, reached))
 
     def _run_process(self, spec: JobSpec, on_progress: Callable[[int, int], None]) -> tuple:
         """Start the job's process and serve it (progress, solves) until its last message, which is returned:
@@ -207,6 +207,17 @@ class Trainer:
             error = f"{kind}: {message}"
         self.progress.put(TrainProgress(job_id=job_id, step=reached, total_steps=config.steps, done=True,
                                         error=error))
+
+
+def steps_run(out_dir: Path, reported: int) -> int:
+    """The steps a stopped job ran: as its ``interrupted.json`` records them, else ``reported`` (those
+    done at its last progress report, which comes every 100 steps)."""
+    from shared.rl.training import INTERRUPTED
+
+    try:
+        return max(reported, int(json.loads((out_dir / INTERRUPTED).read_text())["steps_run"]))
+    except (OSError, ValueError, KeyError, TypeError):
+        return reported
 
 
 def _describe_exit(code: int | None) -> str:

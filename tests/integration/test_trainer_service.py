@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import multiprocessing
 import os
 import signal
@@ -16,7 +17,7 @@ from services.trainer.service import run as run_trainer  # noqa: E402
 from shared.codec import RemoteError  # noqa: E402
 from shared.messages import EpisodeRequest, TrainRequest  # noqa: E402
 from shared.policy_swap import sha256_of  # noqa: E402
-from shared.topics import POLICY, POLICY_STATUS, PROGRESS, RUN, TRAIN  # noqa: E402
+from shared.topics import ERRORS, POLICY, POLICY_STATUS, PROGRESS, RUN, TRAIN  # noqa: E402
 from tests.integration.conftest import settings_for, start_loop_services  # noqa: E402
 
 
@@ -30,9 +31,13 @@ def test_training_job_announces_a_policy_the_running_agent_switches_to(services,
     assert run.call(EpisodeRequest(steps=5)).policy == "periodic"
 
     train = bus.client(TRAIN, 30)
+    errors = bus.fifo(ERRORS["trainer"])
     with pytest.raises(RemoteError) as info:
         train.call(TrainRequest(algorithm="sac", steps=100))
     assert info.value.reply.kind == "input" and info.value.reply.field == "algorithm"
+    reported = errors.recv(10)  # as every rejected request: on the service's error key too
+    assert reported is not None and reported.kind == "input" and reported.key.endswith("trainer/train")
+    assert reported.message.startswith("algorithm: ")
     accepted = train.call(TrainRequest(algorithm="ppo", rho=0.5, seed=0, steps=200, remote_solver=True))
     with pytest.raises(RemoteError) as info:
         train.call(TrainRequest(algorithm="dqn", steps=200))
@@ -64,6 +69,8 @@ def test_stopping_the_trainer_cancels_a_job_and_reports_how_far_it_got(services,
         reports.append(report)
     last = reports[-1]
     assert last.done and last.error.startswith("cancelled: ") and last.step >= first.step > 0
+    stopped = json.loads((tmp_path / "jobs" / accepted.job_id / "interrupted.json").read_text())
+    assert last.step == stopped["steps_run"]  # where it stopped, not its last report 100 steps before
     assert not [r for r in caplog.records if r.levelname == "ERROR"]  # a cancel is not a failure
 
 
