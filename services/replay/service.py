@@ -41,6 +41,9 @@ class ReplaySettings(ServiceSettings):
     file: Path = Field(description="MCAP recording to replay")
     speed: float = Field(1.0, ge=0, le=1e6, description="1 = real time, >1 faster, 0 = as fast as possible "
                                                          f"(else at least {MIN_SPEED:g})")
+    keys: list[str] = Field([], description="key expressions to replay (default: every known key but trainer/policy)")
+    wait_for: list[ServiceName] = Field([], description="services whose liveliness tokens must be present first")
+    peer_timeout_s: WaitSeconds = Field(60.0, description="how long to wait for `wait_for`, s")
 
     @field_validator("speed")
     @classmethod
@@ -48,9 +51,6 @@ class ReplaySettings(ServiceSettings):
         if 0 < value < MIN_SPEED:
             raise ValueError(f"0 (as fast as possible) or at least {MIN_SPEED:g} (1000 times slower than recorded)")
         return value
-    keys: list[str] = Field([], description="key expressions to replay (default: every known key but trainer/policy)")
-    wait_for: list[ServiceName] = Field([], description="services whose liveliness tokens must be present first")
-    peer_timeout_s: WaitSeconds = Field(60.0, description="how long to wait for `wait_for`, s")
 
 
 def selected(messages: list[RecordedMessage], patterns: list[str]) -> tuple[list[RecordedMessage], set[str], int]:
