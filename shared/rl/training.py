@@ -8,7 +8,7 @@
 * ``config.json``: the full configuration, resolved hyperparameters, seed, versions, git revision,
   the selected checkpoint and the wall time.
 
-A run stopped before its end (Ctrl-C, a cancelled job, an error) writes no ``config.json``; it
+A run stopped before its end (Ctrl-C or SIGTERM, a cancelled job, an error) writes no ``config.json``; it
 leaves ``interrupted.json`` (the configuration, the steps done, why it stopped, provenance), its
 weights at that step as ``interrupted.zip`` and the best validation checkpoint so far as
 ``best_so_far.zip``, both loadable by ``etdeepc evaluate --policy``, beside ``curve.csv``.
