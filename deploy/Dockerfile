@@ -19,7 +19,9 @@ COPY services ./services
 # takes torch from the default index, which on Linux x86-64 is the CUDA build.
 # The constraints hold every package at the version the tests ran against.
 ARG TORCH_INDEX_URL=
-RUN pip install ${TORCH_INDEX_URL:+--extra-index-url "$TORCH_INDEX_URL"} -c deploy/constraints.txt . \
+RUN if [ -z "$TORCH_INDEX_URL" ]; then echo "warning: TORCH_INDEX_URL is not set: torch comes from the" \
+        "default index (on Linux x86-64 the CUDA build, several GB)" >&2; fi \
+    && pip install ${TORCH_INDEX_URL:+--extra-index-url "$TORCH_INDEX_URL"} -c deploy/constraints.txt . \
     && useradd --create-home --uid 1000 etdeepc \
     && mkdir -p /data/runs && chown -R etdeepc /data
 

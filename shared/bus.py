@@ -174,7 +174,17 @@ class Bus:
         return Client(self, topic, timeout_s, every_replica)
 
     def declare_alive(self) -> None:
-        """Declare this service's liveliness token (after everything else is declared)."""
+        """Declare this service's liveliness token (after everything else is declared).
+
+        A service of which an arm has one at a time (:data:`shared.topics.ALONE`) raises
+        :class:`BusError` instead while another one's token is alive on its arm. The check is
+        best-effort: two started within the few milliseconds a token takes to reach the router
+        both pass it; a token whose process froze (not died) lingers for Zenoh's lease, about 10 s.
+        """
+        if self.service in ALONE and self.service in self.alive():
+            raise BusError(self.service, f"another {self.service} is alive on arm {self.arm_id}: a second one "
+                                         f"would {ALONE[self.service]}; stop that one first, or give this one "
+                                         "another --arm-id")
         self._tokens.append(self.session.liveliness().declare_token(alive_key(self.service, self.arm_id)))
 
     def wait_alive(self, services: Iterable[str], timeout_s: float, stop: threading.Event | None = None) -> bool:
@@ -229,15 +239,8 @@ class Bus:
 
 
 def open_bus(config: BusConfig, service: str) -> Bus:
-    """Open ``service``'s session (``config`` may be a service's settings object). A service of
-    which an arm has one at a time (:data:`shared.topics.ALONE`) is refused, with a
-    :class:`BusError`, while another one's token is alive on its arm."""
-    bus = Bus(config.bus_config(), service)
-    if service in ALONE and service in bus.alive():
-        bus.close()
-        raise BusError(service, f"another {service} is alive on arm {bus.arm_id}: a second one would "
-                                f"{ALONE[service]}; stop that one first, or give this one another --arm-id")
-    return bus
+    """Open ``service``'s session (``config`` may be a service's settings object)."""
+    return Bus(config.bus_config(), service)
 
 
 def open_router(listen: list[str], arm_id: str = DEFAULT_ARM, io_threads: int = 0) -> Bus:

@@ -47,6 +47,10 @@ def wait_matched(entity: zenoh.Publisher | zenoh.Querier, timeout_s: float) -> b
         listener.undeclare()
 
 
+class DeadlineError(TimeoutError):
+    """A query's deadline passed before a reply came (not: no queryable was there to answer)."""
+
+
 class Request(Generic[Q, R]):
     """One decoded query, to be answered once with :meth:`reply` or :meth:`fail`."""
 
@@ -172,5 +176,5 @@ class Client(Generic[Q, R]):
         error = reply.err
         payload, encoding = error.payload.to_bytes(), str(error.encoding)
         if payload == _ZENOH_TIMEOUT and ";" not in encoding:  # Zenoh's own answer when the deadline passed
-            raise TimeoutError(f"{self.key}: no reply within {self.timeout_s:g} s")
+            raise DeadlineError(f"{self.key}: no reply within {self.timeout_s:g} s")
         raise RemoteError(self.key, decode(ErrorReply, payload, self.key, encoding))

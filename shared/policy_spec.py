@@ -25,7 +25,7 @@ def parse_policy(spec: str) -> TriggerPolicy:
     path = Path(spec)
     try:
         exists = path.is_file()
-    except (OSError, ValueError) as exc:  # a name the OS refuses to look up: too long, a NUL byte
+    except (OSError, ValueError) as exc:  # a name the OS refuses to look up (too long)
         raise InputError("policy", f"{_shown(spec)} is no file name this system accepts ({exc.strerror or exc})") \
             from None
     if not exists:

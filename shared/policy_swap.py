@@ -99,7 +99,7 @@ class SwitchablePolicy:
         sets = self._sets
         file = Path(path)
         try:
-            if not file.is_file():  # raises on a name the OS refuses (too long, a NUL byte)
+            if not file.is_file():  # raises on a name the OS refuses to look up (too long)
                 return Offer(path, False, "no such file")
             if sha256 is not None and sha256_of(file) != sha256:
                 return Offer(path, False, "SHA-256 differs from the announcement (incomplete or altered file)")

@@ -19,6 +19,8 @@ from shared.errors import InputError
 from shared.messages import MAX_EPISODE_STEPS
 from shared.validate import finite_array
 
+MAX_PATH_CHARS = 4096  # Linux's PATH_MAX: no longer name opens
+
 CIRCLE_PERIOD = 144
 EPISODE_STEPS = 200
 
@@ -115,7 +117,10 @@ def from_csv(path: Path, params: ArmParams) -> np.ndarray:
     :data:`MAX_EPISODE_STEPS`; UTF-8, a byte-order mark allowed) and check it. Only a regular file is read:
     a device or a pipe (``/dev/zero``, a FIFO) could block the reader or fill its memory."""
     if "\x00" in str(path):
-        raise InputError("reference", f"{str(path)!r}: a file name cannot hold a NUL byte")
+        raise InputError("reference", f"{str(path)[:80]!r}: a file name cannot hold a NUL byte")
+    if len(str(path)) > MAX_PATH_CHARS:
+        raise InputError("reference", f"a file name of {len(str(path))} characters, longer than any this system "
+                                      f"opens ({MAX_PATH_CHARS})")
     try:
         if Path(path).exists() and not Path(path).is_file():
             raise InputError(str(path), "not a regular file")

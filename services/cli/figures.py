@@ -75,6 +75,8 @@ def cmd_figures(args: argparse.Namespace) -> int:
         summary, record = _draw(args, runs, curves, seeds, stage)
         # the whole set is drawn: only now does it replace the figures of an earlier call
         record["figures"] = [str(path.replace(out / path.name)) for path in record["figures"]]
+        if not curves:  # not drawn this time: an earlier set's would pass for this one's
+            (out / "training_curves.png").unlink(missing_ok=True)
         write_text_atomically(out / "figures.json", json.dumps(record, indent=2) + "\n")
     finally:
         shutil.rmtree(stage, ignore_errors=True)

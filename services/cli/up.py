@@ -35,6 +35,7 @@ from services.cli.options import (
 )
 from services.cli.processes import ProcessGroup
 from shared.bus import Bus, open_router
+from shared.bus_query import DeadlineError
 from shared.dataset import Dataset
 from shared.errors import EtdeepcError, InputError
 from shared.files import write_text_atomically
@@ -103,7 +104,7 @@ def _episode(router: Bus, group: ProcessGroup, request: EpisodeRequest, timeout_
     while worker.is_alive():
         worker.join(0.2)
         group.check()
-    if isinstance(result.get("error"), TimeoutError):
+    if isinstance(result.get("error"), DeadlineError):
         raise EtdeepcError(f"the episode did not end within --episode-timeout-s {timeout_s:g} s ({result['error']}); "
                            f"the services' logs are in {group.log_dir}") from None
     if "error" in result:

@@ -198,6 +198,8 @@ def run_training(config: TrainConfig, out_dir: Path, on_progress: Callable[[int,
     start = time.perf_counter()
     try:
         model.learn(total_timesteps=config.steps, callback=CallbackList(callbacks))
+        if not _weights_finite(model):  # PPO and A2C raise on NaN logits; DQN's argmax goes on choosing 0
+            raise FloatingPointError("the network weights are no longer finite")
     except BaseException as exc:
         _keep_interrupted(model, meta, validator, config, out_dir, exc, time.perf_counter() - start)
         if isinstance(exc, Exception) and not _weights_finite(model):

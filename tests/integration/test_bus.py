@@ -264,13 +264,15 @@ def test_a_second_plant_agent_or_mocap_on_an_arm_is_refused_while_the_first_is_a
     first = open_bus(bus_config, service)
     first.declare_alive()
     try:
-        with pytest.raises(BusError, match=f"^{service}: another {service} is alive on arm arm0: a second one would"):
-            open_bus(bus_config, service)
-        with open_bus(bus_config.model_copy(update={"arm_id": "arm1"}), service):
-            pass  # another arm's is welcome
-        with open_bus(bus_config, "solver") as one, open_bus(bus_config, "solver"):  # replicas are welcome
+        with open_bus(bus_config, service) as second, pytest.raises(
+                BusError, match=f"^{service}: another {service} is alive on arm arm0: a second one would"):
+            second.declare_alive()
+        with open_bus(bus_config.model_copy(update={"arm_id": "arm1"}), service) as elsewhere:
+            elsewhere.declare_alive()  # another arm's is welcome
+        with open_bus(bus_config, "solver") as one, open_bus(bus_config, "solver") as two:  # replicas are welcome
             one.declare_alive()
+            two.declare_alive()
     finally:
         first.close()
-    with open_bus(bus_config, service):  # once the first has gone, its place is free
-        pass
+    with open_bus(bus_config, service) as after:  # once the first has gone, its place is free
+        after.declare_alive()

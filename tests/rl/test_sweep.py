@@ -80,12 +80,14 @@ def test_tiny_sweep_writes_table_and_resumes(tmp_path, capsys, caplog, monkeypat
     monkeypatch.undo()
     for curve in (tmp_path / "runs").glob("*/curve.csv"):
         curve.unlink()
-    with caplog.at_level("WARNING", logger="services.cli.figures"):
-        assert main(["-q", "figures", "--runs", str(tmp_path / "runs"), "--out", str(tmp_path / "bare"),
+    with caplog.at_level("WARNING", logger="services.cli.figures"):  # into the earlier set's directory
+        assert main(["-q", "figures", "--runs", str(tmp_path / "runs"), "--out", str(figures),
                      "--eval-seeds", "0"]) == 0
     assert "training_curves.png is not drawn" in caplog.text and "no curve.csv in" in caplog.text
-    assert (tmp_path / "bare" / "fig3_rho_effect.png").is_file()
-    assert not (tmp_path / "bare" / "training_curves.png").exists()
+    assert (figures / "fig3_rho_effect.png").stat().st_mtime_ns > before["fig3_rho_effect.png"][1]
+    assert not (figures / "training_curves.png").exists()  # the earlier set's would pass for this one's
+    assert sorted(p.name for p in figures.glob("*.png")) == sorted(
+        Path(f).name for f in json.loads((figures / "figures.json").read_text())["figures"])
 
 
 def test_a_cell_done_with_another_configuration_is_refused(tmp_path) -> None:

@@ -315,7 +315,8 @@ def test_a_normalised_run_selects_on_the_return_it_trains_on(tmp_path) -> None:
     assert selected["val_score"] == pytest.approx(np.mean(returns), rel=1e-9)
 
 
-def test_a_run_whose_weights_stop_being_finite_is_called_diverged(tmp_path, monkeypatch) -> None:
+@pytest.mark.parametrize("algo", ["ppo", "dqn"])  # PPO raises on NaN logits; DQN's argmax goes on without a word
+def test_a_run_whose_weights_stop_being_finite_is_called_diverged(tmp_path, monkeypatch, algo) -> None:
     from shared.rl import training
 
     made = []
@@ -327,10 +328,11 @@ def test_a_run_whose_weights_stop_being_finite_is_called_diverged(tmp_path, monk
             with torch.no_grad():
                 next(made[0].policy.parameters()).fill_(float("nan"))
 
-    config = TrainConfig(algo="ppo", rho=1.0, seed=0, steps=1000)
-    with pytest.raises(EtdeepcError, match=r"ppo rho=1 seed=0: training diverged at step 3\d\d .*lower the learning"):
+    config = TrainConfig(algo=algo, rho=1.0, seed=0, steps=1000)
+    with pytest.raises(EtdeepcError, match=rf"{algo} rho=1 seed=0: training diverged at step \d+ .*lower the learning"):
         run_training(config, tmp_path, on_progress=poison_at_300)
     assert json.loads((tmp_path / "interrupted.json").read_text())["steps_run"] >= 300
+    assert not (tmp_path / "config.json").exists() and not (tmp_path / "policy.zip").exists()  # no policy to offer
 
 
 def test_sigterm_stops_a_training_run_as_ctrl_c_does(tmp_path, monkeypatch) -> None:

@@ -254,3 +254,21 @@ def test_metadata_values_holding_json_are_shown_decoded(tmp_path):
     RecordingWriter(path, metadata={"versions": json.dumps({"numpy": "2.4.6"}), "note": "[draft", "n": "3"}).close()
     assert decoded_metadata(read_recording(path)) == {"etdeepc": {"versions": {"numpy": "2.4.6"}, "note": "[draft",
                                                                   "n": "3"}}
+
+
+def test_a_message_read_before_its_schema_record_gets_the_schemas_name(tmp_path):
+    """Another writer may define a channel before its schema (here: schema id 1 comes after the first
+    message); the reader names the schema of every message once the schema record is read."""
+    from mcap.writer import Writer
+
+    path = tmp_path / "late_schema.mcap"
+    with path.open("wb") as handle:
+        writer = Writer(handle, use_chunking=False, repeat_channels=False, repeat_schemas=False,
+                        use_statistics=False, use_summary_offsets=False)
+        writer.start()
+        channel = writer.register_channel(TIP.key(), "json", 1, {"encoding": "application/json;TipPose"})
+        writer.add_message(channel, 1, encode(TipPose(x_mm=0.0, y_mm=0.0, z_mm=-93.0)), 1)
+        writer.register_schema("TipPose", "jsonschema", b"{}")
+        writer.add_message(channel, 2, encode(TipPose(x_mm=0.0, y_mm=0.0, z_mm=-93.0)), 2)
+        writer.finish()
+    assert [m.schema for m in read_recording(path).messages] == ["TipPose", "TipPose"]

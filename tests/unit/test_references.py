@@ -180,5 +180,6 @@ def test_references_beyond_the_bending_limit_are_refused(params):
 def test_a_file_name_the_system_refuses_is_an_input_error(params):
     with pytest.raises(InputError, match="a file name cannot hold a NUL byte"):
         by_name("file:a\x00b.csv", params)
-    with pytest.raises(InputError, match="File name too long"):
+    with pytest.raises(InputError, match=r"^reference: a file name of 5004 characters, longer than any") as info:
         by_name("file:" + "x" * 5000 + ".csv", params)
+    assert len(str(info.value)) < 200  # an error reply, not 10 kB of the name twice
