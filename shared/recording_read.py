@@ -9,10 +9,9 @@ damaged place becomes a :class:`Damage` saying what was lost. Damaged bytes neve
 from __future__ import annotations
 
 import collections
-import dataclasses
 import io
 import zlib
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 from mcap.data_stream import ReadDataStream
@@ -159,7 +158,7 @@ class _Reader:
             self.recording.expected = dict(expected)
         for index, schema_id in self.unnamed:  # a schema record read after the channel's first messages
             if (name := self.schemas.get(schema_id)) is not None:
-                self.recording.messages[index] = dataclasses.replace(self.recording.messages[index], schema=name)
+                self.recording.messages[index] = replace(self.recording.messages[index], schema=name)
         return self.recording
 
     def _damaged(self, offset: int, what: str) -> None:

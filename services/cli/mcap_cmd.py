@@ -45,7 +45,8 @@ def cmd_summary(args: argparse.Namespace) -> int:
     from shared.recording import decoded_metadata, summarize
 
     recording = _recording(args.file)
-    record = summarize(recording) | {"episodes": episodes_in(recording), "unsummarised": unsummarised(recording),
+    episodes = episodes_in(recording)
+    record = summarize(recording) | {"episodes": episodes, "unsummarised": unsummarised(recording, episodes),
                                      "metadata": decoded_metadata(recording)}
     if record["unsummarised"]:
         log.warning("%s: episode(s) %s have no summary: the recording holds only their start (stopped during "
