@@ -9,7 +9,7 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
-from shared.messages import WaitSeconds
+from shared.limits import WaitSeconds
 from shared.topics import DEFAULT_ARM, check_arm_id
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"

@@ -16,7 +16,7 @@ import numpy as np
 from shared.arm.kinematics import tip_from_pose, workspace_distance
 from shared.arm.params import ArmParams
 from shared.errors import InputError
-from shared.messages import MAX_EPISODE_STEPS
+from shared.limits import MAX_EPISODE_STEPS
 from shared.validate import finite_array
 
 MAX_PATH_CHARS = 4096  # Linux's PATH_MAX: no longer name opens

@@ -25,15 +25,12 @@ from shared.bus import Bus, Request, Subscription, open_bus
 from shared.codec import RemoteError
 from shared.deepc.config import DeePCConfig
 from shared.errors import EtdeepcError, InputError
+from shared.limits import MAX_EPISODE_STEPS, MAX_RHO, MAX_WAIT_S, Seed, WaitSeconds
 from shared.messages import (
-    MAX_EPISODE_STEPS,
-    MAX_RHO,
-    MAX_WAIT_S,
     EpisodeRequest,
     EpisodeSummary,
     PolicyAnnouncement,
     PolicyStatus,
-    WaitSeconds,
 )
 from shared.policy_spec import parse_policy
 from shared.policy_swap import SwitchablePolicy
@@ -55,7 +52,7 @@ class AgentSettings(SingleWorkerSettings):
     policy: str = Field("periodic", description="periodic | threshold:<mm> | <policy file .zip>")
     reference: str = Field("circle", description="circle | multistep | file:<path.csv>")
     steps: int = Field(200, ge=1, le=MAX_EPISODE_STEPS, description="episode length, samples")
-    seed: int = Field(0, ge=0, description="measurement-noise seed of the plant for an episode")
+    seed: Seed = Field(0, description="measurement-noise seed of the plant for an episode")
     rho: float = Field(0.5, ge=0, le=MAX_RHO, description="trigger penalty of the reported return")
     clock: Literal["lockstep", "wallclock"] = Field("lockstep", description="must match the plant's clock")
     rate_hz: float = Field(4.0, gt=0, description="control rate of the wall clock, Hz")
@@ -64,8 +61,6 @@ class AgentSettings(SingleWorkerSettings):
                                    "pose, s (default: 0.1 s or half the period, whichever is shorter)")
     solve_deadline_s: WaitSeconds = Field(1.0, description="a solve not answered by then counts as failed, s")
     pose_timeout_s: WaitSeconds = Field(5.0, description="give up an episode when the plant is silent this long, s")
-    t_ini: int = Field(20, ge=1, description="past window T_ini of the solver's data model")
-    horizon: int = Field(25, ge=2, description="prediction horizon N of the solver's data model")
     autostart: int = Field(0, ge=0, description="episodes to run on start-up, once `require` are alive")
     require: list[ServiceName] = Field(["plant", "mocap", "solver"], description="services awaited before autostart")
     peer_timeout_s: WaitSeconds = Field(60.0, description="how long to wait for `require`, s")
@@ -102,7 +97,7 @@ class Agent:
         self.summaries = bus.publisher(EPISODE, express=False)
         self.statuses = bus.publisher(POLICY_STATUS, express=False)
         self.announcements: Subscription[PolicyAnnouncement] = bus.fifo(POLICY)
-        self.config = DeePCConfig(t_ini=settings.t_ini, horizon=settings.horizon)
+        self.config = DeePCConfig()  # the solver's windows T_ini and N
         self.next_episode = time.time_ns() // 1000  # unique across restarts, so stale poses never match
 
     def run_episode(self, request: EpisodeRequest) -> EpisodeSummary:

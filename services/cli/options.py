@@ -15,7 +15,7 @@ from shared.controller import Controller, build_controller, load_dataset
 from shared.deepc.config import DeePCConfig
 from shared.deepc.solvers import BACKENDS
 from shared.errors import InputError
-from shared.messages import MAX_RHO, MAX_WAIT_S
+from shared.limits import MAX_RHO, MAX_WAIT_S
 
 MAX_SEEDS = 10_000
 PLOT_SUFFIXES = (".png", ".pdf", ".svg")

@@ -11,7 +11,7 @@ from tqdm import tqdm
 
 from services.cli.options import output_dir, seed_arg
 from shared.errors import InputError
-from shared.messages import MAX_RHO
+from shared.limits import MAX_RHO
 from shared.rl.config import check_algo, validated
 
 

@@ -19,7 +19,8 @@ from pydantic_settings import SettingsConfigDict
 from services.shell import POLL_S, SingleWorkerSettings, declare_ready
 from shared.bus import open_bus
 from shared.errors import EtdeepcError
-from shared.messages import ArmState, TipPose, Vec3, WaitSeconds
+from shared.limits import WaitSeconds
+from shared.messages import ArmState, TipPose, Vec3
 from shared.topics import STATE, TIP
 
 log = logging.getLogger(__name__)

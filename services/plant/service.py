@@ -34,6 +34,7 @@ from shared.arm.plant import TipMeasurement
 from shared.arm.twin import SimArm
 from shared.bus import Bus, Publisher, Request, Subscription, open_bus
 from shared.errors import EtdeepcError, InputError
+from shared.limits import Seed
 from shared.messages import ArmCommand, ArmState, ResetRequest
 from shared.topics import COMMAND, RESET, STATE
 from shared.wire import branch_name, vec3
@@ -56,7 +57,7 @@ class PlantSettings(SingleWorkerSettings):
         "lockstep", description="answer every command in order, or the newest one and stream the state on a clock")
     rate_hz: float = Field(4.0, gt=0, description="wall clock: sample the held command again 1.5 periods of "
                                                   "this rate after an answer or a reset, then once a period, Hz")
-    seed: int = Field(0, ge=0, description="measurement-noise seed until the first reset")
+    seed: Seed = Field(0, description="measurement-noise seed until the first reset")
     effects: NonIdealEffects = Field(NonIdealEffects(), description="opt-in non-ideal effects of the twin")
 
 

@@ -28,7 +28,8 @@ from shared.bus_session import checked_key_expr
 from shared.channels import FifoChannel
 from shared.codec import MessageError, decode
 from shared.errors import InputError
-from shared.messages import RecorderStatus, StatusRequest, WaitSeconds
+from shared.limits import WaitSeconds
+from shared.messages import RecorderStatus, StatusRequest
 from shared.provenance import git_revision, versions
 from shared.recording import RecordingWriter
 from shared.topics import ALL_KEYS, RECORDER_STATUS, UnknownKeyError, model_for_key

@@ -24,7 +24,7 @@ from services.shell import ServiceSettings, declare_ready
 from shared.bus import open_bus
 from shared.codec import encoding_of
 from shared.errors import EtdeepcError
-from shared.messages import WaitSeconds
+from shared.limits import WaitSeconds
 from shared.recording_read import RecordedMessage, read_recording
 from shared.topics import POLICY, ServiceName, UnknownKeyError, key_matches, model_for_key, topic_for_key
 

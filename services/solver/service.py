@@ -21,6 +21,7 @@ from pydantic_settings import SettingsConfigDict
 
 from services.shell import SingleWorkerSettings, answer_requests, declare_ready
 from shared.bus import Request, open_bus
+from shared.limits import Seed
 from shared.messages import SolveReply, SolveRequest
 from shared.topics import SOLVE
 
@@ -33,7 +34,7 @@ class SolverSettings(SingleWorkerSettings):
     model_config = SettingsConfigDict(env_prefix="ETDEEPC_SOLVER_", cli_prog_name="python -m services.solver")
 
     dataset: Path | None = Field(None, description="data set (.npz from `etdeepc collect`); default: collect now")
-    data_seed: int = Field(0, ge=0, description="noise seed when the data set is collected here")
+    data_seed: Seed = Field(0, description="noise seed when the data set is collected here")
     rank: int | Literal["full"] = Field("full", description="SVD truncation r >= 1, or 'full' for the numerical rank")
     backend: Literal["fast", "clarabel"] = Field("fast", description="QP backend")
     replica: str = Field(f"{socket.gethostname()}-{os.getpid()}", description="name of this replica in replies")

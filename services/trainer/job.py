@@ -55,7 +55,6 @@ class JobSpec:
         config: the training run.
         out_dir: where the run writes its files.
         remote_solver: solve DeePC through the trainer (and so the solver service).
-        horizon: prediction horizon N of the solver's data model.
         solve_deadline_s: deadline of one remote solve, s (sent with each request).
         max_solve_failures: remote solves failing in a row after which the job fails.
         controller: the DeePC stack of ``config.data_seed``, built by the trainer once per data seed
@@ -67,7 +66,6 @@ class JobSpec:
     config: TrainConfig
     out_dir: Path
     remote_solver: bool
-    horizon: int
     solve_deadline_s: float
     max_solve_failures: int
     controller: Controller
@@ -121,7 +119,8 @@ def _remote_solve(spec: JobSpec, conn: Connection, cancel: Event) -> SolveFn:
             return answer
         raise TimeoutError(answer) if kind == "timeout" else SolverError(answer)
 
-    remote = RemoteSolve(ask_trainer, spec.horizon, ArmParams().actuator.max_abs_steps, spec.solve_deadline_s)
+    horizon = spec.controller.model.config.horizon  # N of the solver's data model, the same defaults
+    remote = RemoteSolve(ask_trainer, horizon, ArmParams().actuator.max_abs_steps, spec.solve_deadline_s)
     failed = 0  # remote solves in a row without a plan
 
     def solve_remotely(u_ini, y_ini, ref):  # the loop's SolveFn

@@ -32,6 +32,7 @@ from services.shell import ServiceSettings, answer_requests, declare_ready, make
 from services.trainer.job import JobCancelledError, JobSpec, run_job
 from shared.bus import Client, Publisher, Request, open_bus
 from shared.errors import EtdeepcError, InputError
+from shared.limits import WaitSeconds
 from shared.messages import (
     PolicyAnnouncement,
     SolveReply,
@@ -39,7 +40,6 @@ from shared.messages import (
     TrainAccepted,
     TrainProgress,
     TrainRequest,
-    WaitSeconds,
 )
 from shared.policy_swap import sha256_of
 from shared.topics import POLICY, PROGRESS, SOLVE, TRAIN
@@ -63,7 +63,6 @@ class TrainerSettings(ServiceSettings):
                                                "gives the same run however many run; a process adds about 4 s "
                                                "of start-up to its job); more are refused as busy")
     solve_deadline_s: WaitSeconds = Field(1.0, description="deadline of a remote solve during training, s")
-    horizon: int = Field(25, ge=2, description="prediction horizon N of the solver's data model")
     max_solve_failures: int = Field(
         200, ge=1, description="remote solves failing in a row (200: a whole episode) after which a job fails")
 
@@ -123,7 +122,7 @@ class Trainer:
         log.info("job %s: %s rho %g seed %d, %d steps%s", job_id, config.algo, config.rho, config.seed,
                  config.steps, " (remote solver)" if job.remote_solver else "")
         try:
-            spec = JobSpec(job_id, config, out_dir, job.remote_solver, self.settings.horizon,
+            spec = JobSpec(job_id, config, out_dir, job.remote_solver,
                            self.settings.solve_deadline_s, self.settings.max_solve_failures,
                            default_controller(config.data_seed))
             outcome = self._run_process(spec, on_progress)

@@ -10,7 +10,7 @@ from typing import Literal, TypeVar
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from shared.errors import InputError
-from shared.messages import MAX_RHO
+from shared.limits import MAX_ENV_EPISODE_STEPS, MAX_RHO
 from shared.metrics import REWARD_WEIGHT
 from shared.references import EPISODE_STEPS
 from shared.validate import first_problem
@@ -112,7 +112,8 @@ class EnvConfig(_Frozen):
 
     rho: float = Field(0.5, gt=0, le=MAX_RHO, description="price of one solve in the reward")
     weight: float = Field(REWARD_WEIGHT, gt=0, description="W = weight * I of the tracking term (1/mm^2)")
-    episode_steps: int = Field(EPISODE_STEPS, ge=2, le=10_000, description="steps per episode (truncation)")
+    episode_steps: int = Field(EPISODE_STEPS, ge=2, le=MAX_ENV_EPISODE_STEPS,
+                               description="steps per episode (truncation)")
     reference: ReferenceConfig = ReferenceConfig()
     randomisation: RandomisationConfig = RandomisationConfig()
     normalisation: NormalisationConfig = NormalisationConfig()

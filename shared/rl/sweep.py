@@ -30,7 +30,7 @@ from shared.controller import Controller
 from shared.episode import twin_episode
 from shared.errors import EtdeepcError, InputError
 from shared.files import write_text_atomically
-from shared.messages import MAX_RHO, MAX_TRAIN_STEPS
+from shared.limits import MAX_RHO, MAX_TRAIN_STEPS
 from shared.provenance import provenance
 from shared.references import circle
 from shared.rl.agents import Algo

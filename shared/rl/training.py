@@ -35,7 +35,7 @@ from stable_baselines3.common.callbacks import CallbackList
 from shared.controller import Controller
 from shared.errors import EtdeepcError, InputError
 from shared.files import write_text_atomically
-from shared.messages import MAX_RHO, MAX_TRAIN_STEPS
+from shared.limits import MAX_ENV_EPISODE_STEPS, MAX_RHO, MAX_TRAIN_STEPS, Seed
 from shared.provenance import provenance
 from shared.rl.agents import Algo, hyperparameters, make_model
 from shared.rl.callbacks import CurveRecorder, PhaseTimer, ProgressReporter, TimedEnv, Timings
@@ -63,7 +63,7 @@ class TrainConfig(BaseModel):
     steps: int = Field(50_000, ge=1, le=MAX_TRAIN_STEPS,
                        description="environment steps (250 episodes of 200 by default); PPO and "
                        "A2C train whole n_steps rollouts, so they round up (config.json: steps_run)")
-    episode_steps: int = Field(200, ge=2, description="steps per episode")
+    episode_steps: int = Field(200, ge=2, le=MAX_ENV_EPISODE_STEPS, description="steps per episode")
     reference: ReferenceConfig = ReferenceConfig()
     randomisation: RandomisationConfig = RandomisationConfig()
     normalisation: NormalisationConfig = NormalisationConfig()
@@ -72,7 +72,7 @@ class TrainConfig(BaseModel):
     validate_every: int = Field(10, ge=1, description="episodes between validations")
     validation_seeds: int = Field(1, ge=1, description="noise seeds per validation reference")
     hyper: dict[str, Any] = Field(default_factory=dict, description="overrides of the algorithm's settings")
-    data_seed: int = Field(0, ge=0, description="noise seed of the ramp-and-hold data set")
+    data_seed: Seed = Field(0, description="noise seed of the ramp-and-hold data set")
     torch_threads: int = Field(1, ge=1, description="torch intra-op threads (1: small nets, parallel runs)")
 
     def env_config(self) -> EnvConfig:

@@ -19,7 +19,8 @@ from shared.arm.effects import NonIdealEffects
 from shared.arm.params import ArmParams, TendonModel
 from shared.deepc.config import DeePCConfig
 from shared.errors import InputError
-from shared.messages import MAX_TRAIN_STEPS, TrainRequest
+from shared.limits import MAX_TRAIN_STEPS
+from shared.messages import TrainRequest
 from shared.rl.agents import hyperparameters
 from shared.rl.config import EnvConfig, validated
 from shared.rl.sweep import SweepConfig
