@@ -19,7 +19,7 @@ from shared.arm.effects import NonIdealEffects
 from shared.arm.params import ArmParams, TendonModel
 from shared.deepc.config import DeePCConfig
 from shared.errors import InputError
-from shared.limits import MAX_TRAIN_STEPS
+from shared.limits import MAX_ENV_EPISODE_STEPS, MAX_TRAIN_STEPS
 from shared.messages import TrainRequest
 from shared.rl.agents import hyperparameters
 from shared.rl.config import EnvConfig, validated
@@ -61,11 +61,13 @@ def test_rl_settings_refuse_non_finite_numbers_as_input_errors(build, field, val
     (AgentSettings, "--seed", "seed"),
     (SolverSettings, "--data-seed", "data_seed"),
 ])
-def test_service_seeds_refuse_negative_values_at_start(settings, option, field, capsys) -> None:
-    """A negative noise seed is a bad setting (status 2, naming it), not a numpy traceback at the first reset."""
-    assert main(settings, lambda _settings, _stop: 0, [option, "-1"]) == 2
+@pytest.mark.parametrize("value", ["-1", str(2**63)])
+def test_service_seeds_out_of_range_are_refused_at_start(settings, option, field, value, capsys) -> None:
+    """A negative noise seed or one beyond the messages' 64 bits is a bad setting (status 2, naming it),
+    not a traceback at the first reset."""
+    assert main(settings, lambda _settings, _stop: 0, [option, value]) == 2
     err = capsys.readouterr().err
-    assert "invalid settings" in err and field in err
+    assert err.startswith(f"invalid settings: {field}: "), err
 
 
 @pytest.mark.parametrize("settings, argv, field", [
@@ -92,6 +94,18 @@ def test_a_training_job_is_at_most_ten_million_steps() -> None:
         TrainRequest(steps=MAX_TRAIN_STEPS + 1)
     with pytest.raises(ValidationError, match="steps"):
         TrainConfig(algo="ppo", rho=1, steps=MAX_TRAIN_STEPS + 1)
+
+
+def test_a_training_run_refuses_episodes_longer_than_the_environment_takes() -> None:
+    TrainConfig(algo="ppo", rho=1, episode_steps=MAX_ENV_EPISODE_STEPS).env_config()
+    with pytest.raises(ValidationError, match="episode_steps"):
+        TrainConfig(algo="ppo", rho=1, episode_steps=MAX_ENV_EPISODE_STEPS + 1)
+
+
+def test_the_agent_has_no_window_settings_of_its_own() -> None:
+    """T_ini and N are the solver's: an agent with other windows would send requests no replica can solve."""
+    with pytest.raises(ValidationError, match="t_ini"):
+        AgentSettings(t_ini=10)
 
 
 def test_agent_refuses_a_settle_time_beyond_the_wall_clock_period_at_start(capsys) -> None:
