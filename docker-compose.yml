@@ -75,8 +75,6 @@ services:
     # Collects the ramp-and-hold data set on start (seed 0, ~2 s); to serve a file from `etdeepc collect`
     # instead, put it in ./runs and set ETDEEPC_SOLVER_DATASET=/data/runs/<file>.npz.
     command: [services.solver, --zenoh-config, /etc/etdeepc/zenoh/client.json5]
-    environment:
-      ETDEEPC_SOLVER_DATA_SEED: "0"
     healthcheck:
       test: [CMD, etdeepc, alive, solver, --zenoh-config, /etc/etdeepc/zenoh/client.json5]
       <<: *health

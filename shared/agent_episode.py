@@ -109,7 +109,7 @@ def run_remote_episode(ports: AgentPorts, policy: TriggerPolicy, plan: EpisodePl
     if isinstance(link, WallClockLink) and (link.late_steps or link.held_poses):
         log.warning("episode %d: %d of %d steps ended after their %g s period (the clock stretched), "
                     "%d held the last pose (none fresh within the settle time)", episode, link.late_steps,
-                    plan.steps, link.period_s, link.held_poses)
+                    len(episode_log.y_mm), link.period_s, link.held_poses)
     metrics = episode_log.metrics()
     if overflowed := [name for name in ("rmse_mm", "rmse_full_mm", "return", "decision_time_s")
                       if not math.isfinite(metrics[name])]:

@@ -54,7 +54,7 @@ def build_controller(dataset: Dataset, config: DeePCConfig | None = None, backen
         if dataset.path is None:
             raise
         raise InputError(exc.field, f"{exc.message} (data set {dataset.path})") from None
-    log.info("Hankel %dx%d, numerical rank %d, kept r = %d", 2 * 3 * config.depth,
+    log.info("Hankel %dx%d, numerical rank %d, kept r = %d", (model.m + model.p) * config.depth,
              len(dataset.u_steps) - config.depth + 1, model.rank, model.r)
     problem = DeePCProblem(model)
     return Controller(dataset, model, problem, make_solver(backend, problem))

@@ -82,8 +82,10 @@ class Dataset:
             raise DatasetError(f"{path}: u_steps ({u.dtype}) and y_mm ({y.dtype}) must be numeric")
         if u.ndim != 2 or u.shape[1] != 3 or y.shape != u.shape:
             raise DatasetError(f"{path}: u_steps {u.shape} and y_mm {y.shape} must both be (T, 3)")
-        if not (np.all(np.isfinite(u)) and np.all(np.isfinite(y))):
-            raise DatasetError(f"{path}: non-finite samples")
+        for name, values in (("u_steps", u), ("y_mm", y)):
+            if not np.all(finite := np.isfinite(values)):
+                row, column = np.argwhere(~finite)[0]
+                raise DatasetError(f"{path}: {name}[{row}, {column}] is {values[row, column]}, not a finite number")
         if len(u) and np.max(np.abs(u)) > max_abs_steps:
             raise DatasetError(f"{path}: u_steps reaches {np.max(np.abs(u)):.6g} steps, beyond the actuator "
                                f"range +-{max_abs_steps:g}")

@@ -34,6 +34,19 @@ class EpisodeLog:
     rewards: list[float] = field(default_factory=list)
     failures: int = 0
 
+    def append(self, y_mm: np.ndarray, command: np.ndarray, proposed: bool, solved: bool, reason: str,
+               solve_time_s: float, reward: float, failed: bool) -> None:
+        """Record one step: measurement y_t (3,) mm, command u_t (3,) steps, a_t, delta_t, why, the
+        solve's wall time (s), R_t, and whether the solve failed."""
+        self.y_mm.append(y_mm)
+        self.commands.append(command)
+        self.proposed.append(proposed)
+        self.solved.append(solved)
+        self.reasons.append(reason)
+        self.solve_time_s.append(solve_time_s)
+        self.rewards.append(reward)
+        self.failures += failed
+
     def arrays(self) -> dict[str, np.ndarray]:
         """Everything as arrays, for saving and plotting."""
         steps = len(self.y_mm)
@@ -86,14 +99,9 @@ def run_episode(plant: Plant, loop: EventTriggeredLoop, policy: TriggerPolicy, r
         measurement = plant.step(outcome.command)
         observation = loop.observe(measurement.tip_mm, reference[t])
         solved = outcome.decision.solve
-        log.y_mm.append(measurement.tip_mm)
-        log.commands.append(outcome.command)
-        log.proposed.append(proposed)
-        log.solved.append(solved)
-        log.reasons.append(str(outcome.decision.reason))
-        log.solve_time_s.append(outcome.solve_time_s)
-        log.rewards.append(stage_reward(observation[:3], solved, rho, weight))
-        log.failures += outcome.solve_error is not None
+        log.append(measurement.tip_mm, outcome.command, proposed, solved, str(outcome.decision.reason),
+                   outcome.solve_time_s, stage_reward(observation[:3], solved, rho, weight),
+                   outcome.solve_error is not None)
     return log
 
 

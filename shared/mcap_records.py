@@ -53,7 +53,7 @@ def chunk_records(data: bytes, lo: int, hi: int) -> tuple[bytes, int, tuple[int,
     try:
         stream, length = get_chunk_data_stream(chunk)
         return stream.read(length), crc, (start, end)
-    except Exception as exc:  # noqa: BLE001 - whatever a decompressor makes of damaged bytes
+    except Exception as exc:  # whatever a decompressor makes of damaged bytes
         raise UnreadableError(f"chunk data does not decompress ({type(exc).__name__}: {exc})") from None
 
 

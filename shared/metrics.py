@@ -11,9 +11,11 @@ RMSE_WINDOW = 144  # one period of the circle; excludes the start transient
 REWARD_WEIGHT = 3.33  # W = 3.33 I
 
 
-def stage_reward(error_mm: np.ndarray, solved: bool, rho: float, weight: float = REWARD_WEIGHT) -> float:
-    """R_t = -(||e_t||_W^2 + rho delta_t) with W = weight * I and delta_t the action after the override."""
-    return -(weight * float(error_mm @ error_mm) + rho * float(solved))
+def stage_reward(error_mm: np.ndarray, solved: bool, rho: float, weight: float = REWARD_WEIGHT,
+                 cost_scale: float = 1.0) -> float:
+    """R_t = -(||e_t||_W^2 / cost_scale + rho delta_t) with W = weight * I and delta_t the action after
+    the override; ``cost_scale`` is the normalised reward's scale of the tracking cost (1: the paper's reward)."""
+    return -(weight * float(error_mm @ error_mm) / cost_scale + rho * float(solved))
 
 
 def rmse_mm(y_mm: np.ndarray, r_mm: np.ndarray, window: int | None = RMSE_WINDOW) -> float:

@@ -67,11 +67,6 @@ class SwitchablePolicy:
         pending = self._pending
         return (pending or self._active).name
 
-    @property
-    def pending(self) -> TriggerPolicy | None:
-        """The validated policy waiting for the next step, if any."""
-        return self._pending
-
     def set(self, policy: TriggerPolicy) -> None:
         """Use ``policy`` from now on (between episodes); an offer pending or under way is dropped."""
         with self._lock:

@@ -161,14 +161,8 @@ def rebuild(recording: Recording, episode: int | None = None, rho: float | None 
     for t in range(steps):
         d, p = decisions[t], poses[t]
         y = np.array([p.x_mm, p.y_mm, p.z_mm])
-        log.y_mm.append(y)
-        log.commands.append(np.array(d.motor_steps))
-        log.proposed.append(d.proposed)
-        log.solved.append(d.solve)
-        log.reasons.append(d.reason)
-        log.solve_time_s.append(d.solve_time_s)
-        log.rewards.append(stage_reward(np.asarray(d.ref_mm, dtype=float) - y, d.solve, rho))
-        log.failures += d.solve_error is not None
+        log.append(y, np.array(d.motor_steps), d.proposed, d.solve, d.reason, d.solve_time_s,
+                   stage_reward(np.asarray(d.ref_mm, dtype=float) - y, d.solve, rho), d.solve_error is not None)
     return RebuiltEpisode(episode, log, summary, last_step, lacks if last_step > steps else None,
                           dict(sorted(undecodable.items())), dict(sorted(unverified.items())),
                           [str(d) for d in recording.damage], recording.finished)

@@ -31,7 +31,7 @@ def answer(solver: Solver, request: SolveRequest, solver_id: str) -> SolveReply:
     except InputError as exc:
         if exc.field not in WIRE_FIELDS:
             raise
-        raise InputError(WIRE_FIELDS[exc.field], str(exc).split(": ", 1)[1]) from None
+        raise InputError(WIRE_FIELDS[exc.field], exc.message) from None
     if not (np.all(np.isfinite(plan.u_steps)) and np.all(np.isfinite(plan.y_mm))):
         # finite inputs so large that the QP overflowed (e.g. 1e308 mm): no plan can go on the wire
         raise SolverError(

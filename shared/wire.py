@@ -52,8 +52,9 @@ def reply_plan(reply: SolveReply, horizon: int, max_abs_steps: float | None = No
     with ``max_abs_steps``, to stay within the actuator range once rounded to the whole steps the loop applies."""
     u = np.asarray(reply.u_steps, dtype=float).reshape(-1, 3)
     y = np.asarray(reply.y_mm, dtype=float).reshape(-1, 3)
-    if len(u) != horizon or len(y) != horizon:
-        raise InputError("u_steps", f"plan of {len(u)} inputs and {len(y)} outputs, expected {horizon} each")
+    for name, rows_ in (("u_steps", u), ("y_mm", y)):
+        if len(rows_) != horizon:
+            raise InputError(name, f"plan of {len(rows_)} rows, expected {horizon} (the horizon N)")
     if max_abs_steps is not None and (worst := float(np.max(np.abs(np.rint(u))))) > max_abs_steps:
         raise InputError("u_steps", f"planned input of {worst:g} steps, outside the actuator range "
                          f"+-{max_abs_steps:g} steps")

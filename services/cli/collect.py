@@ -39,7 +39,7 @@ def cmd_collect(args: argparse.Namespace) -> int:
     print(f"persistency of excitation of order L + n = {config.depth} + {args.state_dim} = {order}: "
           f"rank {pe.rank} of {pe.full_rank} -> {'yes' if pe.persistently_exciting else 'NO'}; "
           f"input-Hankel singular values {pe.singular_values[0]:.4g} ... {pe.singular_values[-1]:.4g}")
-    print(f"stacked Hankel [H_L(u); H_L(y)], L = {config.depth}: {2 * 3 * config.depth} x "
+    print(f"stacked Hankel [H_L(u); H_L(y)], L = {config.depth}: {(model.m + model.p) * config.depth} x "
           f"{len(dataset.u_steps) - config.depth + 1}, numerical rank {model.rank}; "
           f"singular values {sv[0]:.4g} ... {sv[model.rank - 1]:.4g}")
     deciles = np.quantile(sv[: model.rank], [1.0, 0.9, 0.5, 0.1, 0.0])

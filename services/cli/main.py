@@ -21,7 +21,7 @@ from shared.validate import first_problem
 class _Parser(argparse.ArgumentParser):
     """Usage errors as one line naming the command (``--help`` shows the usage)."""
 
-    def error(self, message: str):  # noqa: ANN201 - argparse's signature
+    def error(self, message: str):  # argparse's signature
         self.exit(2, f"{self.prog}: error: {message}\n")
 
 

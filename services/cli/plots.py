@@ -8,11 +8,11 @@ from pathlib import Path
 import matplotlib
 
 matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
+import matplotlib.pyplot as plt
+import numpy as np
 
-from shared.episode import EpisodeLog  # noqa: E402
-from shared.metrics import RMSE_WINDOW  # noqa: E402
+from shared.episode import EpisodeLog
+from shared.metrics import RMSE_WINDOW
 
 _AXES = ("x", "y", "z")
 

@@ -10,6 +10,7 @@ from __future__ import annotations
 import contextlib
 import ctypes
 import logging
+import os
 import signal
 import subprocess
 import sys
@@ -37,6 +38,16 @@ _PRCTL = _libc_prctl() if sys.platform.startswith("linux") else None
 
 def _die_with_parent() -> None:  # runs in the child between fork and exec
     _PRCTL(_PR_SET_PDEATHSIG, int(signal.SIGTERM))
+
+
+def die_with(parent: int) -> None:
+    """Linux: have the kernel send this process SIGTERM when ``parent`` (its parent's pid) dies; if the
+    parent died before the request was made, now. Elsewhere nothing (the parent's own clean-up applies)."""
+    if _PRCTL is None:
+        return
+    _die_with_parent()
+    if os.getppid() != parent:
+        os.kill(os.getpid(), signal.SIGTERM)
 
 
 class Terminated(KeyboardInterrupt):

@@ -9,12 +9,12 @@ from pathlib import Path
 import matplotlib
 
 matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
+import matplotlib.pyplot as plt
+import numpy as np
 
-from shared.arm.kinematics import pose_from_tip  # noqa: E402
-from shared.episode import EpisodeLog  # noqa: E402
-from shared.errors import InputError  # noqa: E402
+from shared.arm.kinematics import pose_from_tip
+from shared.episode import EpisodeLog
+from shared.errors import InputError
 
 COLORS = plt.rcParams["axes.prop_cycle"].by_key()["color"]
 

@@ -11,13 +11,11 @@ finished cells are kept and an earlier table is left as it was.
 from __future__ import annotations
 
 import argparse
-import ctypes
 import json
 import logging
 import math
 import multiprocessing
 import os
-import signal
 import sys
 from concurrent.futures import Future, ProcessPoolExecutor, as_completed
 from pathlib import Path
@@ -25,6 +23,7 @@ from pathlib import Path
 from tqdm import tqdm
 
 from services.cli.options import output_dir, parse_seeds
+from services.cli.processes import die_with
 from services.cli.train import add_train_options, check_rho
 from shared.errors import EtdeepcError, InputError
 from shared.files import write_together
@@ -34,22 +33,10 @@ from shared.rl.config import check_algo, validated
 log = logging.getLogger(__name__)
 
 
-def _die_with(parent: int) -> None:
-    """Linux: have the kernel send this worker SIGTERM when the sweep's process dies, so that a
-    killed sweep leaves no worker training on (and racing a rerun for a cell's directory)."""
-    try:
-        libc = ctypes.CDLL(None, use_errno=True)
-        libc.prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
-    except (OSError, AttributeError):  # not Linux: a killed sweep's workers end with their current task
-        return
-    if os.getppid() != parent:  # it died before the request was made
-        os.kill(os.getpid(), signal.SIGTERM)
-
-
 def _worker_init(level: int, parent: int) -> None:
     import torch
 
-    _die_with(parent)
+    die_with(parent)  # a killed sweep leaves no worker training on (and racing a rerun for its cell)
     logging.basicConfig(level=level, format="%(levelname)s %(processName)s %(name)s: %(message)s", stream=sys.stderr)
     torch.set_num_threads(1)
 
@@ -153,7 +140,7 @@ def _run_pool(sweep, out: Path, clarabel_seeds: list[int], jobs: int) -> tuple[l
 def _stop_pool(pool: ProcessPoolExecutor) -> None:
     """End the workers, so the pool fails its queued tasks instead of running them. A cell cut short
     has no ``result.json`` (written last, atomically): a rerun trains it again."""
-    for process in list((pool._processes or {}).values()):  # noqa: SLF001 - the executor has no public kill
+    for process in list((pool._processes or {}).values()):  # the executor has no public kill
         process.terminate()
 
 

@@ -60,7 +60,7 @@ def cmd_train(args: argparse.Namespace) -> int:
 
     with tqdm(total=config.steps, desc=f"{config.algo} rho={config.rho:g} seed={config.seed}", unit="step",
               disable=not sys.stderr.isatty(), dynamic_ncols=True) as bar:
-        def on_progress(done: int, total: int) -> None:  # noqa: ARG001 - total is the bar's
+        def on_progress(done: int, total: int) -> None:
             bar.update(done - bar.n)
 
         policy = run_training(config, args.out, on_progress)

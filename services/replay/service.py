@@ -105,7 +105,7 @@ def run(settings: ReplaySettings, stop: threading.Event) -> int:
                     log.warning("%s: no subscriber yet; its messages may go nowhere", key)
         log.info("replaying %d messages on %d keys from %s at speed %g", len(messages), len(publishers),
                  settings.file, settings.speed)
-        start, first = time.monotonic(), messages[0].log_time_ns if messages else 0
+        start, first = time.monotonic(), messages[0].log_time_ns
         for sent, message in enumerate(messages):
             if settings.speed > 0:
                 delay = start + (message.log_time_ns - first) / 1e9 / settings.speed - time.monotonic()

@@ -1,20 +1,20 @@
 """Forward kinematics: tendon lengths -> bending angle and direction.
 
-Equations 1-5 are the static tendon model of Qi et al. (IEEE/ASME T-Mech 2024) that the paper's
-simulator uses, numbered as in docs/core.md (the paper's own eqs. 1-5 are the data model).
+Equations S1-S5 are the static tendon model of Qi et al. (IEEE/ASME T-Mech 2024) that the paper's
+simulator uses, numbered as in docs/core.md (the paper's own eqs. 1-6 are the data model).
 
 Three solvers, tried in order, and every answer says which one produced it:
 
-1. ``warm``/``cold``: Newton's method on a reduced form of equations 1-5 with an analytic
-   Jacobian. Substituting kc_i from eq. 5 and T_i from eq. 4 leaves five unknowns: the curvature
-   vector (p, q) = k_b (cos g, sin g) and the entry angles t0_i. The residuals are eq. 3 per
-   tendon and eqs. 1-2 rotated into the fixed frame, sum_i T_i d cos(t0_i) (cos a_i, sin a_i) =
-   K_b (p, q). The Jacobian has arrow structure (each t0_i meets only its own eq. 3), so a step
+1. ``warm``/``cold``: Newton's method on a reduced form of equations S1-S5 with an analytic
+   Jacobian. Substituting kc_i from eq. S5 and T_i from eq. S4 leaves five unknowns: the curvature
+   vector (p, q) = k_b (cos g, sin g) and the entry angles t0_i. The residuals are eq. S3 per
+   tendon and eqs. S1-S2 rotated into the fixed frame, sum_i T_i d cos(t0_i) (cos a_i, sin a_i) =
+   K_b (p, q). The Jacobian has arrow structure (each t0_i meets only its own eq. S3), so a step
    costs a 2x2 Schur solve. Warm starts use the previous solution; cold starts the linear model.
 2. ``general``: Powell's hybrid method (MINPACK via SciPy) on all 11 equations from the reference
    implementation's own starting point, at a tight tolerance; slow (milliseconds) but defines the
    branch the reference code follows.
-3. ``linear``: when equations 1-5 have no solution (any pure common mode, [1200, 0, 0], about
+3. ``linear``: when equations S1-S5 have no solution (any pure common mode, [1200, 0, 0], about
    40 % of random triples), the documented fallback L - l_i = L d k_b cos(a_i - g), least squares,
    k_b clipped to [0, 0.5 / cm] (``TendonModel.fallback_max_curvature_per_mm``). It is
    flagged, never silent.
@@ -53,7 +53,7 @@ class FKBranch(enum.StrEnum):
 
     @property
     def solved(self) -> bool:
-        """True when equations 1-5 hold at the answer (not the linear fallback)."""
+        """True when equations S1-S5 hold at the answer (not the linear fallback)."""
         return self is not FKBranch.LINEAR
 
 
@@ -80,7 +80,7 @@ class FKSolution:
 
 
 class ForwardKinematics:
-    """Solver of equations 1-5 for one module; build once, call :meth:`solve` per sample."""
+    """Solver of equations S1-S5 for one module; build once, call :meth:`solve` per sample."""
 
     def __init__(self, module: TendonModel) -> None:
         self.module = module
@@ -136,7 +136,7 @@ class ForwardKinematics:
         kb_cm, g, _, t0, kc = statics.split(sol.x)
         if not (np.all(np.isfinite(residual)) and np.max(np.abs(residual)) < _GENERAL_RESIDUAL_TOL):
             return None
-        # k_b = 0 is a singular point of equations 3-4 (1/k_b); a "root" there is spurious.
+        # k_b = 0 is a singular point of equations S3-S4 (1/k_b); a "root" there is spurious.
         if kb_cm * _CM_PER_MM * self.module.length_mm < _MIN_THETA_RAD or np.any(kc <= 0.0):
             return None
         kb, g = float(kb_cm) * _CM_PER_MM, float(g)
@@ -153,7 +153,7 @@ class ForwardKinematics:
                           kb * math.cos(direction), kb * math.sin(direction), None)
 
     def full_state(self, solution: FKSolution, lengths_mm: np.ndarray) -> np.ndarray:
-        """The 11 unknowns (k_b, g, T, t0, kc) of a Newton or general answer, kc from eq. 5, T from eq. 4."""
+        """The 11 unknowns (k_b, g, T, t0, kc) of a Newton or general answer, kc from eq. S5, T from eq. S4."""
         if solution.t0 is None:
             raise ValueError("the linear fallback has no static state")
         m = self.module

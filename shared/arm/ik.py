@@ -1,11 +1,11 @@
-"""Inverse kinematics: bending angle and direction -> tendon lengths (static model, eqs. 1-4, tensions >= 0).
+"""Inverse kinematics: bending angle and direction -> tendon lengths (static model, eqs. S1-S4, tensions >= 0).
 
 The equations are those of :mod:`shared.arm.fk` (Qi et al.'s static model, numbered as in docs/core.md).
 
-The reference minimises sum_i T_i^2 subject to equations 1-4 with T_i >= 0, then reads the lengths
-off equation 5. The minimiser leaves the tendon opposite the bending direction slack (T_j = 0),
+The reference minimises sum_i T_i^2 subject to equations S1-S4 with T_i >= 0, then reads the lengths
+off equation S5. The minimiser leaves the tendon opposite the bending direction slack (T_j = 0),
 so we solve that active set exactly instead of running a general NLP: with t0_i the only unknowns
-(kc_i follows from eq. 3, T_i from eq. 4), T_j(t0_j) = 0 fixes t0_j and the two moment equations
+(kc_i follows from eq. S3, T_i from eq. S4), T_j(t0_j) = 0 fixes t0_j and the two moment equations
 fix the other two. Every choice of slack tendon is tried and the feasible one with the smallest
 sum T_i^2 is kept, which is the KKT point of the reference problem.
 """
@@ -35,7 +35,7 @@ class IKSolution:
     """Tendon state that realises a pose.
 
     Attributes:
-        lengths_mm: (3,) tendon lengths from eq. 5.
+        lengths_mm: (3,) tendon lengths from eq. S5.
         tensions_n: (3,) tendon tensions; the slack tendon carries zero.
         t0_rad: (3,) entry angles.
     """
@@ -80,8 +80,8 @@ class InverseKinematics:
     def _small_curvature(self, kb: float, direction: float) -> IKSolution:
         """First-order limit k_b -> 0 of the answer, for bending angles below ``_SMALL_THETA_RAD``.
 
-        The entry angles vanish to this order, eq. 5 becomes L - l_i = L d k_b cos(a_i - g), and
-        the tensions solve the moment equations 1-2 with one tendon slack (the non-negative
+        The entry angles vanish to this order, eq. S5 becomes L - l_i = L d k_b cos(a_i - g), and
+        the tensions solve the moment equations S1-S2 with one tendon slack (the non-negative
         choice with the smallest sum T_i^2, as in the exact solve).
         """
         m = self.module
@@ -101,10 +101,10 @@ class InverseKinematics:
             raise InputError("direction_rad", f"no tendon pair realises direction {direction}")
         return IKSolution(lengths, best, np.zeros(3))
 
-    # -- the per-tendon relations of eqs. 3-5 at fixed (k_b, g) ---------------------------------
+    # -- the per-tendon relations of eqs. S3-S5 at fixed (k_b, g) ---------------------------------
 
     def _cable(self, kb: float, di: float, t0: float) -> tuple[float, float]:
-        """(kc_i, T_i) for entry angle ``t0``: eq. 3 solved for kc_i, then eq. 4."""
+        """(kc_i, T_i) for entry angle ``t0``: eq. S3 solved for kc_i, then eq. S4."""
         m = self.module
         alpha = 0.5 * m.length_mm * kb
         kc = kb * math.sin(alpha - t0) / ((1.0 - kb * di) * math.sin(alpha))

@@ -1,12 +1,12 @@
 """Newton steps on the reduced form of the static equations (used by :mod:`shared.arm.fk`).
 
 Unknowns: the curvature vector (p, q) = k_b (cos g, sin g) in 1/mm and the entry angles t0_i.
-With kc_i = (L k_b - 2 t0_i) / l_i (eq. 5) and T_i from eq. 4, the residuals are
+With kc_i = (L k_b - 2 t0_i) / l_i (eq. S5) and T_i from eq. S4, the residuals are
 
-    R_i = t0_i - alpha + arcsin((1 - d c_i) kc_i sin(alpha) / k_b),   c_i = k_b cos(b_i)  (eq. 3)
-    M   = sum_i T_i d cos(t0_i) (cos a_i, sin a_i) - K_b (p, q)                            (eqs. 1-2)
+    R_i = t0_i - alpha + arcsin((1 - d c_i) kc_i sin(alpha) / k_b),   c_i = k_b cos(b_i)  (eq. S3)
+    M   = sum_i T_i d cos(t0_i) (cos a_i, sin a_i) - K_b (p, q)                            (eqs. S1-S2)
 
-(eqs. 1-2 rotated by g into the fixed frame). dR_i depends only on (p, q, t0_i), so the Jacobian
+(eqs. S1-S2 rotated by g into the fixed frame). dR_i depends only on (p, q, t0_i), so the Jacobian
 is arrow-shaped and the step is a 2x2 Schur-complement solve. Written with scalar floats: for three
 tendons this is several times faster than NumPy.
 """
@@ -71,14 +71,14 @@ class ReducedStatics:
             if not -1.0 < s < 1.0:
                 return None
             dasin = 1.0 / sqrt(1.0 - s * s)
-            # eq. 3 residual R_i = t0_i - alpha + asin(s_i) and partials
+            # eq. S3 residual R_i = t0_i - alpha + asin(s_i) and partials
             r = t - alpha + math.asin(s)
             r_t = 1.0 + dasin * om * s_fun * kc_t
             r_k = -half + dasin * om * (kc_k * s_fun + kc * s_der)
             r_c = -dasin * d * kc * s_fun
             r_p = r_k * kb_p + r_c * ca
             r_q = r_k * kb_q + r_c * sa
-            # eq. 4 tension T_i and partials
+            # eq. S4 tension T_i and partials
             e = alpha - t
             vers_e = 2.0 * sin(0.5 * e) ** 2
             sin_e = sin(e)

@@ -29,7 +29,7 @@ def split(x: np.ndarray) -> tuple[float, float, np.ndarray, np.ndarray, np.ndarr
 def equilibrium_residuals(
     kb: float, g: float, tension: np.ndarray, t0: np.ndarray, kc: np.ndarray, module: TendonModel
 ) -> np.ndarray:
-    """Residuals of equations 1-4 (8 values): the part shared by forward and inverse kinematics."""
+    """Residuals of equations S1-S4 (8 values): the part shared by forward and inverse kinematics."""
     a = np.asarray(module.tendon_angles_rad)
     d = module.tendon_offset_mm
     length = module.length_mm
@@ -47,7 +47,7 @@ def equilibrium_residuals(
 
 
 def fk_residuals(x: np.ndarray, lengths_mm: np.ndarray, module: TendonModel) -> np.ndarray:
-    """Residuals of equations 1-5 (11 values) for the 11 unknowns at known tendon lengths."""
+    """Residuals of equations S1-S5 (11 values) for the 11 unknowns at known tendon lengths."""
     kb, g, tension, t0, kc = split(x)
     r5 = lengths_mm - (module.length_mm * kb - 2.0 * t0) / kc
     return np.concatenate((equilibrium_residuals(kb, g, tension, t0, kc, module), r5))

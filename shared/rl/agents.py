@@ -93,7 +93,7 @@ def hyperparameters(algo: str, overrides: dict | None = None) -> _Hyper:
     try:
         return validated(model, overrides or {})
     except InputError as exc:
-        raise InputError(f"hyper.{exc.field}", str(exc).split(": ", 1)[1]) from None
+        raise InputError(f"hyper.{exc.field}", exc.message) from None
 
 
 def _clip(value: float | None) -> float:

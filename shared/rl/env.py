@@ -148,9 +148,8 @@ class SoftArmTriggerEnv(gym.Env[np.ndarray, np.int64]):
         solved = outcome.decision.solve
         error = raw[:3]
         raw_reward = stage_reward(error, solved, self.config.rho, self.config.weight)
-        reward = raw_reward
-        if self.scales is not None:
-            reward = -(self.config.weight * float(error @ error) / self.scales.stage_cost + self.config.rho * solved)
+        reward = raw_reward if self.scales is None else \
+            stage_reward(error, solved, self.config.rho, self.config.weight, self.scales.stage_cost)
         forced = solved and outcome.decision.reason in FORCED
         self.last_outcome = outcome
         self._record(reward, raw_reward, solved, forced, proposed, outcome.solve_error is not None, error)

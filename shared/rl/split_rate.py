@@ -32,7 +32,7 @@ from stable_baselines3.common.type_aliases import Schedule
 class GroupClippedAdam(th.optim.Adam):
     """Adam that first clips each parameter group's gradient to the group's ``max_grad_norm`` (if set)."""
 
-    def step(self, closure=None):  # noqa: ANN001, ANN201 - torch's signature
+    def step(self, closure=None):  # torch's signature
         for group in self.param_groups:
             limit = group.get("max_grad_norm")
             if limit is not None:

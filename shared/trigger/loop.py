@@ -66,16 +66,15 @@ class EventTriggeredLoop:
         self.clock = clock
         self.reset(np.zeros(3), np.zeros(3))  # a placeholder episode; every user resets first
 
-    def reset(self, y0_mm: np.ndarray, r0_mm: np.ndarray, u0_steps: np.ndarray | None = None) -> np.ndarray:
-        """Start an episode at rest: u_ini = u0 (3,) steps (zeros), y_ini = y0 (3,) mm repeated; returns s_0 (6,) mm.
+    def reset(self, y0_mm: np.ndarray, r0_mm: np.ndarray) -> np.ndarray:
+        """Start an episode at rest: u_ini = 0 (motor steps), y_ini = y0 (3,) mm repeated; returns s_0 (6,) mm.
 
         ``r0_mm`` (3,) is the first reference sample, so that e_0 = r_0 - y_0.
         """
         t_ini = self.config.t_ini
-        u0 = np.zeros(3) if u0_steps is None else np.asarray(u0_steps, dtype=float)
-        self.u_ini = np.tile(u0, (t_ini, 1))
+        self.u_ini = np.zeros((t_ini, 3))
         self.y_ini = np.tile(np.asarray(y0_mm, dtype=float), (t_ini, 1))
-        self.last_command = u0.copy()
+        self.last_command = np.zeros(3)
         self.buffer.clear()
         self.supervisor.last_failed = False
         self.error = np.asarray(r0_mm, dtype=float) - np.asarray(y0_mm, dtype=float)

@@ -27,7 +27,7 @@ class TriggerPolicy(Protocol):
 class _Deterministic:
     """Policies without internal randomness have nothing to reset."""
 
-    def reset(self, seed: int | None) -> None:  # noqa: ARG002 - the interface passes it
+    def reset(self, seed: int | None) -> None:
         """Nothing to do."""
 
 
@@ -36,7 +36,7 @@ class PeriodicPolicy(_Deterministic):
 
     name = "periodic"
 
-    def propose(self, observation: np.ndarray) -> bool:  # noqa: ARG002 - the interface passes it
+    def propose(self, observation: np.ndarray) -> bool:
         """Always True."""
         return True
 

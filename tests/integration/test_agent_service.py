@@ -293,7 +293,7 @@ def test_a_malformed_solver_reply_keeps_the_buffer(services, bus: Bus, bus_confi
 
     def serve(count, request, reply) -> None:  # the second reply is not a valid SolveReply
         if count == 2:
-            with request._query as query:  # noqa: SLF001 - below the typed reply, on purpose
+            with request._query as query:  # below the typed reply, on purpose
                 query.reply(request.key, b'{"request_id": "two"}', encoding=zenoh_encoding(SolveReply))
         else:
             request.reply(reply)

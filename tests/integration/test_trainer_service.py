@@ -12,13 +12,13 @@ import pytest
 
 pytest.importorskip("shared.rl.training")
 
-from services.trainer.service import Trainer, TrainerSettings  # noqa: E402
-from services.trainer.service import run as run_trainer  # noqa: E402
-from shared.codec import RemoteError  # noqa: E402
-from shared.messages import EpisodeRequest, TrainRequest  # noqa: E402
-from shared.policy_swap import sha256_of  # noqa: E402
-from shared.topics import ERRORS, POLICY, POLICY_STATUS, PROGRESS, RUN, TRAIN  # noqa: E402
-from tests.integration.conftest import settings_for, start_loop_services  # noqa: E402
+from services.trainer.service import Trainer, TrainerSettings
+from services.trainer.service import run as run_trainer
+from shared.codec import RemoteError
+from shared.messages import EpisodeRequest, TrainRequest
+from shared.policy_swap import sha256_of
+from shared.topics import ERRORS, POLICY, POLICY_STATUS, PROGRESS, RUN, TRAIN
+from tests.integration.conftest import settings_for, start_loop_services
 
 
 def test_training_job_announces_a_policy_the_running_agent_switches_to(services, bus, bus_config, dataset_file,

@@ -89,3 +89,10 @@ def test_samples_out_of_the_arms_range_are_refused(tmp_path, dataset, scale_u, s
     scaled = Dataset(dataset.u_steps * scale_u, dataset.y_mm + shift_y, dataset.meta)
     with pytest.raises(DatasetError, match=match):
         Dataset.load(scaled.save(tmp_path / "scaled.npz"))
+
+
+def test_a_non_finite_sample_is_named_by_its_array_and_place(tmp_path, dataset):
+    y = dataset.y_mm.copy()
+    y[7, 2] = np.nan
+    with pytest.raises(DatasetError, match=r"y_mm\[7, 2\] is nan, not a finite number"):
+        Dataset.load(Dataset(dataset.u_steps, y, dataset.meta).save(tmp_path / "nan.npz"))

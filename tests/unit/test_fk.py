@@ -27,7 +27,7 @@ def _rows(name):
 
 
 def _full_state(solution, lengths, module):
-    """The 11 unknowns implied by a reduced (p, q, t0) solution, via eqs. 5 and 4."""
+    """The 11 unknowns implied by a reduced (p, q, t0) solution, via eqs. S5 and S4."""
     kb = math.hypot(solution.p, solution.q)
     g = math.atan2(solution.q, solution.p)
     t0 = np.array(solution.t0)

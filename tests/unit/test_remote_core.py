@@ -70,6 +70,17 @@ def test_a_plan_beyond_the_actuator_range_is_a_solver_error(controller, params):
     assert inside(*args).u_steps.shape == (25, 3)
 
 
+def test_a_plan_with_too_few_predicted_outputs_names_them(controller, params):
+    args = np.zeros((20, 3)), np.tile([0.0, 0.0, -93.0], (20, 1)), preview(circle(params), 3, 25)
+
+    def short(request: SolveRequest):  # every input, one predicted output missing
+        reply = answer(controller.solver, request, "short")
+        return reply.model_copy(update={"y_mm": reply.y_mm[:-1]})
+
+    with pytest.raises(SolverError, match=r"malformed plan from short: y_mm: plan of 24 rows, expected 25"):
+        RemoteSolve(short, 25)(*args)
+
+
 class Wire:
     """An in-memory plant+mocap: the plant answers each command with a pose (a transport, not a mock of one)."""
 
