@@ -198,18 +198,24 @@ class Bus:
         def on_token(sample: zenoh.Sample) -> None:
             name = service_of_alive_key(str(sample.key_expr))
             with cond:
-                (present.add if sample.kind == zenoh.SampleKind.PUT else present.discard)(name)
+                if sample.kind == zenoh.SampleKind.PUT:
+                    present.add(name)
+                else:
+                    present.discard(name)
                 cond.notify_all()
 
         sub = self.session.liveliness().declare_subscriber(alive_pattern(self.arm_id), on_token, history=True)
         try:
             deadline = time.monotonic() + timeout_s
             with cond:
-                while not (ready := wanted <= present) and (left := deadline - time.monotonic()) > 0:
+                while not wanted <= present:
+                    left = deadline - time.monotonic()
+                    if left <= 0:
+                        break
                     if stop is not None and stop.is_set():
                         return False
                     cond.wait(min(left, 0.1) if stop is not None else left)
-                missing = sorted(wanted - present)
+                ready, missing = wanted <= present, sorted(wanted - present)
         finally:
             sub.undeclare()
         if not ready:

@@ -65,8 +65,7 @@ class FifoChannel(Generic[T]):
     def get(self, timeout_s: float | None) -> T | None:
         """The oldest item, waiting up to ``timeout_s`` (0: do not wait; None: forever); None when there is none."""
         with self._cond:
-            if not self._items and (timeout_s is not None and timeout_s <= 0
-                                    or not self._cond.wait_for(lambda: self._items, timeout_s)):
+            if not self._cond.wait_for(lambda: self._items, timeout_s):
                 return None
             return self._items.popleft()
 

@@ -23,10 +23,7 @@ def rmse_mm(y_mm: np.ndarray, r_mm: np.ndarray, window: int | None = RMSE_WINDOW
 
     See :func:`rmse_window` for the span actually used.
     """
-    rmse_window(len(y_mm), window)  # only for its check of ``window``
-    err = np.asarray(y_mm) - np.asarray(r_mm)
-    if window is not None:
-        err = err[-window:]
+    err = (np.asarray(y_mm) - np.asarray(r_mm))[len(y_mm) - rmse_window(len(y_mm), window):]
     return float(np.sqrt(np.mean(np.sum(err**2, axis=1))))
 
 

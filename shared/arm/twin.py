@@ -31,16 +31,21 @@ class SimArm:
         self.effects = effects or NonIdealEffects()
         self.fk = ForwardKinematics(self.params.module)
         self.branch_counts: collections.Counter[FKBranch] = collections.Counter()
-        self.reset(seed)
+        self._seed(seed)
+        self.reset()
+
+    def _seed(self, seed: int | None) -> None:
+        # Noise and dropout draw from separate streams, so switching dropout on leaves the noise
+        # as it was (the noise stream is default_rng(seed)'s, with or without dropout).
+        sequence = np.random.SeedSequence(seed)
+        self.rng = np.random.default_rng(sequence)
+        self._dropout_rng = np.random.default_rng(sequence.spawn(1)[0])
 
     def reset(self, seed: int | None = None) -> TipMeasurement:
-        """Return to the straight pose with zero steps; the first measurement is noise-free, payload offset included."""
-        if seed is not None or not hasattr(self, "rng"):
-            # Noise and dropout draw from separate streams, so switching dropout on leaves the noise
-            # as it was (the noise stream is default_rng(seed)'s, with or without dropout).
-            sequence = np.random.SeedSequence(seed)
-            self.rng = np.random.default_rng(sequence)
-            self._dropout_rng = np.random.default_rng(sequence.spawn(1)[0])
+        """Return to the straight pose with zero steps; the first measurement is noise-free, payload offset
+        included. A ``seed`` restarts the noise and dropout streams; None continues them."""
+        if seed is not None:
+            self._seed(seed)
         self._dynamics = ActuatorDynamics(self.effects)
         self._channel = MeasurementChannel(self.effects, self._dropout_rng)
         self._warm: FKSolution | None = None
