@@ -20,13 +20,12 @@ import sys
 from concurrent.futures import Future, ProcessPoolExecutor, as_completed
 from pathlib import Path
 
-from tqdm import tqdm
-
 from services.cli.options import output_dir, parse_seeds
 from services.cli.processes import die_with
 from services.cli.train import add_train_options, check_rho
 from shared.errors import EtdeepcError, InputError
 from shared.files import write_together
+from shared.progress import progress_bar
 from shared.provenance import provenance
 from shared.rl.config import check_algo, validated
 
@@ -119,7 +118,7 @@ def _run_pool(sweep, out: Path, clarabel_seeds: list[int], jobs: int) -> tuple[l
         for seed in clarabel_seeds:
             futures[pool.submit(_periodic_task, seed, "clarabel", data_seed, out)] = f"periodic_clarabel_seed{seed}"
         try:
-            with tqdm(total=len(futures), desc="sweep", unit="task", disable=not sys.stderr.isatty()) as bar:
+            with progress_bar(len(futures), "sweep", "task") as bar:
                 for future in as_completed(futures):
                     name = futures[future]
                     try:
@@ -147,7 +146,7 @@ def _stop_pool(pool: ProcessPoolExecutor) -> None:
 def _thresholds(results: list[dict], sweep, out: Path) -> dict[float, dict]:
     from shared.arm.params import ArmParams
     from shared.references import circle
-    from shared.rl.sweep import _controller, evaluate_policy, write_json
+    from shared.rl.sweep import controller_for, evaluate_policy, write_json
     from shared.trigger.policies import ThresholdPolicy
     from shared.trigger.tuning import tune_threshold
 
@@ -162,7 +161,7 @@ def _thresholds(results: list[dict], sweep, out: Path) -> dict[float, dict]:
         if (done := _cached(path, target_rate=target, seeds=sweep.eval_seeds, data_seed=data_seed)) is not None:
             found[rho] = done
             continue
-        tuned = tune_threshold(_controller("fast", data_seed), target, circle(ArmParams()), sweep.eval_seeds)
+        tuned = tune_threshold(controller_for("fast", data_seed), target, circle(ArmParams()), sweep.eval_seeds)
         found[rho] = tuned | evaluate_policy(ThresholdPolicy(tuned["threshold_mm"]), rho, sweep.eval_seeds,
                                              "fast", data_seed) | {"data_seed": data_seed,
                                                                    "provenance": provenance(seeds=sweep.eval_seeds)}

@@ -25,7 +25,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from pydantic import Field, ValidationError
+from pydantic import Field
 from pydantic_settings import SettingsConfigDict
 
 from services.shell import ServiceSettings, answer_requests, declare_ready, make_dir
@@ -85,15 +85,15 @@ class Trainer:
 
     def handle(self, request: Request[TrainRequest, TrainAccepted]) -> None:
         """Validate the job, answer with its id, start it."""
+        from shared.rl.config import validated
         from shared.rl.training import TrainConfig
 
         job = request.message
         try:
-            config = TrainConfig(algo=job.algorithm, rho=job.rho, seed=job.seed, steps=job.steps)
-        except ValidationError as exc:  # reported, logged and answered as every rejected request is
-            first = exc.errors()[0]
-            field = ".".join(str(p) for p in first["loc"])
-            raise InputError(_REQUEST_FIELD.get(field, field), first["msg"]) from None
+            config = validated(TrainConfig, {"algo": job.algorithm, "rho": job.rho, "seed": job.seed,
+                                             "steps": job.steps})
+        except InputError as exc:  # reported, logged and answered as every rejected request is
+            raise InputError(_REQUEST_FIELD.get(exc.field, exc.field), exc.message) from None
         with self.lock:
             if len(self.running) >= self.settings.max_jobs:
                 request.fail("busy", f"{len(self.running)} job(s) running: {', '.join(sorted(self.running))}")

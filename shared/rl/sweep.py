@@ -22,7 +22,6 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Annotated, Any
 
-import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
 from shared.arm.params import ArmParams
@@ -34,7 +33,7 @@ from shared.limits import MAX_RHO, MAX_TRAIN_STEPS
 from shared.provenance import provenance
 from shared.references import circle
 from shared.rl.agents import Algo
-from shared.rl.config import validated
+from shared.rl.config import ALGOS, validated
 from shared.rl.env import default_controller
 from shared.rl.evaluation import mean_metrics
 from shared.rl.policy_io import load_policy
@@ -86,7 +85,7 @@ class Cell:
 
 def cells(sweep: SweepConfig) -> list[Cell]:
     """Every cell, DQN first (the slowest), so parallel workers finish together."""
-    order = sorted(sweep.algos, key=lambda a: {"dqn": 0, "a2c": 1, "ppo": 2}[a])
+    order = sorted(sweep.algos, key=ALGOS.index)
     return [Cell(a, r, s) for a in order for r in sweep.rhos for s in sweep.seeds]
 
 
@@ -136,14 +135,15 @@ def check_cells(sweep: SweepConfig, out: Path) -> int:
 
 
 @functools.lru_cache(maxsize=2)
-def _controller(backend: str, data_seed: int) -> Controller:
+def controller_for(backend: str, data_seed: int) -> Controller:
+    """The DeePC stack of the data set of ``data_seed`` with ``backend`` (the last two kept)."""
     controller = default_controller(data_seed)
     return controller if backend == "fast" else controller.with_backend(backend)
 
 
 def evaluate_policy(policy, rho: float, seeds: list[int], backend: str = "fast", data_seed: int = 0) -> dict:
     """Mean metrics (and the per-seed ones) of a policy on the paper's circle."""
-    controller = _controller(backend, data_seed)
+    controller = controller_for(backend, data_seed)
     reference = circle(ArmParams())
     runs = [twin_episode(controller, policy, reference, seed, rho).metrics() for seed in seeds]
     return {"mean": {k: v for k, v in mean_metrics(runs).items() if k in METRICS}, "runs": runs,
@@ -205,8 +205,3 @@ def periodic_baseline(seeds: list[int], backend: str, data_seed: int = 0) -> dic
 
     return evaluate_policy(PeriodicPolicy(), 0.0, seeds, backend, data_seed)
 
-
-def mean_std(values: list[float]) -> tuple[float, float]:
-    """Mean and population standard deviation (the paper's mean +- std over seeds)."""
-    array = np.asarray(values, dtype=float)
-    return float(array.mean()), float(array.std())

@@ -6,7 +6,9 @@ import csv
 import io
 from collections.abc import Sequence
 
-from shared.rl.sweep import mean_std
+import numpy as np
+
+from shared.rl.config import ALGOS
 
 # Paper Table I, mean +- std over 5 seeds: (return, trigger %, RMSE mm, time s) as (mean, std).
 PAPER_TABLE1: dict[tuple[str, float | None], tuple[tuple[float, float] | None, ...]] = {
@@ -23,6 +25,12 @@ PAPER_TABLE1: dict[tuple[str, float | None], tuple[tuple[float, float] | None, .
 }
 PPO_RHO1_MAX_TRIGGER = 0.40
 PPO_RHO1_MAX_RMSE_MM = 0.35
+
+
+def mean_std(values: list[float]) -> tuple[float, float]:
+    """Mean and population standard deviation (the paper's mean +- std over seeds)."""
+    array = np.asarray(values, dtype=float)
+    return float(array.mean()), float(array.std())
 
 
 def _stat(values: Sequence[float], scale: float = 1.0) -> list[float]:
@@ -46,8 +54,7 @@ def learned_rows(results: Sequence[dict]) -> list[dict]:
     for result in sorted(results, key=lambda r: r["seed"]):
         groups.setdefault((result["algo"], result["rho"]), []).append(result)
     rows = []
-    for (algo, rho), cell_results in sorted(groups.items(), key=lambda kv: (("dqn", "a2c", "ppo").index(kv[0][0]),
-                                                                            kv[0][1])):
+    for (algo, rho), cell_results in sorted(groups.items(), key=lambda kv: (ALGOS.index(kv[0][0]), kv[0][1])):
         fast = [r["fast"]["mean"] for r in cell_results]
         clarabel = [r["clarabel"]["mean"]["decision_time_s"] for r in cell_results if "clarabel" in r]
         rows.append({"method": algo.upper(), "rho": rho, "n": len(cell_results),
