@@ -33,7 +33,7 @@ def finite_array(value: object, field: str, shape: tuple[int | None, ...] | None
 
 def first_problem(exc: ValidationError) -> InputError:
     """The first problem of a pydantic validation error as one :class:`InputError` (field: the
-    dotted location, or the model's name)."""
+    dotted location, or the model's name; a validator's own message without pydantic's "Value error, ")."""
     first = exc.errors()[0]
     field = ".".join(str(part) for part in first["loc"]) or exc.title
-    return InputError(field, f"{first['msg']} (got {first.get('input')!r})")
+    return InputError(field, f"{first['msg'].removeprefix('Value error, ')} (got {first.get('input')!r})")

@@ -12,7 +12,7 @@ import numpy as np
 
 from shared.arm.params import ArmParams
 from shared.controller import Controller, build_controller, load_dataset
-from shared.deepc.config import DeePCConfig
+from shared.deepc.config import DeePCConfig, checked_rank
 from shared.deepc.solvers import BACKENDS
 from shared.errors import InputError
 from shared.limits import MAX_RHO, MAX_WAIT_S
@@ -136,14 +136,10 @@ def add_controller_options(parser: argparse.ArgumentParser, backend: bool = True
 
 def deepc_config(args: argparse.Namespace) -> DeePCConfig:
     """The controller tuning of the paper with the command line's --rank."""
-    rank = args.rank
-    if rank != "full":
-        try:
-            rank = int(rank)
-        except ValueError:
-            raise InputError("rank", f"{rank!r} is neither an integer nor 'full'") from None
-        if rank < 1:
-            raise InputError("rank", f"must be >= 1, got {rank}")
+    try:
+        rank = checked_rank(args.rank)
+    except ValueError as exc:
+        raise InputError("rank", str(exc)) from None
     return DeePCConfig(rank=rank)
 
 
@@ -151,8 +147,9 @@ def controller_from_args(args: argparse.Namespace, backend: str | None = None) -
     """Load or collect the data set and build the controller the options describe (see
     :func:`check_data_source`)."""
     check_data_source(args.dataset, args.data_seed)
+    config = deepc_config(args)  # a bad --rank is named before seconds of data collection
     dataset = load_dataset(args.dataset, args.data_seed or 0, ArmParams())
-    return build_controller(dataset, deepc_config(args), backend or getattr(args, "backend", "fast"))
+    return build_controller(dataset, config, backend or getattr(args, "backend", "fast"))
 
 
 def emit_json(record: dict) -> None:

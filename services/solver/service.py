@@ -21,6 +21,7 @@ from pydantic_settings import SettingsConfigDict
 
 from services.shell import SingleWorkerSettings, answer_requests, declare_ready
 from shared.bus import Request, open_bus
+from shared.deepc.config import Rank, checked_rank
 from shared.limits import Seed
 from shared.messages import SolveReply, SolveRequest
 from shared.topics import SOLVE
@@ -35,16 +36,11 @@ class SolverSettings(SingleWorkerSettings):
 
     dataset: Path | None = Field(None, description="data set (.npz from `etdeepc collect`); default: collect now")
     data_seed: Seed = Field(0, description="noise seed when the data set is collected here")
-    rank: int | Literal["full"] = Field("full", description="SVD truncation r >= 1, or 'full' for the numerical rank")
+    rank: Rank = Field("full", description="SVD truncation r >= 1, or 'full' for the numerical rank")
     backend: Literal["fast", "clarabel"] = Field("fast", description="QP backend")
     replica: str = Field(f"{socket.gethostname()}-{os.getpid()}", description="name of this replica in replies")
 
-    @field_validator("rank")
-    @classmethod
-    def _rank(cls, value: int | str) -> int | str:
-        if value != "full" and value < 1:
-            raise ValueError(f"must be an integer >= 1 or 'full', got {value}")
-        return value
+    _rank = field_validator("rank")(checked_rank)
 
 
 def run(settings: SolverSettings, stop: threading.Event) -> int:

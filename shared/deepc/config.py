@@ -4,9 +4,25 @@ from __future__ import annotations
 
 from typing import Literal
 
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from shared.errors import InputError
+
+Rank = int | Literal["full"]
+
+
+def checked_rank(value: int | str) -> Rank:
+    """``value`` as an SVD truncation: an integer r >= 1 (also as text) or 'full'; ValueError otherwise."""
+    if value == "full":
+        return "full"
+    if isinstance(value, str):
+        try:
+            value = int(value)
+        except ValueError:
+            raise ValueError(f"{value!r} is neither an integer nor 'full'") from None
+    if value < 1:
+        raise ValueError(f"must be an integer >= 1 or 'full', got {value}")
+    return value
 
 
 class DeePCConfig(BaseModel):
@@ -24,7 +40,7 @@ class DeePCConfig(BaseModel):
     u_max_steps: float = Field(1200.0, description="upper input bound, every channel")
     y_min_mm: tuple[float, float, float] = Field((-100.0, -100.0, -100.0), description="output lower bounds")
     y_max_mm: tuple[float, float, float] = Field((100.0, 100.0, 0.0), description="output upper bounds")
-    rank: int | Literal["full"] = Field(
+    rank: Rank = Field(
         "full", description="SVD truncation r; 'full' keeps the numerical rank of the Hankel matrix"
     )
     energy_fraction: float | None = Field(
@@ -45,14 +61,14 @@ class DeePCConfig(BaseModel):
             if abs(bound) > max_abs_steps:
                 raise InputError(field, f"{bound:g} is beyond the actuator range +-{max_abs_steps:g} steps")
 
+    _rank = field_validator("rank")(checked_rank)
+
     @model_validator(mode="after")
     def _check(self) -> DeePCConfig:
         if self.u_min_steps >= self.u_max_steps:
             raise ValueError("u_min_steps must be below u_max_steps")
         if any(lo >= hi for lo, hi in zip(self.y_min_mm, self.y_max_mm, strict=True)):
             raise ValueError("every y_min_mm must be below its y_max_mm")
-        if self.rank != "full" and self.rank < 1:
-            raise ValueError("rank must be a positive integer or 'full'")
         if self.rank != "full" and self.energy_fraction is not None:
             raise ValueError("give either rank or energy_fraction, not both")
         return self

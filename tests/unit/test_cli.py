@@ -57,6 +57,7 @@ def test_evaluate_file_reference_and_its_errors(capsys, caplog, dataset_file, tm
     (["--policy", "p" * 5000], "(5000 characters) is no file name this system accepts (File name too long)"),
     (["--backend", "fast", "--rank", "600"], "rank: r = 600 exceeds the numerical rank 270"),
     (["--rank", "x"], "rank: 'x' is neither an integer nor 'full'"),
+    (["--rank", "0"], "rank: must be an integer >= 1 or 'full', got 0"),
     (["--steps", "0"], "steps"),
     (["--rho", "nan"], "rho: must be a number in [0, 1e+06]"),
     (["--rho", "-1"], "rho: must be a number in [0, 1e+06]"),

@@ -85,6 +85,7 @@ def test_settings_a_service_could_not_run_with_are_refused_at_start(settings, ar
     err = capsys.readouterr().err
     assert err.startswith(f"invalid settings: {field}: ") and len(err.strip().splitlines()) == 1, err
     assert "Traceback" not in err and ".rs:" not in err  # Zenoh's words without its source locations
+    assert "Value error" not in err  # a validator's own words, without pydantic's prefix
 
 
 def test_a_training_job_is_at_most_ten_million_steps() -> None:
