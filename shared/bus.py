@@ -26,7 +26,7 @@ from shared.bus_query import Client, Request, Server, reply_error, wait_matched,
 from shared.bus_session import BusError, open_session, zenoh_config
 from shared.channels import Channel, FifoChannel, LatestChannel
 from shared.codec import MessageError, decode, encode
-from shared.messages import Message, ServiceError
+from shared.messages import Message, ReportKind, ServiceError
 from shared.topics import ALONE, DEFAULT_ARM, ERRORS, QueryTopic, Topic, alive_key, alive_pattern, service_of_alive_key
 
 log = logging.getLogger(__name__)
@@ -227,7 +227,7 @@ class Bus:
         replies = self.session.liveliness().get(alive_pattern(self.arm_id), timeout=timeout_s)
         return {service_of_alive_key(str(r.ok.key_expr)) for r in replies if r.ok is not None}
 
-    def report(self, error: Exception, key: str, kind: str) -> None:
+    def report(self, error: Exception, key: str, kind: ReportKind) -> None:
         """Log a rejected input and publish it on ``<service>/error``; never raises."""
         log.warning("%s rejected input on %s: %s", self.service, key, error)
         try:

@@ -219,10 +219,20 @@ class RecorderStatus(Message):
     unknown_keys: int = Field(0, ge=0, description="messages on keys that no model describes (not written)")
 
 
+ReportKind = Literal[
+    "invalid_message",  # a payload that is not its key's model
+    "invalid_request",  # a query whose payload is not its queryable's request model
+    "invalid_command",  # a plant command the actuator cannot take
+    "unknown_key",  # the recorder got a key no model is bound to
+    "no_tip",  # a plant state the mocap twin makes no tip pose of (no simulated tip, or not a usable one)
+    "input", "solver", "internal",  # a refused request, as its error reply's kind (ErrorKind)
+]
+
+
 class ServiceError(Message):
     """A service rejected an input but kept running (``<service>/error``)."""
 
     service: str
     key: str
-    kind: str
+    kind: ReportKind
     message: str
