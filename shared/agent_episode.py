@@ -23,7 +23,7 @@ from shared.deepc.config import DeePCConfig
 from shared.episode import EpisodeLog, run_episode
 from shared.errors import EtdeepcError
 from shared.messages import ArmCommand, EpisodeSummary, SolveReply, SolveRequest, TriggerDecision
-from shared.references import by_name
+from shared.reference_files import by_name
 from shared.remote_plant import LockstepLink, PlantPorts, WallClockLink
 from shared.remote_solve import RemoteSolve
 from shared.trigger.loop import EventTriggeredLoop, StepOutcome

@@ -34,7 +34,7 @@ from shared.messages import (
 )
 from shared.policy_spec import parse_policy
 from shared.policy_swap import SwitchablePolicy
-from shared.references import check_spec
+from shared.reference_files import check_spec
 from shared.remote_plant import EpisodeCancelledError, PlantPorts, PlantTimeoutError, settle_time
 from shared.topics import COMMAND, DECISION, EPISODE, POLICY, POLICY_STATUS, RESET, RUN, SOLVE, TIP, ServiceName
 from shared.trigger.policies import TriggerPolicy

@@ -30,7 +30,8 @@ from shared.metrics import RMSE_WINDOW, rmse_window
 from shared.policy_spec import parse_policy
 from shared.progress import progress
 from shared.provenance import provenance
-from shared.references import EPISODE_STEPS, by_name
+from shared.reference_files import by_name
+from shared.references import EPISODE_STEPS
 from shared.trigger.tuning import check_target_rate, tune_threshold
 
 log = logging.getLogger(__name__)

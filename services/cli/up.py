@@ -116,7 +116,7 @@ def check_args(args: argparse.Namespace) -> None:
     """What can be checked before a service starts: the policy, the reference, rho and the outputs."""
     from shared.arm.params import ArmParams
     from shared.policy_spec import parse_policy
-    from shared.references import check_spec
+    from shared.reference_files import check_spec
 
     parse_policy(args.policy)
     check_spec(args.reference, ArmParams(), args.steps)

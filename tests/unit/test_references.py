@@ -11,7 +11,8 @@ import pytest
 from shared import references
 from shared.errors import InputError
 from shared.metrics import rmse_mm
-from shared.references import by_name, check_workspace, circle, from_csv, multistep, preview, ramp_and_hold_poses
+from shared.reference_files import by_name, from_csv
+from shared.references import check_workspace, circle, multistep, preview, ramp_and_hold_poses
 
 
 def test_circle(params):
