@@ -8,7 +8,7 @@ import threading
 import numpy as np
 import pytest
 
-from shared import references
+from shared import reference_files, references
 from shared.errors import InputError
 from shared.metrics import rmse_mm
 from shared.reference_files import by_name, from_csv
@@ -131,6 +131,7 @@ def test_a_reference_is_not_read_from_a_pipe_or_a_device(tmp_path, params):
 
 def test_references_longer_than_the_limit_are_refused(tmp_path, params, monkeypatch):
     monkeypatch.setattr(references, "MAX_EPISODE_STEPS", 5)
+    monkeypatch.setattr(reference_files, "MAX_EPISODE_STEPS", 5)
     assert len(circle(params, 5)) == 5
     with pytest.raises(InputError, match="steps: at most 5 samples, got 6"):
         circle(params, 6)
