@@ -96,7 +96,8 @@ def bench_solver(controller: Controller, clarabel_max: int = 60, seeds: tuple[in
     results: dict[str, dict[str, list[float]]] = {"fast": {"closed": [], "active": []},
                                                   "clarabel": {"closed": [], "active": []}}
     gaps, du, feas, kkt = [], [], [], []
-    log.info("timing %d + %d solves of each backend, and Clarabel (about a second each) on up to %d of each kind",
+    log.info("timing %d + %d solves of the fast backend, and Clarabel on up to %d of each kind (~0.4 s a solve, "
+             "two solves per instance: the timed one and the 1e-12 reference)",
              len(closed), len(active), clarabel_max)
     for kind, instances in (("closed", [i for i, _ in closed]), ("active", active)):
         for inst in progress(instances, desc=f"fast ({kind})", unit="solve"):
