@@ -222,8 +222,9 @@ class Bus:
             raise TimeoutError(f"not alive after {timeout_s:g} s: {', '.join(missing)}")
         return True
 
-    def alive(self, timeout_s: float = 1.0) -> set[str]:
-        """Names of the services whose tokens are present now."""
+    def alive(self, timeout_s: float = 5.0) -> set[str]:
+        """Names of the services whose tokens are present now. Returns as soon as the router has
+        answered (a millisecond on a quiet host); ``timeout_s`` bounds the wait for a slow or silent one."""
         replies = self.session.liveliness().get(alive_pattern(self.arm_id), timeout=timeout_s)
         return {service_of_alive_key(str(r.ok.key_expr)) for r in replies if r.ok is not None}
 
