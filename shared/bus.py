@@ -222,11 +222,31 @@ class Bus:
             raise TimeoutError(f"not alive after {timeout_s:g} s: {', '.join(missing)}")
         return True
 
-    def alive(self, timeout_s: float = 5.0) -> set[str]:
-        """Names of the services whose tokens are present now. Returns as soon as the router has
-        answered (a millisecond on a quiet host); ``timeout_s`` bounds the wait for a slow or silent one."""
-        replies = self.session.liveliness().get(alive_pattern(self.arm_id), timeout=timeout_s)
-        return {service_of_alive_key(str(r.ok.key_expr)) for r in replies if r.ok is not None}
+    def alive(self, settle_s: float = 0.3) -> set[str]:
+        """Names of the services whose tokens are present: what a liveliness subscriber's history and
+        updates show over ``settle_s`` (the history comes within milliseconds on a quiet host).
+
+        Not a liveliness query: on a client session one came back empty at once, with tokens
+        present, in about one of ten tries (Zenoh 1.10); the subscriber's history missed none.
+        """
+        present: set[str] = set()
+        lock = threading.Lock()
+
+        def on_token(sample: zenoh.Sample) -> None:
+            name = service_of_alive_key(str(sample.key_expr))
+            with lock:
+                if sample.kind == zenoh.SampleKind.PUT:
+                    present.add(name)
+                else:
+                    present.discard(name)
+
+        sub = self.session.liveliness().declare_subscriber(alive_pattern(self.arm_id), on_token, history=True)
+        try:
+            time.sleep(settle_s)
+        finally:
+            sub.undeclare()
+        with lock:
+            return set(present)
 
     def report(self, error: Exception, key: str, kind: ReportKind) -> None:
         """Log a rejected input and publish it on ``<service>/error``; never raises."""

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import os
+import signal
 from pathlib import Path
 
 import pytest
@@ -12,6 +14,15 @@ from shared.dataset import Dataset, collect
 from shared.deepc.config import DeePCConfig
 
 DATA = Path(__file__).parent / "data"
+
+# The suite runs on the defaults whatever the calling shell has set: services read their settings
+# from ETDEEPC_* variables, and Zenoh sizes its thread pools from ZENOH_RUNTIME.
+for _name in [name for name in os.environ if name.startswith("ETDEEPC_") or name == "ZENOH_RUNTIME"]:
+    del os.environ[_name]
+# A shell that starts the suite in the background leaves SIGINT ignored, and children inherit that:
+# an `etdeepc up` under test would never see the Ctrl-C the tests send it.
+if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
+    signal.signal(signal.SIGINT, signal.default_int_handler)
 
 
 @pytest.fixture(scope="session")

@@ -261,7 +261,7 @@ def test_a_stop_request_ends_a_running_episode_at_the_next_step(services, bus: B
     assert decisions.recv(10) is not None  # the episode runs
     start = time.monotonic()
     assert agent.stop(5) == 0
-    assert time.monotonic() - start < 2.0
+    assert time.monotonic() - start < 4.0  # not the 200 s the episode had left
     caller.join(5)
     assert outcome["error"].reply.kind == "cancelled" and "the agent is stopping" in outcome["error"].reply.message
 

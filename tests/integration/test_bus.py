@@ -7,6 +7,7 @@ import os
 import subprocess
 import sys
 import threading
+import time
 
 import pytest
 
@@ -128,9 +129,11 @@ def test_malformed_request_gets_a_typed_error_reply(bus: Bus, bus_config) -> Non
 
     server = bus.serve(SOLVE)
     with Bus(bus_config, "agent") as other:
-        replies = other.session.get(other.key(SOLVE), payload=b'{"request_id": -4}', timeout=5)
-        assert server.next(0.5) is None  # the bad request is answered inside next() and not handed out
-        reply = next(iter(replies))
+        replies = other.session.get(other.key(SOLVE), payload=b'{"request_id": -4}', timeout=10)
+        reply, deadline = None, time.monotonic() + 10
+        while reply is None and time.monotonic() < deadline:
+            assert server.next(0.1) is None  # the bad request is answered inside next() and not handed out
+            reply = replies.try_recv()
     assert reply.err is not None
     error = m.ErrorReply.model_validate_json(reply.err.payload.to_bytes())
     assert error.kind == "invalid_request" and "u_ini_steps" in error.message and error.field == "request_id"
@@ -199,7 +202,17 @@ def test_liveliness_readiness(bus: Bus, bus_config) -> None:
     with Bus(bus_config, "plant") as plant:
         plant.declare_alive()
         bus.wait_alive(["plant"], 5)
-        assert "plant" in bus.alive(timeout_s=3)
+        assert "plant" in bus.alive()
+
+
+def test_alive_sees_a_token_just_declared(bus_config) -> None:
+    """What the one-plant-per-arm check relies on. A liveliness query, which it used before, came
+    back empty at once in about one of ten tries like these."""
+    for _ in range(10):
+        with Bus(bus_config, "trainer") as observer, Bus(bus_config, "plant") as plant:
+            plant.declare_alive()
+            observer.wait_alive(["plant"], 5)
+            assert "plant" in observer.alive()
 
 
 def test_a_client_waits_until_a_queryable_is_known(bus: Bus, bus_config) -> None:

@@ -175,7 +175,10 @@ def test_a_commands_session_reports_what_it_rejects_on_its_own_error_key(bus, en
         garbage = bus.raw_publisher(bus.key(PROGRESS))
         assert garbage.wait_for_subscribers(5)
         garbage.put(b'{"steps_done": "many"}', encoding_of(TrainProgress))
-        assert progress.recv(0.5) is None and progress.invalid == 1
+        deadline = time.monotonic() + 10
+        while progress.invalid == 0 and time.monotonic() < deadline:  # decoded (and refused) by recv
+            assert progress.recv(0.1) is None
+        assert progress.invalid == 1
     report = errors.recv(5)
     assert report is not None and (report.service, report.key) == (CLI, bus.key(PROGRESS))
     assert report.kind == "invalid_message"

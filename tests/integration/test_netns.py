@@ -5,6 +5,7 @@ host only by a veth pair, serves the loop through the router. Needs root (CAP_NE
 from __future__ import annotations
 
 import os
+import random
 import shutil
 import subprocess
 import sys
@@ -42,12 +43,17 @@ def ip(*args: str) -> None:
 @pytest.fixture
 def namespace():
     """(namespace name, host address, namespace address): a /30 over a fresh veth pair."""
-    tag = os.getpid() % 200 + 20
+    listed = subprocess.run(["ip", "netns", "list"], capture_output=True, text=True).stdout
+    taken = {line.split()[0] for line in listed.splitlines() if line.strip()}
+    tag = random.choice([t for t in range(20, 220) if f"etdeepc-{t}" not in taken])  # another run's stays its own
     name, host_if, ns_if = f"etdeepc-{tag}", f"etdh{tag}", f"etdn{tag}"
     host_ip, ns_ip = f"10.213.{tag}.1", f"10.213.{tag}.2"
+    made: list[str] = []  # what this fixture created, so that a failure removes only that
     try:
         ip("netns", "add", name)
+        made.append("netns")
         ip("link", "add", host_if, "type", "veth", "peer", "name", ns_if)
+        made.append("link")
         ip("link", "set", ns_if, "netns", name)
         ip("addr", "add", f"{host_ip}/30", "dev", host_if)
         ip("link", "set", host_if, "up")
@@ -55,8 +61,10 @@ def namespace():
         ip("netns", "exec", name, "ip", "link", "set", ns_if, "up")
         ip("netns", "exec", name, "ip", "link", "set", "lo", "up")
     except subprocess.CalledProcessError as exc:
-        subprocess.run(["ip", "netns", "del", name], capture_output=True)
-        subprocess.run(["ip", "link", "del", host_if], capture_output=True)
+        if "netns" in made:
+            subprocess.run(["ip", "netns", "del", name], capture_output=True)
+        if "link" in made:
+            subprocess.run(["ip", "link", "del", host_if], capture_output=True)
         pytest.skip(f"cannot create a network namespace here: {exc.stderr.strip()}")
     yield name, host_ip, ns_ip
     subprocess.run(["ip", "netns", "del", name], capture_output=True)  # takes its end of the veth pair along

@@ -187,6 +187,8 @@ def test_invalid_payloads_are_reported_and_not_recorded(services, bus: Bus, bus_
         tips.put(TipPose(x_mm=0.0, y_mm=0.0, z_mm=-93.0))
         assert [errors.recv(5).kind for _ in range(3)] == ["invalid_message"] * 3
         counts = wait_recorded(bus, 4)
+    status = bus.client(RECORDER_STATUS, 2).call(StatusRequest())
+    assert status.messages == sum(status.per_key.values()) == 4  # the refused payloads are not counted
     recorder.stop()
     assert counts == {"softarm/arm0/mocap/tip": 1, "softarm/arm0/recorder/error": 3}
     for message in read_recording(out).messages:  # what a json channel with the model's schema can decode

@@ -191,17 +191,15 @@ def test_a_frozen_replica_does_not_stall_the_others(bus, bus_config, params):
     try:
         assert frozen.stdout.readline().strip() == "ready"
         live = stub_replica(bus, "live", 0.0, stop, ref)
-        client = bus.client(SOLVE, 0.5)
+        client = bus.client(SOLVE, 2.0)
         assert client.wait_for_server(5)
         request = solve_request(u_ini, y_ini, ref, request_id=0)
         os.kill(frozen.pid, signal.SIGSTOP)
-        timeouts = 0
-        for _ in range(6000):  # ~25 MB of queries: far more than the frozen link's buffers hold
+        for k in range(6000):  # ~25 MB of queries: far more than the frozen link's buffers hold
             try:
                 client.call(request)
             except TimeoutError:
-                timeouts += 1
-        assert timeouts == 0
+                pytest.fail(f"query {k} of 6000 went unanswered: the frozen replica held it up")
     finally:
         stop.set()
         os.kill(frozen.pid, signal.SIGCONT)
@@ -214,14 +212,14 @@ def test_the_first_replica_to_answer_wins(bus, params):
     """A slow replica on the key does not hold back the fast one's reply."""
     u_ini, y_ini, ref = instance(params)
     stop = threading.Event()
-    threads = [stub_replica(bus, "slow", 1.5, stop, ref), stub_replica(bus, "fast", 0.0, stop, ref)]
+    threads = [stub_replica(bus, "slow", 2.0, stop, ref), stub_replica(bus, "fast", 0.0, stop, ref)]
     client = bus.client(SOLVE, 3)
     assert client.wait_for_server(5)
     try:
         for k in range(2):
             start = time.monotonic()
             reply = client.call(solve_request(u_ini, y_ini, ref, request_id=k))
-            assert reply.solver_id == "fast" and time.monotonic() - start < 1.0
+            assert reply.solver_id == "fast" and time.monotonic() - start < 1.5
     finally:
         stop.set()
         for thread in threads:

@@ -152,3 +152,13 @@ def test_the_rate_groups_split_the_policy_into_actor_and_critic(env, algo) -> No
     actor = {id(p) for m in (policy.mlp_extractor.policy_net, policy.action_net) for p in m.parameters()}
     assert groups == {"actor": actor, "critic": critic}
     assert actor | critic == {id(p) for p in policy.parameters()}
+
+
+def test_non_default_rates_survive_save_and_load(small_controller, tmp_path):
+    env = SoftArmTriggerEnv({"rho": 1.0}, controller=small_controller)
+    model = make_model(env, hyperparameters("ppo", {"actor_lr": 3e-4, "critic_lr": 3e-3}), seed=0)
+    model.save(tmp_path / "m.zip")
+    loaded = SplitRatePPO.load(tmp_path / "m.zip", env=env, device="cpu")
+    loaded.set_logger(quiet_logger())
+    loaded.learn(200, reset_num_timesteps=False)
+    assert {g["name"]: g["lr"] for g in loaded.policy.optimizer.param_groups} == {"actor": 3e-4, "critic": 3e-3}

@@ -268,3 +268,30 @@ def test_scaled_errors_and_costs_are_unit_sized_in_the_calibration_episode(contr
     np.testing.assert_allclose(env.episode_stats()["raw_return"], sum(core.rewards), rtol=1e-9)
     if effects.active:  # calibrated in that domain: not the nominal twin's scales
         assert env.scales != env.nominal_scales()
+
+
+def test_forced_solves_are_paid_for_in_the_normalised_reward(small_controller):
+    """With normalisation on, the price of a solve is still paid on delta_t after the override."""
+    rho = 0.7
+    env = SoftArmTriggerEnv({"rho": rho, "normalisation": {"enabled": True}, "episode_steps": 20},
+                            controller=small_controller)
+    env.reset(seed=1)
+    solved = []
+    for _ in range(20):
+        _, reward, _, _, info = env.step(0)  # never proposes: every solve is the supervisor's
+        e = env.loop.error
+        solved.append(info["solved"])
+        assert reward == pytest.approx(-(env.config.weight * float(e @ e) / env.scales.stage_cost
+                                         + rho * info["solved"]), rel=1e-9)
+    assert sum(solved) == 3  # t = 0, 8, 16 (N = 8)
+
+
+def test_a_proposal_at_a_forced_step_still_counts_as_forced(small_controller):
+    env = SoftArmTriggerEnv({"rho": 1.0, "episode_steps": 20}, controller=small_controller)
+    env.reset(seed=0)
+    first = env.step(1)[4]  # the policy asks, but the buffer is empty anyway
+    assert first["reason"] == "empty" and first["forced"]
+    for _ in range(7):  # t = 1 .. 7: the N - 1 = 7 buffered inputs
+        env.step(0)
+    at_horizon = env.step(1)[4]  # t = 8: the plan is used up, and the policy asks too
+    assert at_horizon["reason"] == "horizon" and at_horizon["forced"]

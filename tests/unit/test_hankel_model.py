@@ -113,3 +113,8 @@ def test_an_explicit_rank_up_to_the_numerical_rank_is_kept():
     assert choose_rank(sv, 4, DeePCConfig(rank=4), 2) == 4
     with pytest.raises(InputError, match="exceeds the numerical rank 4"):
         choose_rank(sv, 4, DeePCConfig(rank=5), 2)
+
+
+def test_too_few_samples_are_not_persistently_exciting():
+    u = np.random.default_rng(0).normal(size=(50, 3))  # a depth-30 Hankel has 90 rows but 21 columns
+    assert not excitation_report(u, 30).persistently_exciting

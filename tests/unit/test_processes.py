@@ -1,19 +1,29 @@
 """Child processes are always stopped, even when stopping them is interrupted."""
 
 import subprocess
+import time
 
 import pytest
 
 from services.cli.processes import ProcessGroup, sigterm_as_interrupt
 
+STUBBORN = ("import signal, time\nsignal.signal(signal.SIGTERM, signal.SIG_IGN)\n"
+            "print('ready', flush=True)\ntime.sleep(60)\n")
+
+
+def start_ready(group: ProcessGroup, tmp_path, name: str) -> subprocess.Popen:
+    (tmp_path / f"{name}.py").write_text(STUBBORN)
+    child = group.start(name, name, [], cwd=tmp_path)
+    deadline = time.monotonic() + 30
+    while "ready" not in (tmp_path / "logs" / f"{name}.log").read_text():
+        assert child.poll() is None and time.monotonic() < deadline, f"{name} did not start"
+        time.sleep(0.01)
+    return child
+
 
 def test_an_interrupted_stop_still_ends_the_child(tmp_path, monkeypatch):
-    (tmp_path / "stubborn.py").write_text("import signal, time\nsignal.signal(signal.SIGTERM, signal.SIG_IGN)\n"
-                                          "print('ready', flush=True)\ntime.sleep(60)\n")
     group = ProcessGroup(tmp_path / "logs", grace_s=30)
-    child = group.start("stubborn", "stubborn", [], cwd=tmp_path)
-    while "ready" not in (tmp_path / "logs" / "stubborn.log").read_text():
-        assert child.poll() is None
+    child = start_ready(group, tmp_path, "stubborn")
     real_wait, calls = subprocess.Popen.wait, []
 
     def interrupted_once(self, timeout=None):
@@ -26,18 +36,6 @@ def test_an_interrupted_stop_still_ends_the_child(tmp_path, monkeypatch):
     with pytest.raises(KeyboardInterrupt):
         group.stop_all()
     assert child.poll() is not None and group.children == {}
-
-
-STUBBORN = ("import signal, time\nsignal.signal(signal.SIGTERM, signal.SIG_IGN)\n"
-            "print('ready', flush=True)\ntime.sleep(60)\n")
-
-
-def start_ready(group: ProcessGroup, tmp_path, name: str) -> subprocess.Popen:
-    (tmp_path / f"{name}.py").write_text(STUBBORN)
-    child = group.start(name, name, [], cwd=tmp_path)
-    while "ready" not in (tmp_path / "logs" / f"{name}.log").read_text():
-        assert child.poll() is None
-    return child
 
 
 def test_an_interrupted_stop_kills_every_child_left(tmp_path, monkeypatch):

@@ -272,3 +272,14 @@ def test_a_message_read_before_its_schema_record_gets_the_schemas_name(tmp_path)
         writer.add_message(channel, 2, encode(TipPose(x_mm=0.0, y_mm=0.0, z_mm=-93.0)), 2)
         writer.finish()
     assert [m.schema for m in read_recording(path).messages] == ["TipPose", "TipPose"]
+
+
+def test_a_finished_file_with_an_undecodable_payload_is_not_complete(tmp_path):
+    path = tmp_path / "foreign.mcap"
+    writer = RecordingWriter(path)  # another writer: it does not validate what it writes
+    writer.write(TIP.key(), encode(TipPose(x_mm=0.0, y_mm=0.0, z_mm=-93.0)), 1)
+    writer.write(TIP.key(), b'{"x_mm": "far"}', 2)
+    writer.close()
+    summary = summarize(read_recording(path))
+    assert summary["finished"] and summary["damaged"] == [] and summary["undecodable"] == {TIP.key(): 1}
+    assert not summary["complete"]

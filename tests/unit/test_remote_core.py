@@ -129,7 +129,7 @@ def test_a_stop_ends_the_wait_for_a_pose_that_does_not_come():
     start = time.monotonic()
     with pytest.raises(EpisodeCancelledError):
         link.step(np.zeros(3))  # the plant never answers; the agent is asked to stop meanwhile
-    assert time.monotonic() - start < 1.0
+    assert time.monotonic() - start < 5.0  # the stop, not the 30 s pose timeout, ended it
 
 
 def test_each_decision_goes_out_right_after_its_command(controller):

@@ -151,3 +151,17 @@ def test_another_backend_shares_the_data_model(controller):
     other = controller.with_backend("clarabel")
     assert other.solver.name == "clarabel" and other.model is controller.model
     assert controller.solver.name == "fast"
+
+
+def test_an_active_output_bound_holds_in_the_plan(small_dataset, small_config, params):
+    """Eq. (7)'s output bounds bind: no other test makes one active."""
+    cfg = small_config.model_copy(update={"y_max_mm": (100.0, 100.0, -88.0)})  # the circle sits at z = -83.7
+    ctrl = build_controller(small_dataset, cfg, "fast")
+    u_ini, y_ini, ref = np.zeros((4, 3)), np.tile([0.0, 0.0, -93.0], (4, 1)), circle(params)[:8]
+    fast = ctrl.solver.solve(u_ini, y_ini, ref, want_g=True)
+    slow = ClarabelSolver(ctrl.problem, tol=1e-12).solve(u_ini, y_ini, ref, want_g=True)
+    inst = ctrl.problem.instance(u_ini, y_ini, ref)
+    assert fast.active_bounds > 0 and np.max(fast.y_mm[:, 2]) <= -88.0 + 1e-6
+    assert ctrl.problem.feasibility(fast.g, inst) <= 1e-8
+    best = ctrl.problem.cost(slow.g, inst)
+    assert abs(ctrl.problem.cost(fast.g, inst) - best) <= 1e-6 * best

@@ -49,3 +49,12 @@ def test_shorter_reuse_limit():
 def test_negative_reuse_limit_is_refused():
     with pytest.raises(InputError, match="max_reuse"):
         Supervisor(-1)
+
+
+def test_a_reuse_limit_beyond_the_plan_still_never_runs_the_buffer_dry():
+    buffer, supervisor = PlanBuffer(), Supervisor(max_reuse=100)
+    buffer.load(np.zeros((25, 3)))
+    for _ in range(24):
+        assert not supervisor.decide(False, buffer).solve
+        buffer.pop()
+    assert supervisor.decide(False, buffer).reason is Reason.HORIZON
