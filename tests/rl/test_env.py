@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import warnings
 
 import gymnasium as gym
 import numpy as np
@@ -40,8 +41,10 @@ def rollout(env: SoftArmTriggerEnv, act, **reset) -> tuple[list[float], list[dic
                                     {"normalisation": {"enabled": True}}])
 def test_env_passes_gymnasium_and_sb3_checkers(controller, config) -> None:
     env = SoftArmTriggerEnv(config, controller=controller)
-    gym_check_env(env, skip_render_check=True)
-    sb3_check_env(env, warn=True)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # a checker's warning is a failure
+        gym_check_env(env, skip_render_check=True)
+        sb3_check_env(env, warn=True)
 
 
 def test_registered_id_builds_the_env(controller) -> None:

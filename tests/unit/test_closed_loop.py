@@ -100,9 +100,9 @@ def test_closed_loop_is_the_same_with_either_backend(small_dataset, small_config
     a, b = _run(fast, PeriodicPolicy(), ref), _run(other, PeriodicPolicy(), ref)
     commands_a, commands_b = np.array(a.commands), np.array(b.commands)
     # Plans can differ by a fraction of a step in flat directions of the cost; rounding then
-    # differs by at most one step, and the closed loops stay close.
-    assert np.abs(commands_a - commands_b).max() <= 3
-    assert abs(a.metrics()["rmse_full_mm"] - b.metrics()["rmse_full_mm"]) < 0.05
+    # differs by at most one step, and the closed loops stay close (here they are equal).
+    assert np.abs(commands_a - commands_b).max() <= 1
+    assert abs(a.metrics()["rmse_full_mm"] - b.metrics()["rmse_full_mm"]) < 0.005
 
 
 def test_rmse_windows():

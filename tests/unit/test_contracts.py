@@ -53,7 +53,7 @@ def test_keys_without_a_pubsub_model_are_unknown(key):
 def test_key_helpers():
     assert split_key("softarm/arm3/mocap/tip") == ("arm3", "mocap/tip")
     assert alive_key("solver") == "softarm/arm0/alive/solver"
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match="unknown service 'toaster'"):
         alive_key("toaster")
     assert key_matches(ALL_KEYS, "softarm/arm0/mocap/tip")
     assert key_matches("softarm/*/mocap/**", "softarm/arm1/mocap/tip")
@@ -165,5 +165,5 @@ def test_io_threads_hand_zenohs_runtimes_but_sending_to_one_pool():
 
 
 def test_arm_id_must_be_one_key_chunk():
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match="arm id 'arm/0' must be letters"):
         BusConfig(arm_id="arm/0")

@@ -44,7 +44,7 @@ def test_rank_choices(dataset):
     with pytest.raises(InputError, match="exceeds the numerical rank 270") as info:
         build_model(dataset.u_steps, dataset.y_mm, DeePCConfig(rank=600))
     assert info.value.field == "rank"
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match="rank"):
         DeePCConfig(rank=0)
 
 
