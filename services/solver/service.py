@@ -52,8 +52,10 @@ def run(settings: SolverSettings, stop: threading.Event) -> int:
     if settings.dataset is not None and "data_seed" in settings.model_fields_set:
         log.warning("data_seed %d ignored: %s was collected with its own noise seed", settings.data_seed,
                     settings.dataset)
-    controller = build_controller(load_dataset(settings.dataset, settings.data_seed),
-                                  DeePCConfig(rank=settings.rank), settings.backend)
+    dataset = load_dataset(settings.dataset, settings.data_seed)
+    if stop.is_set():  # stopped while collecting: the model would take seconds more
+        return 0
+    controller = build_controller(dataset, DeePCConfig(rank=settings.rank), settings.backend)
     solver = controller.solver
 
     def handle(request: Request[SolveRequest, SolveReply]) -> None:
