@@ -71,7 +71,8 @@ def cmd_bench_loop(args: argparse.Namespace) -> int:
     from services.cli.bench_loop import bench_loop
 
     with cpu_latency_request(args.cpu_latency_us):
-        record = bench_loop(args.steps, args.policy, args.backend, mode=args.mode, repeats=args.repeats)
+        record = bench_loop(args.steps, args.policy, args.backend, mode=args.mode, repeats=args.repeats,
+                            router_io_threads=args.router_io_threads)
     _report(record | {"cpu_latency_us": args.cpu_latency_us}, args)
     return 0
 
@@ -138,6 +139,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--backend", choices=("fast", "clarabel"), default="fast", help="solver backend (default fast)")
     p.add_argument("--mode", choices=("client", "peer"), default="client",
                    help="client: everything through the router (default); peer: direct links after discovery")
+    p.add_argument("--router-io-threads", type=int, choices=(0, 1), default=0,
+                   help="the embedded router's Zenoh workers: 0, Zenoh's pools, as the router service and `up` "
+                        "(default); 1: one worker, about 0.1 ms faster, but a slow subscriber can lose messages")
     p.add_argument("--cpu-latency-us", type=int, default=None, metavar="US", help=CPU_LATENCY_HELP)
     p.add_argument("--json", action="store_true", help="print one JSON object on the last line")
     p.set_defaults(func=cmd_bench_loop)

@@ -2,8 +2,9 @@
 
 An embedded router on loopback; the solver and the agent run as their own processes; this process
 stands in for plant and mocap (it declares their liveliness tokens, answers ``plant/reset`` and
-steps the twin on each command). As the router and plant services do by default, its embedded
-router has one Zenoh worker, and it settles its heap before the run. The timed span starts when a
+steps the twin on each command). Its embedded router keeps Zenoh's own thread pools, as the
+router service and ``etdeepc up`` do (``router_io_threads=1`` measures a single worker), and it
+settles its heap before the run. The timed span starts when a
 tip pose is published and ends when the command it causes arrives, so it holds the agent's policy,
 supervisor, the solver query (two router round trips) and the command; the twin's step is outside
 it. The stand-in also takes the agent's decision messages (a recorder would), which tell the steps
@@ -91,7 +92,8 @@ class TwinStandIn:
         return np.array([flags[t] for t in range(steps)])
 
 
-def run_once(steps: int, policy: str, backend: str, mode: str) -> tuple[np.ndarray, np.ndarray, EpisodeSummary]:
+def run_once(steps: int, policy: str, backend: str, mode: str,
+             router_io_threads: int = 0) -> tuple[np.ndarray, np.ndarray, EpisodeSummary]:
     """One episode of ``steps`` through fresh agent and solver processes.
 
     Returns the per-step latency (steps,) s, whether each step solved (steps,) bool, and the summary.
@@ -100,7 +102,8 @@ def run_once(steps: int, policy: str, backend: str, mode: str) -> tuple[np.ndarr
     direct links once the router has introduced them.
     """
     endpoint = free_endpoint()
-    with tempfile.TemporaryDirectory(prefix="etdeepc-bench-") as tmp, open_router([endpoint], io_threads=1) as router, \
+    with tempfile.TemporaryDirectory(prefix="etdeepc-bench-") as tmp, \
+            open_router([endpoint], io_threads=router_io_threads) as router, \
             ProcessGroup(Path(tmp), stop_order=["agent", "solver"]) as group:
         links = ["--mode", "peer", "--listen", "tcp/127.0.0.1:0"] if mode == "peer" else ["--mode", "client"]
         bus_args = ["--connect", endpoint, "--log-level", "WARNING", *links]
@@ -142,7 +145,7 @@ def run_once(steps: int, policy: str, backend: str, mode: str) -> tuple[np.ndarr
 
 
 def bench_loop(steps: int = 1000, policy: str = "periodic", backend: str = "fast", warmup: int = 20,
-               mode: str = "client", repeats: int = 1) -> dict:
+               mode: str = "client", repeats: int = 1, router_io_threads: int = 0) -> dict:
     """``repeats`` episodes of ``steps`` (see :func:`run_once`); latency percentiles in ms.
 
     The first ``warmup`` steps of each run are dropped; ``p50_ms`` and ``p99_ms`` are over the
@@ -157,7 +160,7 @@ def bench_loop(steps: int = 1000, policy: str = "periodic", backend: str = "fast
         raise InputError("steps", f"must exceed the {warmup} warm-up steps, got {steps}")
     timed, kinds, summaries, runs = [], [], [], []
     for i in range(repeats):
-        latency_s, solved, summary = run_once(steps, policy, backend, mode)
+        latency_s, solved, summary = run_once(steps, policy, backend, mode, router_io_threads)
         ms = latency_s[warmup:] * 1e3
         timed.append(ms)
         kinds.append(solved[warmup:])
@@ -175,7 +178,8 @@ def bench_loop(steps: int = 1000, policy: str = "periodic", backend: str = "fast
             "solve_round_trip_mean_ms": 1e3 * sum(s.decision_time_s for s in summaries) / max(solves, 1),
             "solve_failures": sum(s.solve_failures for s in summaries),
             "links": "tcp loopback, " + ("client sessions through one router" if mode == "client"
-                                         else "peers introduced by one router")}
+                                         else "peers introduced by one router"),
+            "router_io_threads": router_io_threads}
 
 
 def _percentiles(ms: np.ndarray) -> dict[str, float | None]:

@@ -12,20 +12,29 @@ import threading
 from pydantic import Field
 from pydantic_settings import SettingsConfigDict
 
-from services.shell import POLL_S, SingleWorkerSettings, declare_ready
+from services.shell import POLL_S, ServiceSettings, declare_ready
 from shared.bus import Bus
+from shared.bus_config import IO_THREADS_HELP, MAX_IO_THREADS
 
 log = logging.getLogger(__name__)
 
 
-class RouterSettings(SingleWorkerSettings):
-    """Settings of the router (env prefix ETDEEPC_ROUTER_); ``connect`` meshes it with other routers."""
+class RouterSettings(ServiceSettings):
+    """Settings of the router (env prefix ETDEEPC_ROUTER_); ``connect`` meshes it with other routers.
+
+    Zenoh's own thread pools by default: on a single worker, the links a router accepts run their
+    receive and send work on that worker, which then blocks on a full send queue only it can drain
+    (a publisher faster than a subscriber for a few seconds), and Zenoh closes the link after 5 s.
+    """
 
     model_config = SettingsConfigDict(env_prefix="ETDEEPC_ROUTER_", cli_prog_name="python -m services.router")
 
     mode: str = Field("router", pattern="^router$", description="always router")
     connect: list[str] = Field([], description="other routers to mesh with")
     listen: list[str] = Field(["tcp/0.0.0.0:7447"], description="endpoints to listen on")
+    io_threads: int = Field(0, ge=0, le=MAX_IO_THREADS,
+                            description=IO_THREADS_HELP + " (1 saves about 0.1 ms a loop step, but a subscriber "
+                            "slower than its publishers for 5 s then loses messages)")
 
 
 def run(settings: RouterSettings, stop: threading.Event) -> int:

@@ -249,13 +249,13 @@ def test_io_threads_size_zenohs_pools_for_the_process_only(endpoint: str) -> Non
 
 
 def test_the_router_service_forwards_a_burst_without_closing_a_link(tmp_path, monkeypatch) -> None:
-    """Thousands of express messages through ``services.router`` at its default ``--io-threads 1``
+    """Thousands of express messages through ``services.router`` on one worker (``--io-threads 1``)
     all arrive. (Were Zenoh's transmit work on that one worker too, the router would block pushing
     into a full send queue that only the blocked worker could drain, and close the link after 5 s.)"""
     endpoint, count = free_endpoint(), 5000
     monkeypatch.delenv("ZENOH_RUNTIME", raising=False)  # the router must size its own pools
     with ProcessGroup(tmp_path) as group:
-        group.start("router", "services.router", ["--listen", endpoint, "--log-level", "WARNING"])
+        group.start("router", "services.router", ["--listen", endpoint, "--log-level", "WARNING", "--io-threads", "1"])
         config = BusConfig(connect=[endpoint], connect_timeout_s=30)
         with Bus(config, "mocap") as sender, Bus(config, "agent") as receiver:
             poses, received = receiver.fifo(TIP), []
@@ -267,6 +267,36 @@ def test_the_router_service_forwards_a_burst_without_closing_a_link(tmp_path, mo
                 received.append(pose.step)
         group.check()
         assert received == list(range(count)), f"{len(received)} of {count} arrived:\n{group.log_tail('router')}"
+
+
+def test_the_router_service_holds_a_publisher_back_for_a_slow_subscriber_and_loses_nothing(tmp_path, monkeypatch):
+    """A publisher faster than a subscriber for seconds (a replay at full speed into a recorder):
+    the router's send queue to the subscriber fills, the publisher waits, and everything arrives.
+    (With the router's link tasks on a single worker, that worker blocked on the full queue it
+    alone could drain; after 5 s Zenoh closed the link and about half the messages were lost.)"""
+    endpoint, count = free_endpoint(), 3000
+    monkeypatch.delenv("ZENOH_RUNTIME", raising=False)
+    arrived, done = [], threading.Event()
+
+    def slow(sample) -> None:  # about 1000 messages/s: the recorder's pace under load, scaled down
+        time.sleep(0.001)
+        arrived.append(sample.payload.to_bytes()[:8])
+        if len(arrived) == count:
+            done.set()
+
+    with ProcessGroup(tmp_path) as group:
+        group.start("router", "services.router", ["--listen", endpoint, "--log-level", "WARNING"])
+        config = BusConfig(connect=[endpoint], connect_timeout_s=30)
+        with Bus(config, "replay") as sender, Bus(config, "recorder") as receiver:
+            subscriber = receiver.session.declare_subscriber("softarm/arm0/test/flood", slow)
+            publisher = sender.raw_publisher("softarm/arm0/test/flood")
+            assert publisher.wait_for_subscribers(10)
+            for i in range(count):  # 2.5 kB each: below the shared-memory size, so every one crosses the router
+                publisher.put(f"{i:08d}".encode() + bytes(2500), "application/octet-stream")
+            assert done.wait(30), f"{len(arrived)} of {count} arrived:\n{group.log_tail('router')}"
+            subscriber.undeclare()
+        group.check()
+    assert arrived == [f"{i:08d}".encode() for i in range(count)]
 
 
 @pytest.mark.parametrize("service", ["plant", "agent", "mocap"])
