@@ -26,6 +26,7 @@ from pydantic_settings import BaseSettings, CliApp, SettingsConfigDict, Settings
 from services.cpu_latency import CPU_LATENCY_HELP, cpu_latency_request
 from shared.bus import Bus, Request, Server
 from shared.bus_config import IO_THREADS_HELP, MAX_IO_THREADS, BusConfig
+from shared.bus_session import zenoh_logs
 from shared.errors import EtdeepcError, InputError, SolverError
 from shared.validate import first_problem
 
@@ -119,6 +120,7 @@ def main(cls: type[S], run: Callable[[S, threading.Event], int], argv: list[str]
     stop = threading.Event()
     install_stop_signals(stop)
     faulthandler.register(signal.SIGUSR1, all_threads=True)  # `kill -USR1 <pid>`: every thread's stack to stderr
+    zenoh_logs()
     try:
         with cpu_latency_request(settings.cpu_latency_us):
             status = run(settings, stop)

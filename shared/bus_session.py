@@ -60,6 +60,13 @@ def _where(config: BusConfig) -> str:
     return f"{'listening on' if option == 'listen' else 'connecting to'} {endpoints}"
 
 
+def zenoh_logs(default_level: str = "error") -> None:
+    """Have Zenoh write its own log lines (to stdout) at ``default_level`` and above, or as
+    ``RUST_LOG`` says: a closed link or a lost router is logged where it happens. Once per process,
+    before its first session; only for a process whose stdout is a log (a service, not a command)."""
+    zenoh.init_log_from_env_or(default_level)
+
+
 _runtime_started = False  # Zenoh reads ZENOH_RUNTIME once, when the first session of the process starts
 
 
