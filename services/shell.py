@@ -51,7 +51,7 @@ class ServiceSettings(BaseSettings, BusConfig):
 
 class SingleWorkerSettings(ServiceSettings):
     """Settings of a service alone in its process whose threads never hold the GIL for long
-    (router, plant, mocap, solver, agent): one Zenoh worker by default, the fewest hand-offs."""
+    (plant, mocap, solver, agent): one Zenoh worker by default, the fewest hand-offs."""
 
     io_threads: int = Field(1, ge=0, le=MAX_IO_THREADS, description=IO_THREADS_HELP)
 

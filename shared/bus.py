@@ -192,19 +192,8 @@ class Bus:
 
         Returns False (and stops waiting within 0.1 s) when ``stop`` is set first, else True.
         """
-        wanted, present = set(services), set()
-        cond = threading.Condition()
-
-        def on_token(sample: zenoh.Sample) -> None:
-            name = service_of_alive_key(str(sample.key_expr))
-            with cond:
-                if sample.kind == zenoh.SampleKind.PUT:
-                    present.add(name)
-                else:
-                    present.discard(name)
-                cond.notify_all()
-
-        sub = self.session.liveliness().declare_subscriber(alive_pattern(self.arm_id), on_token, history=True)
+        wanted, present, cond = set(services), set(), threading.Condition()
+        sub = self._watch_tokens(present, cond)
         try:
             deadline = time.monotonic() + timeout_s
             with cond:
@@ -230,23 +219,28 @@ class Bus:
         present, in about one of ten tries (Zenoh 1.10); the subscriber's history missed none.
         """
         present: set[str] = set()
-        lock = threading.Lock()
-
-        def on_token(sample: zenoh.Sample) -> None:
-            name = service_of_alive_key(str(sample.key_expr))
-            with lock:
-                if sample.kind == zenoh.SampleKind.PUT:
-                    present.add(name)
-                else:
-                    present.discard(name)
-
-        sub = self.session.liveliness().declare_subscriber(alive_pattern(self.arm_id), on_token, history=True)
+        cond = threading.Condition()
+        sub = self._watch_tokens(present, cond)
         try:
             time.sleep(settle_s)
         finally:
             sub.undeclare()
-        with lock:
+        with cond:
             return set(present)
+
+    def _watch_tokens(self, present: set[str], cond: threading.Condition) -> zenoh.Subscriber:
+        """A liveliness subscriber (with history) keeping ``present`` the set of services whose tokens
+        are alive on this arm, under ``cond``, which it notifies on every change."""
+        def on_token(sample: zenoh.Sample) -> None:
+            name = service_of_alive_key(str(sample.key_expr))
+            with cond:
+                if sample.kind == zenoh.SampleKind.PUT:
+                    present.add(name)
+                else:
+                    present.discard(name)
+                cond.notify_all()
+
+        return self.session.liveliness().declare_subscriber(alive_pattern(self.arm_id), on_token, history=True)
 
     def report(self, error: Exception, key: str, kind: ReportKind) -> None:
         """Log a rejected input and publish it on ``<service>/error``; never raises."""
