@@ -5,6 +5,7 @@ distributed loop is the in-process loop with the plant call replaced:
 
 * :class:`LockstepLink`: each command is answered by the tip pose of that very step (the plant
   applies it, the mocap measures it). Deterministic: a run reproduces the in-process run exactly.
+  A command left unanswered for :data:`RESEND_S` is sent again.
 * :class:`WallClockLink`: commands go out on the control clock (``rate_hz``, 4 Hz in the paper);
   each step reads the newest pose a fixed ``settle_s`` after its command, as the hardware host does.
 """
@@ -24,6 +25,10 @@ from shared.messages import ArmCommand, ArmState, ResetRequest, TipPose
 from shared.wire import measurement, vec3
 
 STOP_POLL_S = 0.1  # how often a link waiting for a pose looks at its stop flag
+# Lockstep: a command whose pose has not come within this long is sent again (a router restarted
+# meanwhile loses what it was carrying). The plant answers a repeat of its last command with the
+# state it answered before, without stepping the twin, so a repeat changes no result.
+RESEND_S = 1.0
 PoseWait = Callable[[Callable[[TipPose], bool] | None, float], TipPose | None]
 
 
@@ -72,21 +77,28 @@ class LockstepLink:
     def step(self, steps: np.ndarray) -> TipMeasurement:
         """Send u_t and wait for the pose that answers it (:class:`EpisodeCancelledError` once ``stop`` is set)."""
         _check(self.stop, self.episode, self.t)
-        self.ports.send(ArmCommand(episode=self.episode, step=self.t, motor_steps=vec3(steps)))
-        pose = self._pose(self.t)
+        command = ArmCommand(episode=self.episode, step=self.t, motor_steps=vec3(steps))
+        self.ports.send(command)
+        pose = self._pose(self.t, command)
         self.t += 1
         return pose
 
-    def _pose(self, step: int) -> TipMeasurement:
-        """The pose of ``step``; a stop request ends the wait within ``STOP_POLL_S``."""
-        deadline = time.monotonic() + self.pose_timeout_s
+    def _pose(self, step: int, command: ArmCommand | None = None) -> TipMeasurement:
+        """The pose of ``step``, sending ``command`` again every :data:`RESEND_S` without it; a stop
+        request ends the wait within ``STOP_POLL_S``."""
+        now = time.monotonic()
+        deadline, resend_at = now + self.pose_timeout_s, now + RESEND_S
         while True:
             left = deadline - time.monotonic()
             pose = self.ports.wait_pose(lambda p: p.episode == self.episode and p.step == step,
-                                        max(0.0, left if self.stop is None else min(left, STOP_POLL_S)))
+                                        max(0.0, min(left, RESEND_S) if self.stop is None
+                                            else min(left, STOP_POLL_S)))
             if pose is not None:
                 return measurement(pose)
             _check(self.stop, self.episode, step)
+            if command is not None and time.monotonic() >= resend_at:
+                self.ports.send(command)
+                resend_at = time.monotonic() + RESEND_S
             if time.monotonic() >= deadline:
                 raise PlantTimeoutError(
                     f"no tip pose for episode {self.episode} step {step} within {self.pose_timeout_s:g} s")

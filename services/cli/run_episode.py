@@ -6,7 +6,9 @@ agent sees them (in a container: under ``/data/runs``), so the agent checks them
 
 Exit status: 0 with the summary; 2 when the agent refuses the request (the field it blames named)
 or the episode fails, or there is no router; 3 when nothing answers in time (no agent alive within
---wait-s, no summary within --timeout-s).
+--wait-s, no summary within --timeout-s). A query lost on the way (a router restarted during the
+episode) is not the end: the summary the agent publishes on ``agent/episode`` is awaited instead,
+until no agent has been alive for --wait-s.
 """
 
 from __future__ import annotations
@@ -26,10 +28,11 @@ from services.cli.remote import (
     timed_out,
     wait_for_service,
 )
+from shared.bus import Bus, Subscription
 from shared.codec import RemoteError
 from shared.errors import EtdeepcError
 from shared.messages import EpisodeRequest, EpisodeSummary
-from shared.topics import RUN
+from shared.topics import EPISODE, RUN
 
 log = logging.getLogger(__name__)
 _FIELDS = ("policy", "reference", "steps", "seed", "rho")  # the options that become EpisodeRequest's fields
@@ -48,25 +51,51 @@ def describe(summary: EpisodeSummary) -> str:
             f"{summary.seed}, rho {summary.rho:g}): {key_values(values, _SHOWN)}")
 
 
+def summary_after_a_lost_query(bus: Bus, summaries: Subscription[EpisodeSummary], left_s: float,
+                               absent_s: float) -> EpisodeSummary | None:
+    """The next summary on ``agent/episode`` within ``left_s`` s; None sooner once no agent has been
+    alive for ``absent_s`` s (a restarted router is back, with the agent's token, in seconds)."""
+    deadline, absent_since = time.monotonic() + left_s, None
+    while (left := deadline - time.monotonic()) > 0:
+        if (summary := summaries.recv(min(left, 1.0))) is not None:
+            return summary
+        if "agent" in bus.alive():
+            absent_since = None
+        elif absent_since is None:
+            absent_since = time.monotonic()
+        elif time.monotonic() - absent_since >= absent_s:
+            return None
+    return None
+
+
 def cmd_run(args: argparse.Namespace) -> int:
     """Run one episode on the running agent and print its metrics."""
     request = episode_request(args)  # bad input is named before any session is opened
     with open_session(args, args.wait_s) as bus:
         client = bus.client(RUN, args.timeout_s)
+        summaries = bus.fifo(EPISODE)  # the agent publishes every summary there too
         try:
             wait_for_service(bus, client, "agent", args.wait_s, args.require)
         except TimeoutError as exc:
             return timed_out(args.command, exc)
+        while summaries.recv(0) is not None:  # earlier episodes' (the agent runs one at a time)
+            pass
         started = time.monotonic()
         try:
             summary = call(client, request)
         except TimeoutError as exc:
-            if (waited_s := time.monotonic() - started) < args.timeout_s:  # the query ended before its deadline
-                return timed_out(args.command, TimeoutError(f"{exc} after {waited_s:.1f} s, before --timeout-s: "
-                                                            "the agent or the router went away"))
-            # the agent may still be running it: its summary goes out on agent/episode
-            return timed_out(args.command, TimeoutError(f"{exc} (an episode longer than --timeout-s goes on; "
-                                                        "its summary goes out on agent/episode)"))
+            waited_s = time.monotonic() - started
+            if waited_s >= args.timeout_s:  # the agent may still be running it
+                return timed_out(args.command, TimeoutError(f"{exc} (an episode longer than --timeout-s goes on; "
+                                                            "its summary goes out on agent/episode)"))
+            # The query ended before its deadline. A router that restarted loses the query, not the
+            # episode: the agent's summary of it may still come.
+            log.warning("%s after %.1f s; waiting for the episode's summary on agent/episode", exc, waited_s)
+            summary = summary_after_a_lost_query(bus, summaries, args.timeout_s - waited_s, args.wait_s)
+            if summary is None:
+                return timed_out(args.command, TimeoutError(
+                    f"{exc} after {waited_s:.1f} s, before --timeout-s: the agent or the router went away (no "
+                    f"summary followed, and no agent was alive for --wait-s {args.wait_s:g} s)"))
         except KeyboardInterrupt:
             log.warning("the episode goes on in the agent; its summary goes out on agent/episode")
             raise
@@ -93,7 +122,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     group.add_argument("--rho", type=float, default=None, help="trigger penalty of the reported return (>= 0)")
     add_bus_options(p)
     p.add_argument("--wait-s", type=positive_float, default=10.0,
-                   help="how long to wait for the router and the agent's liveliness token, s (default 10)")
+                   help="how long to wait for the router and the agent's liveliness token, s (default 10); "
+                        "after a lost query, how long the agent may be absent")
     p.add_argument("--require", type=service_list, default=["plant", "mocap", "solver"],
                    help="services that must be alive too, comma-separated (default plant,mocap,solver; '' for "
                         "none): an agent without a solver would run the whole episode on held commands")

@@ -73,6 +73,7 @@ class TwinPlant:
         self.episode: int | None = None  # of the last reset; None until the first
         self.applied = np.zeros(3)
         self.last_step = -1
+        self.last_answer: ArmState | None = None  # the state that answered the last command applied
         self.now = now  # the time source, s
         self.published_at: float | None = None  # time of the last state; None before any
         self.held = False  # the last state was a held sample, not an answer or a reset
@@ -84,6 +85,7 @@ class TwinPlant:
         with self.lock:
             start = self.arm.reset(request.message.seed)
             self.episode, self.applied, self.last_step = request.message.episode, np.zeros(3), -1
+            self.last_answer = None
             state = self._state(-1, start)
             self._warned = False
             self._publish(state, held=False)
@@ -91,7 +93,9 @@ class TwinPlant:
 
     def apply(self, command: ArmCommand, bus: Bus) -> bool:
         """Apply ``command`` and publish the measurement that answers it; False when it is ignored:
-        out of the actuator range (reported), of another episode, or not after the last step applied."""
+        out of the actuator range (reported), of another episode, or not after the last step applied.
+        In lockstep a repeat of the last command applied (a link that lost its answer sends it again)
+        gets that answer again, and the twin does not step."""
         try:
             steps = check_steps(np.asarray(command.motor_steps), self.arm.params.actuator, "motor_steps")
         except InputError as exc:
@@ -100,11 +104,16 @@ class TwinPlant:
         with self.lock:
             if self.episode is None:
                 self.episode = command.episode
+            if (self.clock == "lockstep" and self.last_answer is not None and command.episode == self.episode
+                    and command.step == self.last_step and np.array_equal(steps, self.applied)):
+                self._publish(self.last_answer, held=False)  # a link sent it again: its answer was lost
+                return False
             if command.episode != self.episode or command.step <= self.last_step:
                 self._ignore(command)
                 return False
             self.applied, self.last_step = steps, command.step
-            self._publish(self._state(command.step, self.arm.step(steps)), held=False)
+            self.last_answer = self._state(command.step, self.arm.step(steps))
+            self._publish(self.last_answer, held=False)
         return True
 
     def hold_due(self, period_s: float) -> float | None:

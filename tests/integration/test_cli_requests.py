@@ -85,7 +85,7 @@ def test_run_names_an_agent_that_went_away_mid_episode(bus_config, endpoint, cap
     agent.serve(RUN)  # takes the request and never answers
     agent.declare_alive()
     threading.Timer(1.0, agent.close).start()
-    assert main(["run", "--connect", endpoint, "--require", "", "--timeout-s", "60"]) == 3
+    assert main(["run", "--connect", endpoint, "--require", "", "--timeout-s", "60", "--wait-s", "2"]) == 3
     _one_error_line(capsys.readouterr().err, "agent/run: no queryable answered after ",
                     "before --timeout-s: the agent or the router went away")
 

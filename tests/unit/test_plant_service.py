@@ -73,3 +73,23 @@ def test_a_held_sample_waits_half_a_period_more_after_an_answer() -> None:
     now[0] = 0.625
     plant.hold(0.25)
     assert [s.step for s in out.sent] == [-1, 0, 0, 0]
+
+
+def test_a_repeated_last_command_gets_its_answer_again_without_moving_the_arm() -> None:
+    """A link that lost the answer (a router restarted meanwhile) sends the command again: the same
+    state comes back, and the run continues as if nothing had happened."""
+    once, twice = Outbox(), Outbox()
+    plain, repeated = TwinPlant(PlantSettings(), once), TwinPlant(PlantSettings(), twice)
+    for plant in (plain, repeated):
+        plant.reset(Reset(episode=2, seed=5))
+        assert plant.apply(command(2, 0), bus=None)
+    assert not repeated.apply(command(2, 0), bus=None)  # the repeat is answered, not applied
+    for plant in (plain, repeated):
+        assert plant.apply(command(2, 1, steps=300.0), bus=None)
+    assert twice.sent[2] == twice.sent[1]  # the answer of step 0, again
+
+    def content(states: list[ArmState]) -> list[dict]:
+        return [s.model_dump(exclude={"stamp_ns"}) for s in states]
+
+    assert content(twice.sent[:2] + twice.sent[3:]) == content(once.sent)  # noise and twin as without it
+    assert repeated.ignored == 0

@@ -315,3 +315,27 @@ def test_a_policy_set_while_an_offer_is_checked_wins(tmp_path):
     offer = policy.offer(str(file))
     assert not offer.accepted and "superseded" in offer.reason
     assert policy.next_name == "threshold:1" and policy.propose(np.zeros(6)) is False
+
+
+def test_lockstep_link_sends_a_command_again_when_its_answer_is_lost(monkeypatch):
+    from shared import remote_plant
+
+    monkeypatch.setattr(remote_plant, "RESEND_S", 0.05)
+
+    class LossyWire(Wire):
+        """Loses the first send of step 1, as a router restarting under it would."""
+
+        def send(self, command: ArmCommand) -> None:
+            if command.step == 1 and not any(c.step == 1 for c in self.sent):
+                self.sent.append(command)
+                return
+            super().send(command)
+
+    wire = LossyWire()
+    link = LockstepLink(wire.ports(), episode=5, pose_timeout_s=5.0)
+    link.reset(0)
+    link.step(np.array([1.0, 2.0, 3.0]))
+    start = time.monotonic()
+    assert link.step(np.array([4.0, 5.0, 6.0])).tip_mm[0] == 1.0
+    assert time.monotonic() - start < 2.0  # not the 5 s pose timeout
+    assert [c.step for c in wire.sent] == [0, 1, 1]
