@@ -91,8 +91,7 @@ class LockstepLink:
         while True:
             left = deadline - time.monotonic()
             pose = self.ports.wait_pose(lambda p: p.episode == self.episode and p.step == step,
-                                        max(0.0, min(left, RESEND_S) if self.stop is None
-                                            else min(left, STOP_POLL_S)))
+                                        max(0.0, min(left, RESEND_S if self.stop is None else STOP_POLL_S)))
             if pose is not None:
                 return measurement(pose)
             _check(self.stop, self.episode, step)
