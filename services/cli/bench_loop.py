@@ -9,6 +9,10 @@ tip pose is published and ends when the command it causes arrives, so it holds t
 supervisor, the solver query (two router round trips) and the command; the twin's step is outside
 it. The stand-in also takes the agent's decision messages (a recorder would), which tell the steps
 that solved from those that did not.
+
+Before each episode the same router carries the run's transport floor (:mod:`services.cli.bench_floor`):
+a periodic step's messages between relays that do no work. The loop's latency less the floor is what the
+loop's own work costs at that moment.
 """
 
 from __future__ import annotations
@@ -23,6 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
+from services.cli.bench_floor import measure_floor
 from services.cli.processes import ProcessGroup
 from services.cli.up import free_endpoint, wait_ready
 from services.shell import serve_in_thread, settle_heap
@@ -93,10 +98,11 @@ class TwinStandIn:
 
 
 def run_once(steps: int, policy: str, backend: str, mode: str,
-             router_io_threads: int = 0) -> tuple[np.ndarray, np.ndarray, EpisodeSummary]:
-    """One episode of ``steps`` through fresh agent and solver processes.
+             router_io_threads: int = 0) -> tuple[np.ndarray, np.ndarray, EpisodeSummary, np.ndarray]:
+    """The transport floor over ``steps``, then one episode of ``steps`` through fresh agent and solver processes.
 
-    Returns the per-step latency (steps,) s, whether each step solved (steps,) bool, and the summary.
+    Returns the per-step latency (steps,) s, whether each step solved (steps,) bool, the summary,
+    and the floor's per-step latency (steps,) s.
 
     ``mode="client"`` routes every message through the router; ``"peer"`` lets the sessions open
     direct links once the router has introduced them.
@@ -105,6 +111,9 @@ def run_once(steps: int, policy: str, backend: str, mode: str,
     with tempfile.TemporaryDirectory(prefix="etdeepc-bench-") as tmp, \
             open_router([endpoint], io_threads=router_io_threads) as router, \
             ProcessGroup(Path(tmp), stop_order=["agent", "solver"]) as group:
+        floor_s = measure_floor(endpoint, steps, group.start, group.check)
+        for relay in ("floor-agent", "floor-solver"):
+            group.stop(relay)
         links = ["--mode", "peer", "--listen", "tcp/127.0.0.1:0"] if mode == "peer" else ["--mode", "client"]
         bus_args = ["--connect", endpoint, "--log-level", "WARNING", *links]
         group.start("solver", "services.solver", [*bus_args, "--backend", backend, "--replica", "bench"])
@@ -141,7 +150,7 @@ def run_once(steps: int, policy: str, backend: str, mode: str,
         if "error" in result:
             logs = "".join(f"\n--- {name} log (end) ---\n{group.log_tail(name)}" for name in ("agent", "solver"))
             raise EtdeepcError(f"bench episode failed: {result['error']}{logs}")
-    return np.asarray(twin.latency_s), solved, result["summary"]
+    return np.asarray(twin.latency_s), solved, result["summary"], floor_s
 
 
 def bench_loop(steps: int = 1000, policy: str = "periodic", backend: str = "fast", warmup: int = 20,
@@ -150,7 +159,8 @@ def bench_loop(steps: int = 1000, policy: str = "periodic", backend: str = "fast
 
     The first ``warmup`` steps of each run are dropped; ``p50_ms`` and ``p99_ms`` are over the
     timed steps of all runs together, ``solving_steps`` and ``skipping_steps`` split them by
-    delta_t, and ``runs`` gives each run's own. ``cpus`` is the CPU
+    delta_t, ``transport_floor`` gives the same for the runs' floors, and ``runs`` gives each
+    run's own (``floor_p50_ms``: its floor's median). ``cpus`` is the CPU
     affinity the processes ran with (``taskset`` changes it; the services inherit it).
     """
     if repeats < 1:
@@ -158,20 +168,23 @@ def bench_loop(steps: int = 1000, policy: str = "periodic", backend: str = "fast
     parse_policy(policy)  # a bad policy is named here, not by an agent that never comes up
     if steps <= warmup:
         raise InputError("steps", f"must exceed the {warmup} warm-up steps, got {steps}")
-    timed, kinds, summaries, runs = [], [], [], []
+    timed, kinds, summaries, runs, floors = [], [], [], [], []
     for i in range(repeats):
-        latency_s, solved, summary = run_once(steps, policy, backend, mode, router_io_threads)
-        ms = latency_s[warmup:] * 1e3
+        latency_s, solved, summary, floor_s = run_once(steps, policy, backend, mode, router_io_threads)
+        ms, floor_ms = latency_s[warmup:] * 1e3, floor_s[warmup:] * 1e3
         timed.append(ms)
         kinds.append(solved[warmup:])
         summaries.append(summary)
-        runs.append(_percentiles(ms))
-        log.info("run %d of %d: p50 %.3f ms, p99 %.3f ms", i + 1, repeats, runs[-1]["p50_ms"], runs[-1]["p99_ms"])
-    ms, solved = np.concatenate(timed), np.concatenate(kinds)
+        floors.append(floor_ms)
+        runs.append(_percentiles(ms) | {"floor_p50_ms": float(np.median(floor_ms))})
+        log.info("run %d of %d: p50 %.3f ms, p99 %.3f ms (floor p50 %.3f ms)", i + 1, repeats, runs[-1]["p50_ms"],
+                 runs[-1]["p99_ms"], runs[-1]["floor_p50_ms"])
+    ms, solved, floor_ms = np.concatenate(timed), np.concatenate(kinds), np.concatenate(floors)
     solves = sum(s.solves for s in summaries)
     return {**_percentiles(ms), "steps": int(len(ms)), "mean_ms": float(ms.mean()), "max_ms": float(ms.max()),
             "solving_steps": _percentiles(ms[solved]) | {"steps": int(solved.sum())},
             "skipping_steps": _percentiles(ms[~solved]) | {"steps": int((~solved).sum())},
+            "transport_floor": _percentiles(floor_ms) | {"steps": int(len(floor_ms))},
             "runs": runs, "warmup_steps": warmup,
             "policy": policy, "backend": backend, "trigger_rate": float(np.mean([s.trigger_rate for s in summaries])),
             "cpus": sorted(os.sched_getaffinity(0)),

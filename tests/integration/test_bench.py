@@ -29,6 +29,9 @@ def test_bench_loop_reports_latency_percentiles():
     assert record["cpus"] == sorted(os.sched_getaffinity(0))
     assert record["solving_steps"]["steps"] == 80 and record["solving_steps"]["p50_ms"] == record["p50_ms"]
     assert record["skipping_steps"] == {"p50_ms": None, "p99_ms": None, "steps": 0}
+    floor = record["transport_floor"]
+    assert floor["steps"] == 80 and 0 < floor["p50_ms"] <= floor["p99_ms"]
+    assert all(run["floor_p50_ms"] > 0 for run in runs)
 
 
 def test_bench_loop_splits_solving_and_skipping_steps():

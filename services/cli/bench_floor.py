@@ -1,0 +1,161 @@
+"""The transport floor of `etdeepc bench loop`: a periodic step's messages over the same links, with no work.
+
+Two relay processes stand in for the agent and the solver, with their bus settings (client
+sessions of the bench's router, one Zenoh worker each) and their threads (a Zenoh callback hands
+each sample or query over a :class:`FifoChannel` to the process's main thread). A timed step sends
+what a periodic loop step sends, each payload a real message encoded once beforehand: the bench
+publishes a tip pose; the agent relay takes it, queries the solver relay with a solve request,
+takes the reply, publishes the command and then the decision message; the bench takes the command.
+Nothing is decoded, validated, built or solved, and steps follow each other without a twin step
+in between.
+
+What the loop takes beyond this floor is the loop's own work (decoding, the event-triggered loop,
+the solve, building and encoding messages) and the threads it wakes colder; the floor itself is
+what Zenoh, the thread hand-overs and the host take at that moment. The relays use their own arm
+id, so their tokens and keys never meet the services'.
+
+Run as ``python -m services.cli.bench_floor agent|solver <endpoint>`` (by :func:`measure_floor`).
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+import time
+from collections.abc import Callable
+
+import numpy as np
+import zenoh
+
+from shared.bus import Bus
+from shared.bus_config import BusConfig
+from shared.bus_query import wait_matched, zenoh_encoding
+from shared.channels import FifoChannel
+from shared.codec import encode
+from shared.deepc.config import DeePCConfig
+from shared.errors import EtdeepcError
+from shared.messages import ArmCommand, SolveReply, SolveRequest, TipPose, TriggerDecision
+from shared.topics import COMMAND, DECISION, SOLVE, TIP
+
+FLOOR_ARM = "bench-floor"
+RELAY_IO_THREADS = 1  # the agent's and the solver's default
+WAIT_S = 5.0  # a relay step not answered within this long fails the measurement
+
+
+def _rows(rng: np.random.Generator, n: int, scale: float) -> list[tuple[float, float, float]]:
+    return [tuple(row) for row in (rng.standard_normal((n, 3)) * scale).tolist()]
+
+
+def payloads(seed: int = 0) -> dict[str, bytes]:
+    """One periodic step's messages for the solver's windows (T_ini, N), encoded; full-precision
+    floats, so their sizes are those of the loop's."""
+    rng = np.random.default_rng(seed)
+    t_ini, horizon = DeePCConfig().t_ini, DeePCConfig().horizon
+    tip = _rows(rng, 1, 100.0)[0]
+    return {
+        "tip": encode(TipPose(episode=1, step=7, x_mm=tip[0], y_mm=tip[1], z_mm=tip[2])),
+        "request": encode(SolveRequest(request_id=8, u_ini_steps=_rows(rng, t_ini, 300.0),
+                                       y_ini_mm=_rows(rng, t_ini, 100.0), ref_mm=_rows(rng, horizon, 100.0),
+                                       deadline_s=2.0)),
+        "reply": encode(SolveReply(request_id=8, u_steps=_rows(rng, horizon, 300.0), y_mm=_rows(rng, horizon, 100.0),
+                                   active_bounds=0, backend="fast", iterations=0, solve_time_s=2.5e-5,
+                                   solver_id="floor")),
+        "command": encode(ArmCommand(episode=1, step=8, motor_steps=_rows(rng, 1, 300.0)[0])),
+        "decision": encode(TriggerDecision(
+            episode=1, step=8, policy="periodic", proposed=True, solve=True, reason="policy", solve_time_s=1e-3,
+            buffer_left=24, motor_steps=_rows(rng, 1, 300.0)[0], ref_mm=_rows(rng, 1, 100.0)[0], backend="fast")),
+    }
+
+
+def _bus(endpoint: str, service: str, io_threads: int = RELAY_IO_THREADS) -> Bus:
+    return Bus(BusConfig(mode="client", connect=[endpoint], arm_id=FLOOR_ARM, io_threads=io_threads), service)
+
+
+def _serve(items: FifoChannel, handle: Callable[[object], None], parent_alive: Callable[[], bool]) -> None:
+    """Hand each item to ``handle`` in this (the main) thread until the parent process is gone."""
+    while parent_alive():
+        if (item := items.get(0.2)) is not None:
+            handle(item)
+
+
+def relay(role: str, endpoint: str) -> None:
+    """Run the agent or solver relay until the process that started it has gone (or SIGTERM)."""
+    parent = os.getppid()
+    sent = payloads()
+    with _bus(endpoint, role) as bus:
+        session, items = bus.session, FifoChannel()
+        if role == "solver":
+            key = SOLVE.key(FLOOR_ARM)
+            _queryable = session.declare_queryable(key, items.put)
+
+            def answer(query: zenoh.Query) -> None:
+                with query:
+                    query.reply(key, sent["reply"], encoding=zenoh_encoding(SolveReply))
+
+            bus.declare_alive()
+            _serve(items, answer, lambda: os.getppid() == parent)
+            return
+        _poses = session.declare_subscriber(TIP.key(FLOOR_ARM), lambda sample: items.put(sample.payload.to_bytes()))
+        querier = session.declare_querier(SOLVE.key(FLOOR_ARM), timeout=WAIT_S, express=True,
+                                          consolidation=zenoh.ConsolidationMode.NONE)
+        command = session.declare_publisher(COMMAND.key(FLOOR_ARM), encoding=zenoh_encoding(ArmCommand), express=True)
+        decision = session.declare_publisher(DECISION.key(FLOOR_ARM), encoding=zenoh_encoding(TriggerDecision),
+                                             express=True)
+        if not wait_matched(querier, 30):
+            raise EtdeepcError("floor relay: no solver relay within 30 s")
+
+        def step(_pose: object) -> None:
+            replies = querier.get(payload=sent["request"], encoding=zenoh_encoding(SolveRequest))
+            replies.recv()
+            command.put(sent["command"])
+            decision.put(sent["decision"])
+
+        bus.declare_alive()
+        _serve(items, step, lambda: os.getppid() == parent)
+
+
+def measure_floor(endpoint: str, steps: int, start: Callable[[str, str, list[str]], object],
+                  check: Callable[[], None]) -> np.ndarray:
+    """(steps,) s: the floor's step latencies through the router at ``endpoint``.
+
+    ``start(name, module, args)`` starts a child process, ``check()`` raises when one has died
+    (a :class:`services.cli.processes.ProcessGroup`'s methods; the caller stops them).
+    """
+    sent = payloads()
+    with _bus(endpoint, "plant", io_threads=0) as bus:  # the bench's own process keeps Zenoh's pools
+        commands: FifoChannel[bytes] = FifoChannel()
+        _commands = bus.session.declare_subscriber(COMMAND.key(FLOOR_ARM),
+                                                   lambda sample: commands.put(sample.payload.to_bytes()))
+        _decisions = bus.session.declare_subscriber(DECISION.key(FLOOR_ARM), lambda sample: None)
+        poses = bus.session.declare_publisher(TIP.key(FLOOR_ARM), encoding=zenoh_encoding(TipPose), express=True)
+        start("floor-solver", "services.cli.bench_floor", ["solver", endpoint])
+        _wait_alive(bus, "solver", check)
+        start("floor-agent", "services.cli.bench_floor", ["agent", endpoint])
+        _wait_alive(bus, "agent", check)
+        if not wait_matched(poses, 10):
+            raise EtdeepcError("bench floor: the agent relay's subscription never reached the bench")
+        latency_s = np.empty(steps)
+        for i in range(steps):
+            begin = time.perf_counter()
+            poses.put(sent["tip"])
+            if commands.get(WAIT_S) is None:
+                check()
+                raise EtdeepcError(f"bench floor: no command for step {i} within {WAIT_S:g} s")
+            latency_s[i] = time.perf_counter() - begin
+        return latency_s
+
+
+def _wait_alive(bus: Bus, role: str, check: Callable[[], None], timeout_s: float = 60.0) -> None:
+    deadline = time.monotonic() + timeout_s
+    while True:
+        check()
+        try:
+            bus.wait_alive([role], 0.5)
+            return
+        except TimeoutError:
+            if time.monotonic() > deadline:
+                raise
+
+
+if __name__ == "__main__":
+    relay(*sys.argv[1:3])
