@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import os
 import re
+import sys
 
 import zenoh
 
@@ -63,8 +64,18 @@ def _where(config: BusConfig) -> str:
 def zenoh_logs(default_level: str = "error") -> None:
     """Have Zenoh write its own log lines (to stdout) at ``default_level`` and above, or as
     ``RUST_LOG`` says: a closed link or a lost router is logged where it happens. Once per process,
-    before its first session; only for a process whose stdout is a log (a service, not a command)."""
-    zenoh.init_log_from_env_or(default_level)
+    before its first session; only for a process whose stdout is a log (a service, not a command).
+
+    Zenoh colours its lines; when stdout is no terminal (a log file, a container's log) they come
+    plain, unless ``NO_COLOR`` is set otherwise already."""
+    plain = not sys.stdout.isatty() and "NO_COLOR" not in os.environ
+    if plain:
+        os.environ["NO_COLOR"] = "1"  # read once, when the log starts
+    try:
+        zenoh.init_log_from_env_or(default_level)
+    finally:
+        if plain:
+            del os.environ["NO_COLOR"]  # child processes decide for themselves
 
 
 _runtime_started = False  # Zenoh reads ZENOH_RUNTIME once, when the first session of the process starts
