@@ -6,8 +6,9 @@ each sample or query over a :class:`FifoChannel` to the process's main thread). 
 what a periodic loop step sends, each payload a real message encoded once beforehand: the bench
 publishes a tip pose; the agent relay takes it, queries the solver relay with a solve request,
 takes the reply, publishes the command and then the decision message; the bench takes the command.
-Nothing is decoded, validated, built or solved, and steps follow each other without a twin step
-in between.
+Nothing is decoded, validated, built or solved. Between a command and the next pose the bench
+computes for as long as the loop's stand-in took to step its twin, so the other processes idle
+for as long as in the loop (how long a process has idled decides how fast it wakes).
 
 What the loop takes beyond this floor is the loop's own work (decoding, the event-triggered loop,
 the solve, building and encoding messages) and the threads it wakes colder; the floor itself is
@@ -115,11 +116,13 @@ def relay(role: str, endpoint: str) -> None:
 
 
 def measure_floor(endpoint: str, steps: int, start: Callable[[str, str, list[str]], object],
-                  check: Callable[[], None]) -> np.ndarray:
+                  check: Callable[[], None], pause_s: float = 0.0) -> np.ndarray:
     """(steps,) s: the floor's step latencies through the router at ``endpoint``.
 
     ``start(name, module, args)`` starts a child process, ``check()`` raises when one has died
-    (a :class:`services.cli.processes.ProcessGroup`'s methods; the caller stops them).
+    (a :class:`services.cli.processes.ProcessGroup`'s methods; the caller stops them). Between a
+    command and the next pose this process computes for ``pause_s`` (it spins), as the loop's
+    stand-in does while it steps the twin: the other processes idle meanwhile, as in the loop.
     """
     sent = payloads()
     with _bus(endpoint, "plant", io_threads=0) as bus:  # the bench's own process keeps Zenoh's pools
@@ -141,7 +144,10 @@ def measure_floor(endpoint: str, steps: int, start: Callable[[str, str, list[str
             if commands.get(WAIT_S) is None:
                 check()
                 raise EtdeepcError(f"bench floor: no command for step {i} within {WAIT_S:g} s")
-            latency_s[i] = time.perf_counter() - begin
+            arrived = time.perf_counter()
+            latency_s[i] = arrived - begin
+            while time.perf_counter() - arrived < pause_s:
+                pass
         return latency_s
 
 

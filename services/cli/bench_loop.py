@@ -10,9 +10,10 @@ supervisor, the solver query (two router round trips) and the command; the twin'
 it. The stand-in also takes the agent's decision messages (a recorder would), which tell the steps
 that solved from those that did not.
 
-Before each episode the same router carries the run's transport floor (:mod:`services.cli.bench_floor`):
-a periodic step's messages between relays that do no work. The loop's latency less the floor is what the
-loop's own work costs at that moment.
+After each episode the same router carries the run's transport floor (:mod:`services.cli.bench_floor`):
+a periodic step's messages between relays that do no work, the stand-in computing between steps for as
+long as its twin steps took (median). The loop's latency less the floor is what the loop's own work
+costs at that moment.
 """
 
 from __future__ import annotations
@@ -24,6 +25,7 @@ import threading
 import time
 from collections.abc import Callable
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 
@@ -55,6 +57,7 @@ class TwinStandIn:
         self.episode = 0
         self.published_at: dict[int, float] = {}
         self.latency_s: list[float] = []
+        self.step_s: list[float] = []  # from a command's arrival to the next pose's publication
 
     def reset(self, request: Request[ResetRequest, ArmState]) -> None:
         """Answer ``plant/reset`` with the start pose and publish that pose (step -1)."""
@@ -83,6 +86,7 @@ class TwinStandIn:
             self.latency_s.append(arrived - self.published_at[command.step - 1])
             measured = self.arm.step(np.asarray(command.motor_steps))
             self._publish(command.step, measured.tip_mm)
+            self.step_s.append(self.published_at[command.step] - arrived)
 
     def solved(self, steps: int, timeout_s: float = 10.0) -> np.ndarray:
         """(steps,) bool: delta_t of each step, from the agent's decision messages (sent after each command)."""
@@ -97,12 +101,18 @@ class TwinStandIn:
         return np.array([flags[t] for t in range(steps)])
 
 
-def run_once(steps: int, policy: str, backend: str, mode: str,
-             router_io_threads: int = 0) -> tuple[np.ndarray, np.ndarray, EpisodeSummary, np.ndarray]:
-    """The transport floor over ``steps``, then one episode of ``steps`` through fresh agent and solver processes.
+class Run(NamedTuple):
+    """What one run measured."""
 
-    Returns the per-step latency (steps,) s, whether each step solved (steps,) bool, the summary,
-    and the floor's per-step latency (steps,) s.
+    latency_s: np.ndarray  # (steps,) s, pose published -> command arrived
+    solved: np.ndarray  # (steps,) bool, delta_t of each step
+    summary: EpisodeSummary
+    floor_s: np.ndarray  # (steps,) s, the transport floor's steps
+    pause_s: float  # the stand-in's median twin step, which the floor spent computing between steps
+
+
+def run_once(steps: int, policy: str, backend: str, mode: str, router_io_threads: int = 0) -> Run:
+    """One episode of ``steps`` through fresh agent and solver processes, then the transport floor over ``steps``.
 
     ``mode="client"`` routes every message through the router; ``"peer"`` lets the sessions open
     direct links once the router has introduced them.
@@ -111,9 +121,6 @@ def run_once(steps: int, policy: str, backend: str, mode: str,
     with tempfile.TemporaryDirectory(prefix="etdeepc-bench-") as tmp, \
             open_router([endpoint], io_threads=router_io_threads) as router, \
             ProcessGroup(Path(tmp), stop_order=["agent", "solver"]) as group:
-        floor_s = measure_floor(endpoint, steps, group.start, group.check)
-        for relay in ("floor-agent", "floor-solver"):
-            group.stop(relay)
         links = ["--mode", "peer", "--listen", "tcp/127.0.0.1:0"] if mode == "peer" else ["--mode", "client"]
         bus_args = ["--connect", endpoint, "--log-level", "WARNING", *links]
         group.start("solver", "services.solver", [*bus_args, "--backend", backend, "--replica", "bench"])
@@ -150,7 +157,9 @@ def run_once(steps: int, policy: str, backend: str, mode: str,
         if "error" in result:
             logs = "".join(f"\n--- {name} log (end) ---\n{group.log_tail(name)}" for name in ("agent", "solver"))
             raise EtdeepcError(f"bench episode failed: {result['error']}{logs}")
-    return np.asarray(twin.latency_s), solved, result["summary"], floor_s
+        pause_s = float(np.median(twin.step_s))
+        floor_s = measure_floor(endpoint, steps, group.start, group.check, pause_s)
+    return Run(np.asarray(twin.latency_s), solved, result["summary"], floor_s, pause_s)
 
 
 def bench_loop(steps: int = 1000, policy: str = "periodic", backend: str = "fast", warmup: int = 20,
@@ -160,7 +169,8 @@ def bench_loop(steps: int = 1000, policy: str = "periodic", backend: str = "fast
     The first ``warmup`` steps of each run are dropped; ``p50_ms`` and ``p99_ms`` are over the
     timed steps of all runs together, ``solving_steps`` and ``skipping_steps`` split them by
     delta_t, ``transport_floor`` gives the same for the runs' floors, and ``runs`` gives each
-    run's own (``floor_p50_ms``: its floor's median). ``cpus`` is the CPU
+    run's own (``floor_p50_ms``: its floor's median; ``floor_pause_ms``: how long the floor computed
+    between steps). ``cpus`` is the CPU
     affinity the processes ran with (``taskset`` changes it; the services inherit it).
     """
     if repeats < 1:
@@ -170,13 +180,14 @@ def bench_loop(steps: int = 1000, policy: str = "periodic", backend: str = "fast
         raise InputError("steps", f"must exceed the {warmup} warm-up steps, got {steps}")
     timed, kinds, summaries, runs, floors = [], [], [], [], []
     for i in range(repeats):
-        latency_s, solved, summary, floor_s = run_once(steps, policy, backend, mode, router_io_threads)
-        ms, floor_ms = latency_s[warmup:] * 1e3, floor_s[warmup:] * 1e3
+        run = run_once(steps, policy, backend, mode, router_io_threads)
+        ms, floor_ms = run.latency_s[warmup:] * 1e3, run.floor_s[warmup:] * 1e3
         timed.append(ms)
-        kinds.append(solved[warmup:])
-        summaries.append(summary)
+        kinds.append(run.solved[warmup:])
+        summaries.append(run.summary)
         floors.append(floor_ms)
-        runs.append(_percentiles(ms) | {"floor_p50_ms": float(np.median(floor_ms))})
+        runs.append(_percentiles(ms) | {"floor_p50_ms": float(np.median(floor_ms)),
+                                        "floor_pause_ms": 1e3 * run.pause_s})
         log.info("run %d of %d: p50 %.3f ms, p99 %.3f ms (floor p50 %.3f ms)", i + 1, repeats, runs[-1]["p50_ms"],
                  runs[-1]["p99_ms"], runs[-1]["floor_p50_ms"])
     ms, solved, floor_ms = np.concatenate(timed), np.concatenate(kinds), np.concatenate(floors)

@@ -31,7 +31,7 @@ def test_bench_loop_reports_latency_percentiles():
     assert record["skipping_steps"] == {"p50_ms": None, "p99_ms": None, "steps": 0}
     floor = record["transport_floor"]
     assert floor["steps"] == 80 and 0 < floor["p50_ms"] <= floor["p99_ms"]
-    assert all(run["floor_p50_ms"] > 0 for run in runs)
+    assert all(run["floor_p50_ms"] > 0 and run["floor_pause_ms"] > 0 for run in runs)
 
 
 def test_bench_loop_splits_solving_and_skipping_steps():
