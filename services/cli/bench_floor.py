@@ -24,10 +24,12 @@ import os
 import sys
 import time
 from collections.abc import Callable
+from typing import TYPE_CHECKING
 
 import numpy as np
 import zenoh
 
+from services.shell import SingleWorkerSettings
 from shared.bus import Bus
 from shared.bus_config import BusConfig
 from shared.bus_query import wait_matched, zenoh_encoding
@@ -38,8 +40,12 @@ from shared.errors import EtdeepcError
 from shared.messages import ArmCommand, SolveReply, SolveRequest, TipPose, TriggerDecision
 from shared.topics import COMMAND, DECISION, SOLVE, TIP
 
+if TYPE_CHECKING:
+    from services.cli.processes import ProcessGroup
+
 FLOOR_ARM = "bench-floor"
-RELAY_IO_THREADS = 1  # the agent's and the solver's default
+RELAY_IO_THREADS = SingleWorkerSettings.model_fields["io_threads"].default  # the agent's and the solver's
+ROLES = ("agent", "solver")
 WAIT_S = 5.0  # a relay step not answered within this long fails the measurement
 
 
@@ -115,26 +121,25 @@ def relay(role: str, endpoint: str) -> None:
         _serve(items, step, lambda: os.getppid() == parent)
 
 
-def measure_floor(endpoint: str, steps: int, start: Callable[[str, str, list[str]], object],
-                  check: Callable[[], None], pause_s: float = 0.0) -> np.ndarray:
+def measure_floor(endpoint: str, steps: int, group: ProcessGroup, pause_s: float = 0.0) -> np.ndarray:
     """(steps,) s: the floor's step latencies through the router at ``endpoint``.
 
-    ``start(name, module, args)`` starts a child process, ``check()`` raises when one has died
-    (a :class:`services.cli.processes.ProcessGroup`'s methods; the caller stops them). Between a
-    command and the next pose this process computes for ``pause_s`` (it spins), as the loop's
-    stand-in does while it steps the twin: the other processes idle meanwhile, as in the loop.
+    The relays run as children of ``group`` (its owner stops them). Between a command and the
+    next pose this process computes for ``pause_s`` (it spins), as the loop's stand-in does while
+    it steps the twin: the other processes idle meanwhile, as in the loop.
     """
+    from services.cli.up import wait_ready  # the bench's side only: the relays need none of the command line
+
     sent = payloads()
-    with _bus(endpoint, "plant", io_threads=0) as bus:  # the bench's own process keeps Zenoh's pools
+    with _bus(endpoint, "plant", io_threads=0) as bus:  # as the loop's stand-in: Zenoh's pools
         commands: FifoChannel[bytes] = FifoChannel()
         _commands = bus.session.declare_subscriber(COMMAND.key(FLOOR_ARM),
                                                    lambda sample: commands.put(sample.payload.to_bytes()))
         _decisions = bus.session.declare_subscriber(DECISION.key(FLOOR_ARM), lambda sample: None)
         poses = bus.session.declare_publisher(TIP.key(FLOOR_ARM), encoding=zenoh_encoding(TipPose), express=True)
-        start("floor-solver", "services.cli.bench_floor", ["solver", endpoint])
-        _wait_alive(bus, "solver", check)
-        start("floor-agent", "services.cli.bench_floor", ["agent", endpoint])
-        _wait_alive(bus, "agent", check)
+        for role in ("solver", "agent"):  # the agent relay waits for the solver relay's queryable
+            group.start(f"floor-{role}", "services.cli.bench_floor", [role, endpoint])
+            wait_ready(bus, group, [role], 60)
         if not wait_matched(poses, 10):
             raise EtdeepcError("bench floor: the agent relay's subscription never reached the bench")
         latency_s = np.empty(steps)
@@ -142,7 +147,7 @@ def measure_floor(endpoint: str, steps: int, start: Callable[[str, str, list[str
             begin = time.perf_counter()
             poses.put(sent["tip"])
             if commands.get(WAIT_S) is None:
-                check()
+                group.check()
                 raise EtdeepcError(f"bench floor: no command for step {i} within {WAIT_S:g} s")
             arrived = time.perf_counter()
             latency_s[i] = arrived - begin
@@ -151,17 +156,7 @@ def measure_floor(endpoint: str, steps: int, start: Callable[[str, str, list[str
         return latency_s
 
 
-def _wait_alive(bus: Bus, role: str, check: Callable[[], None], timeout_s: float = 60.0) -> None:
-    deadline = time.monotonic() + timeout_s
-    while True:
-        check()
-        try:
-            bus.wait_alive([role], 0.5)
-            return
-        except TimeoutError:
-            if time.monotonic() > deadline:
-                raise
-
-
 if __name__ == "__main__":
-    relay(*sys.argv[1:3])
+    if len(sys.argv) != 3 or sys.argv[1] not in ROLES:
+        sys.exit(f"usage: python -m services.cli.bench_floor {'|'.join(ROLES)} <endpoint>")
+    relay(*sys.argv[1:])
