@@ -1,7 +1,7 @@
 """The transport floor of `etdeepc bench loop`: a periodic step's messages over the same links, with no work.
 
-Two relay processes stand in for the agent and the solver, with their bus settings (client
-sessions of the bench's router, one Zenoh worker each) and their threads (a Zenoh callback hands
+Two relay processes stand in for the agent and the solver, with their bus settings (sessions of
+the bench's router in the loop's mode, one Zenoh worker each) and their threads (a Zenoh callback hands
 each sample or query over a :class:`FifoChannel` to the process's main thread). A timed step sends
 what a periodic loop step sends, each payload a real message encoded once beforehand: the bench
 publishes a tip pose; the agent relay takes it, queries the solver relay with a solve request,
@@ -15,7 +15,7 @@ the solve, building and encoding messages) and the threads it wakes colder; the 
 what Zenoh, the thread hand-overs and the host take at that moment. The relays use their own arm
 id, so their tokens and keys never meet the services'.
 
-Run as ``python -m services.cli.bench_floor agent|solver <endpoint>`` (by :func:`measure_floor`).
+Run as ``python -m services.cli.bench_floor agent|solver <endpoint> client|peer`` (by :func:`measure_floor`).
 """
 
 from __future__ import annotations
@@ -74,8 +74,11 @@ def payloads(seed: int = 0) -> dict[str, bytes]:
     }
 
 
-def _bus(endpoint: str, service: str, io_threads: int = RELAY_IO_THREADS) -> Bus:
-    return Bus(BusConfig(mode="client", connect=[endpoint], arm_id=FLOOR_ARM, io_threads=io_threads), service)
+def _bus(endpoint: str, service: str, mode: str, io_threads: int = RELAY_IO_THREADS) -> Bus:
+    """A session as the loop's processes open theirs: a client of the router, or a peer it introduces."""
+    listen = ["tcp/127.0.0.1:0"] if mode == "peer" else []
+    return Bus(BusConfig(mode=mode, connect=[endpoint], listen=listen, arm_id=FLOOR_ARM, io_threads=io_threads),
+               service)
 
 
 def _serve(items: FifoChannel, handle: Callable[[object], None], parent_alive: Callable[[], bool]) -> None:
@@ -85,11 +88,11 @@ def _serve(items: FifoChannel, handle: Callable[[object], None], parent_alive: C
             handle(item)
 
 
-def relay(role: str, endpoint: str) -> None:
+def relay(role: str, endpoint: str, mode: str) -> None:
     """Run the agent or solver relay until the process that started it has gone (or SIGTERM)."""
     parent = os.getppid()
     sent = payloads()
-    with _bus(endpoint, role) as bus:
+    with _bus(endpoint, role, mode) as bus:
         session, items = bus.session, FifoChannel()
         if role == "solver":
             key = SOLVE.key(FLOOR_ARM)
@@ -121,8 +124,10 @@ def relay(role: str, endpoint: str) -> None:
         _serve(items, step, lambda: os.getppid() == parent)
 
 
-def measure_floor(endpoint: str, steps: int, group: ProcessGroup, pause_s: float = 0.0) -> np.ndarray:
-    """(steps,) s: the floor's step latencies through the router at ``endpoint``.
+def measure_floor(endpoint: str, steps: int, group: ProcessGroup, mode: str = "client",
+                  pause_s: float = 0.0) -> np.ndarray:
+    """(steps,) s: the floor's step latencies through the router at ``endpoint``, every session
+    in ``mode`` (``"client"`` or ``"peer"``, as :func:`services.cli.bench_loop.run_once`'s).
 
     The relays run as children of ``group`` (its owner stops them). Between a command and the
     next pose this process computes for ``pause_s`` (it spins), as the loop's stand-in does while
@@ -131,14 +136,14 @@ def measure_floor(endpoint: str, steps: int, group: ProcessGroup, pause_s: float
     from services.cli.up import wait_ready  # the bench's side only: the relays need none of the command line
 
     sent = payloads()
-    with _bus(endpoint, "plant", io_threads=0) as bus:  # as the loop's stand-in: Zenoh's pools
+    with _bus(endpoint, "plant", mode, io_threads=0) as bus:  # as the loop's stand-in: Zenoh's pools
         commands: FifoChannel[bytes] = FifoChannel()
         _commands = bus.session.declare_subscriber(COMMAND.key(FLOOR_ARM),
                                                    lambda sample: commands.put(sample.payload.to_bytes()))
         _decisions = bus.session.declare_subscriber(DECISION.key(FLOOR_ARM), lambda sample: None)
         poses = bus.session.declare_publisher(TIP.key(FLOOR_ARM), encoding=zenoh_encoding(TipPose), express=True)
         for role in ("solver", "agent"):  # the agent relay waits for the solver relay's queryable
-            group.start(f"floor-{role}", "services.cli.bench_floor", [role, endpoint])
+            group.start(f"floor-{role}", "services.cli.bench_floor", [role, endpoint, mode])
             wait_ready(bus, group, [role], 60)
         if not wait_matched(poses, 10):
             raise EtdeepcError("bench floor: the agent relay's subscription never reached the bench")
@@ -157,6 +162,6 @@ def measure_floor(endpoint: str, steps: int, group: ProcessGroup, pause_s: float
 
 
 if __name__ == "__main__":
-    if len(sys.argv) != 3 or sys.argv[1] not in ROLES:
-        sys.exit(f"usage: python -m services.cli.bench_floor {'|'.join(ROLES)} <endpoint>")
+    if len(sys.argv) != 4 or sys.argv[1] not in ROLES or sys.argv[3] not in ("client", "peer"):
+        sys.exit(f"usage: python -m services.cli.bench_floor {'|'.join(ROLES)} <endpoint> client|peer")
     relay(*sys.argv[1:])

@@ -158,7 +158,7 @@ def run_once(steps: int, policy: str, backend: str, mode: str, router_io_threads
             logs = "".join(f"\n--- {name} log (end) ---\n{group.log_tail(name)}" for name in ("agent", "solver"))
             raise EtdeepcError(f"bench episode failed: {result['error']}{logs}")
         pause_s = float(np.median(twin.step_s))
-        floor_s = measure_floor(endpoint, steps, group, pause_s)
+        floor_s = measure_floor(endpoint, steps, group, mode, pause_s)
     return Run(np.asarray(twin.latency_s), solved, result["summary"], floor_s, pause_s)
 
 

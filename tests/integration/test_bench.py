@@ -34,6 +34,12 @@ def test_bench_loop_reports_latency_percentiles():
     assert all(run["floor_p50_ms"] > 0 and run["floor_pause_ms"] > 0 for run in runs)
 
 
+def test_bench_loop_peer_mode_measures_its_floor_as_peers():
+    record = bench("loop", "--steps", "40", "--mode", "peer")
+    assert record["links"] == "tcp loopback, peers introduced by one router"
+    assert record["steps"] == 20 and record["transport_floor"]["steps"] == 20 and record["solve_failures"] == 0
+
+
 def test_bench_loop_splits_solving_and_skipping_steps():
     # A trigger that never proposes: only the supervisor solves, at t = 0, 25, 50 (plan used up
     # after N - 1 = 24 reuses); of the timed steps 20..59 that leaves 25 and 50.
