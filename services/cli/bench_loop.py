@@ -107,7 +107,7 @@ class Run(NamedTuple):
     latency_s: np.ndarray  # (steps,) s, pose published -> command arrived
     solved: np.ndarray  # (steps,) bool, delta_t of each step
     summary: EpisodeSummary
-    floor_s: np.ndarray  # (steps,) s, the transport floor's steps
+    floor_s: np.ndarray  # (steps,) s, the transport floor's steps; (0,) when it could not be measured
     pause_s: float  # the stand-in's median twin step, which the floor spent computing between steps
 
 
@@ -158,7 +158,11 @@ def run_once(steps: int, policy: str, backend: str, mode: str, router_io_threads
             logs = "".join(f"\n--- {name} log (end) ---\n{group.log_tail(name)}" for name in ("agent", "solver"))
             raise EtdeepcError(f"bench episode failed: {result['error']}{logs}")
         pause_s = float(np.median(twin.step_s))
-        floor_s = measure_floor(endpoint, steps, group, mode, pause_s)
+        try:
+            floor_s = measure_floor(endpoint, steps, group, mode, pause_s)
+        except (EtdeepcError, TimeoutError) as exc:  # the episode's numbers stand without it
+            log.warning("the transport floor of this run was not measured: %s", exc)
+            floor_s = np.empty(0)
     return Run(np.asarray(twin.latency_s), solved, result["summary"], floor_s, pause_s)
 
 
@@ -186,10 +190,10 @@ def bench_loop(steps: int = 1000, policy: str = "periodic", backend: str = "fast
         kinds.append(run.solved[warmup:])
         summaries.append(run.summary)
         floors.append(floor_ms)
-        runs.append(_percentiles(ms) | {"floor_p50_ms": float(np.median(floor_ms)),
+        runs.append(_percentiles(ms) | {"floor_p50_ms": _percentiles(floor_ms)["p50_ms"],
                                         "floor_pause_ms": 1e3 * run.pause_s})
-        log.info("run %d of %d: p50 %.3f ms, p99 %.3f ms (floor p50 %.3f ms)", i + 1, repeats, runs[-1]["p50_ms"],
-                 runs[-1]["p99_ms"], runs[-1]["floor_p50_ms"])
+        log.info("run %d of %d: p50 %.3f ms, p99 %.3f ms (floor p50 %s ms)", i + 1, repeats, runs[-1]["p50_ms"],
+                 runs[-1]["p99_ms"], "--" if runs[-1]["floor_p50_ms"] is None else f"{runs[-1]['floor_p50_ms']:.3f}")
     ms, solved, floor_ms = np.concatenate(timed), np.concatenate(kinds), np.concatenate(floors)
     solves = sum(s.solves for s in summaries)
     return {**_percentiles(ms), "steps": int(len(ms)), "mean_ms": float(ms.mean()), "max_ms": float(ms.max()),

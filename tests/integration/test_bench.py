@@ -8,6 +8,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+from shared.errors import EtdeepcError
+
 ROOT = Path(__file__).resolve().parents[2]
 
 
@@ -38,6 +40,20 @@ def test_bench_loop_peer_mode_measures_its_floor_as_peers():
     record = bench("loop", "--steps", "40", "--mode", "peer")
     assert record["links"] == "tcp loopback, peers introduced by one router"
     assert record["steps"] == 20 and record["transport_floor"]["steps"] == 20 and record["solve_failures"] == 0
+
+
+def test_a_floor_that_fails_leaves_the_loop_measured(monkeypatch, caplog):
+    import services.cli.bench_loop as bench_loop
+
+    def broken(*_args, **_kwargs):
+        raise EtdeepcError("bench floor: no command for step 0 within 5 s")
+
+    monkeypatch.setattr(bench_loop, "measure_floor", broken)
+    record = bench_loop.bench_loop(steps=40)
+    assert record["steps"] == 20 and 0 < record["p50_ms"] <= record["p99_ms"]
+    assert record["transport_floor"] == {"p50_ms": None, "p99_ms": None, "steps": 0}
+    assert record["runs"][0]["floor_p50_ms"] is None
+    assert any("floor of this run was not measured" in r.getMessage() for r in caplog.records)
 
 
 def test_bench_loop_splits_solving_and_skipping_steps():

@@ -175,7 +175,7 @@ def test_invalid_settings_exit_with_status_2():
     assert done.returncode == 2 and "invalid settings" in done.stderr and "connect" in done.stderr
 
 
-def test_zenoh_log_lines_in_a_log_file_are_plain(tmp_path):
+def test_zenoh_log_lines_in_a_log_file_are_plain():
     env = os.environ | {"RUST_LOG": "warn"}  # nobody listens at the endpoint: Zenoh warns that it cannot connect
     done = subprocess.run([sys.executable, "-m", "services.solver", "--connect", free_endpoint(),
                            "--connect-timeout-s", "1"], cwd=ROOT, env=env, capture_output=True, text=True, timeout=60)
