@@ -81,16 +81,16 @@ def _bus(endpoint: str, service: str, mode: str, io_threads: int = RELAY_IO_THRE
                service)
 
 
-def _serve(items: FifoChannel, handle: Callable[[object], None], parent_alive: Callable[[], bool]) -> None:
+def _serve(items: FifoChannel, handle: Callable[[object], None]) -> None:
     """Hand each item to ``handle`` in this (the main) thread until the parent process is gone."""
-    while parent_alive():
+    parent = os.getppid()
+    while os.getppid() == parent:
         if (item := items.get(0.2)) is not None:
             handle(item)
 
 
 def relay(role: str, endpoint: str, mode: str) -> None:
     """Run the agent or solver relay until the process that started it has gone (or SIGTERM)."""
-    parent = os.getppid()
     sent = payloads()
     with _bus(endpoint, role, mode) as bus:
         session, items = bus.session, FifoChannel()
@@ -103,7 +103,7 @@ def relay(role: str, endpoint: str, mode: str) -> None:
                     query.reply(key, sent["reply"], encoding=zenoh_encoding(SolveReply))
 
             bus.declare_alive()
-            _serve(items, answer, lambda: os.getppid() == parent)
+            _serve(items, answer)
             return
         _poses = session.declare_subscriber(TIP.key(FLOOR_ARM), lambda sample: items.put(sample.payload.to_bytes()))
         querier = session.declare_querier(SOLVE.key(FLOOR_ARM), timeout=WAIT_S, express=True,
@@ -121,7 +121,7 @@ def relay(role: str, endpoint: str, mode: str) -> None:
             decision.put(sent["decision"])
 
         bus.declare_alive()
-        _serve(items, step, lambda: os.getppid() == parent)
+        _serve(items, step)
 
 
 def measure_floor(endpoint: str, steps: int, group: ProcessGroup, mode: str = "client",
