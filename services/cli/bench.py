@@ -67,7 +67,8 @@ def cmd_bench_train(args: argparse.Namespace) -> int:
 
 
 def cmd_bench_loop(args: argparse.Namespace) -> int:
-    """Pose -> decision -> (solve) -> command round trip through the real agent and solver processes."""
+    """Pose -> decision -> (solve) -> command round trip through the real agent and solver processes, and
+    each run's transport floor: the same messages over the same router between relays that do no work."""
     from services.cli.bench_loop import bench_loop
 
     with cpu_latency_request(args.cpu_latency_us):
