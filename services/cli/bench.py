@@ -3,7 +3,10 @@
 from __future__ import annotations
 
 import argparse
+import functools
+from collections.abc import Callable
 
+from services.cli.host_steal import cpu_times, steal_fraction
 from services.cli.options import add_controller_options, controller_from_args, emit_json, positive_int, seed_arg
 from services.cpu_latency import CPU_LATENCY_HELP, cpu_latency_request
 from shared.provenance import provenance
@@ -87,11 +90,22 @@ def cmd_bench_recorder(args: argparse.Namespace) -> int:
 
 
 def _report(record: dict, args: argparse.Namespace) -> None:
+    record = record | {"host_steal_fraction": steal_fraction(args.host_times_at_start)}
     if args.json:
         emit_json(record | {"provenance": provenance()})
         return
     for key, value in record.items():
         print(f"{key:40s} {value}")
+
+
+def _on_host(cmd: Callable[[argparse.Namespace], int]) -> Callable[[argparse.Namespace], int]:
+    """``cmd`` with the host's CPU times read when it starts, for the steal fraction of its record."""
+    @functools.wraps(cmd)
+    def run(args: argparse.Namespace) -> int:
+        args.host_times_at_start = cpu_times()
+        return cmd(args)
+
+    return run
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -103,7 +117,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="instances per kind solved by clarabel (it takes ~0.4 s each; default 60)")
     p.add_argument("--json", action="store_true", help="print one JSON object on the last line")
     add_controller_options(p, backend=False)
-    p.set_defaults(func=cmd_bench_solver)
+    p.set_defaults(func=_on_host(cmd_bench_solver))
     p = targets.add_parser("arm", help="forward kinematics: speed and accuracy", description=cmd_bench_arm.__doc__)
     p.add_argument("--poses", type=positive_int, default=4000,
                    help="random workspace poses (x3 variants; default 4000)")
@@ -112,14 +126,14 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--seed", type=seed_arg, default=0, help="seed of the random inputs (default 0)")
     p.add_argument("--json", action="store_true", help="print one JSON object on the last line")
     add_controller_options(p, backend=False)
-    p.set_defaults(func=cmd_bench_arm)
+    p.set_defaults(func=_on_host(cmd_bench_arm))
     p = targets.add_parser("episode", help="wall time of whole periodic episodes",
                            description=cmd_bench_episode.__doc__)
     p.add_argument("--steps", type=positive_int, default=200, help="episode length (default 200)")
     p.add_argument("--repeats", type=positive_int, default=5, help="episodes (seeds 0..n-1; default 5)")
     p.add_argument("--json", action="store_true", help="print one JSON object on the last line")
     add_controller_options(p)
-    p.set_defaults(func=cmd_bench_episode)
+    p.set_defaults(func=_on_host(cmd_bench_episode))
     p = targets.add_parser("train", help="RL training speed (steps/s, seconds for 50k) and its breakdown",
                            description=cmd_bench_train.__doc__)
     p.add_argument("--algo", default="ppo", help="dqn | a2c | ppo (default ppo)")
@@ -129,7 +143,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--ablation", type=seed_arg, default=0, metavar="STEPS",
                    help="also time STEPS-step runs with SB3's rollout forward and with 2 torch threads")
     p.add_argument("--json", action="store_true", help="print one JSON object on the last line")
-    p.set_defaults(func=cmd_bench_train)
+    p.set_defaults(func=_on_host(cmd_bench_train))
     p = targets.add_parser("loop", help="distributed loop round trip over the router",
                            description=cmd_bench_loop.__doc__)
     p.add_argument("--steps", type=int, default=1000,
@@ -145,8 +159,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                         "(default); 1: one worker, about 0.1 ms faster, but a slow subscriber can lose messages")
     p.add_argument("--cpu-latency-us", type=int, default=None, metavar="US", help=CPU_LATENCY_HELP)
     p.add_argument("--json", action="store_true", help="print one JSON object on the last line")
-    p.set_defaults(func=cmd_bench_loop)
+    p.set_defaults(func=_on_host(cmd_bench_loop))
     p = targets.add_parser("recorder", help="recorder write rate and loss", description=cmd_bench_recorder.__doc__)
     p.add_argument("--messages", type=positive_int, default=100_000, help="messages to publish (default 100000)")
     p.add_argument("--json", action="store_true", help="print one JSON object on the last line")
-    p.set_defaults(func=cmd_bench_recorder)
+    p.set_defaults(func=_on_host(cmd_bench_recorder))

@@ -8,6 +8,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+from services.cli.host_steal import cpu_times
 from shared.errors import EtdeepcError
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -31,6 +32,8 @@ def test_bench_loop_reports_latency_percentiles():
     assert record["cpus"] == sorted(os.sched_getaffinity(0))
     assert record["solving_steps"]["steps"] == 80 and record["solving_steps"]["p50_ms"] == record["p50_ms"]
     assert record["skipping_steps"] == {"p50_ms": None, "p99_ms": None, "steps": 0}
+    steal = record["host_steal_fraction"]  # None only where /proc/stat is not there to read
+    assert (steal is None) == (cpu_times() is None) and (steal is None or 0 <= steal <= 1)
     floor = record["transport_floor"]
     assert floor["steps"] == 80 and 0 < floor["p50_ms"] <= floor["p99_ms"]
     assert all(run["floor_p50_ms"] > 0 and run["floor_pause_ms"] > 0 for run in runs)
