@@ -90,7 +90,7 @@ def cmd_bench_recorder(args: argparse.Namespace) -> int:
 
 
 def _report(record: dict, args: argparse.Namespace) -> None:
-    record = record | {"host_steal_fraction": steal_fraction(args.host_times_at_start)}
+    record = record | {"host_steal_fraction": steal_fraction(getattr(args, "host_times_at_start", None))}
     if args.json:
         emit_json(record | {"provenance": provenance()})
         return
