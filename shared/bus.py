@@ -14,6 +14,7 @@ session in :mod:`shared.bus_session`.
 from __future__ import annotations
 
 import logging
+import socket
 import threading
 import time
 from collections.abc import Callable, Iterable
@@ -275,5 +276,30 @@ def open_router(listen: list[str], arm_id: str = DEFAULT_ARM, io_threads: int = 
     return bus
 
 
+def free_endpoint() -> str:
+    """``tcp/127.0.0.1:<port>`` for a port nothing listens on right now (another process may take
+    it before it is used: :func:`open_local_router` tries again then)."""
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return f"tcp/127.0.0.1:{sock.getsockname()[1]}"
+
+
+def open_local_router(arm_id: str = DEFAULT_ARM, io_threads: int = 0, attempts: int = 5) -> tuple[Bus, str]:
+    """An embedded router on a free loopback port, and its endpoint.
+
+    A port found free can be taken before the router binds it (by any process's outgoing
+    connection, say); the router then tries another one, up to ``attempts`` ports in all, and
+    raises the last :class:`BusError` when none was free.
+    """
+    for _ in range(attempts - 1):
+        endpoint = free_endpoint()
+        try:
+            return open_router([endpoint], arm_id, io_threads), endpoint
+        except BusError as exc:
+            log.info("%s; trying another port", exc)
+    endpoint = free_endpoint()
+    return open_router([endpoint], arm_id, io_threads), endpoint
+
+
 __all__ = ["Bus", "BusError", "Client", "Publisher", "Raw", "RawPublisher", "Request", "Server", "Subscription",
-           "open_bus", "open_router", "reply_error", "zenoh_config"]
+           "free_endpoint", "open_bus", "open_local_router", "open_router", "reply_error", "zenoh_config"]

@@ -31,11 +31,11 @@ import numpy as np
 
 from services.cli.bench_floor import measure_floor
 from services.cli.processes import ProcessGroup
-from services.cli.up import free_endpoint, wait_ready
+from services.cli.up import wait_ready
 from services.shell import serve_in_thread, settle_heap
 from shared.arm.params import ArmParams
 from shared.arm.twin import SimArm
-from shared.bus import Bus, Request, open_router
+from shared.bus import Bus, Request, open_local_router
 from shared.bus_config import BusConfig
 from shared.errors import EtdeepcError, InputError
 from shared.messages import ArmState, EpisodeRequest, EpisodeSummary, ResetRequest, TipPose
@@ -117,9 +117,8 @@ def run_once(steps: int, policy: str, backend: str, mode: str, router_io_threads
     ``mode="client"`` routes every message through the router; ``"peer"`` lets the sessions open
     direct links once the router has introduced them.
     """
-    endpoint = free_endpoint()
-    with tempfile.TemporaryDirectory(prefix="etdeepc-bench-") as tmp, \
-            open_router([endpoint], io_threads=router_io_threads) as router, \
+    router, endpoint = open_local_router(io_threads=router_io_threads)
+    with router, tempfile.TemporaryDirectory(prefix="etdeepc-bench-") as tmp, \
             ProcessGroup(Path(tmp), stop_order=["agent", "solver"]) as group:
         links = ["--mode", "peer", "--listen", "tcp/127.0.0.1:0"] if mode == "peer" else ["--mode", "client"]
         bus_args = ["--connect", endpoint, "--log-level", "WARNING", *links]

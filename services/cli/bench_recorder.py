@@ -14,8 +14,7 @@ import time
 from pathlib import Path
 
 from services.cli.processes import ProcessGroup
-from services.cli.up import free_endpoint
-from shared.bus import open_router
+from shared.bus import open_local_router
 from shared.messages import StatusRequest, TipPose
 from shared.recording_read import read_recording
 from shared.topics import RECORDER_STATUS, TIP
@@ -23,10 +22,10 @@ from shared.topics import RECORDER_STATUS, TIP
 
 def bench_recorder(messages: int = 100_000, timeout_s: float = 120.0) -> dict:
     """Publish ``messages`` poses through the router into the recorder; rate and loss."""
-    endpoint = free_endpoint()
     with tempfile.TemporaryDirectory(prefix="etdeepc-bench-") as tmp:
         out = Path(tmp) / "bench.mcap"
-        with open_router([endpoint]) as router, ProcessGroup(Path(tmp) / "logs", stop_order=["recorder"]) as group:
+        router, endpoint = open_local_router()
+        with router, ProcessGroup(Path(tmp) / "logs", stop_order=["recorder"]) as group:
             group.start("recorder", "services.recorder", ["--connect", endpoint, "--out", str(out),
                                                           "--log-level", "WARNING"])
             router.wait_alive(["recorder"], 60)

@@ -34,7 +34,7 @@ from services.cli.options import (
     seed_arg,
 )
 from services.cli.processes import ProcessGroup
-from shared.bus import Bus, open_router
+from shared.bus import Bus, open_local_router
 from shared.bus_query import DeadlineError
 from shared.dataset import Dataset
 from shared.errors import EtdeepcError, InputError
@@ -46,15 +46,6 @@ from shared.topics import RUN
 log = logging.getLogger(__name__)
 
 STOP_ORDER = ["agent", "trainer", "solver", "mocap", "plant", "recorder"]  # the recorder last: it sees everything
-
-
-def free_endpoint() -> str:
-    """tcp/127.0.0.1:<a free port>."""
-    import socket
-
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        return f"tcp/127.0.0.1:{sock.getsockname()[1]}"
 
 
 def service_args(args: argparse.Namespace, endpoint: str, run_dir: Path) -> dict[str, list[str]]:
@@ -137,11 +128,11 @@ def run_up(args: argparse.Namespace) -> dict:
     start = time.perf_counter()
     run_dir = args.out_dir or Path("runs") / f"up-{datetime.now(UTC).strftime('%Y%m%dT%H%M%SZ')}"
     run_dir.mkdir(parents=True, exist_ok=True)
-    endpoint = free_endpoint()
     request = EpisodeRequest(policy=args.policy, reference=args.reference, steps=args.steps, seed=args.seed,
                              rho=args.rho)
+    router, endpoint = open_local_router()
     children = service_args(args, endpoint, run_dir)
-    with open_router([endpoint]) as router, ProcessGroup(run_dir / "logs", stop_order=STOP_ORDER) as group:
+    with router, ProcessGroup(run_dir / "logs", stop_order=STOP_ORDER) as group:
         for name, argv in children.items():
             group.start(name, f"services.{name}", argv)
         (run_dir / "services.json").write_text(json.dumps(

@@ -12,7 +12,7 @@ from pathlib import Path
 
 import pytest
 
-from shared.bus import Bus, open_router
+from shared.bus import Bus, open_local_router
 from shared.bus_config import BusConfig
 from shared.dataset import Dataset
 
@@ -27,8 +27,7 @@ def free_port() -> int:
 @pytest.fixture
 def endpoint() -> Iterator[str]:
     """A fresh embedded router; yields its endpoint."""
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
-    router = open_router([endpoint])
+    router, endpoint = open_local_router()
     yield endpoint
     router.close()
 

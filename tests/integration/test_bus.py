@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import logging
 import os
+import socket
 import subprocess
 import sys
 import threading
@@ -12,9 +13,8 @@ import time
 import pytest
 
 from services.cli.processes import ProcessGroup
-from services.cli.up import free_endpoint
 from shared import messages as m
-from shared.bus import Bus
+from shared.bus import Bus, BusError, free_endpoint, open_local_router
 from shared.bus_config import BusConfig
 from shared.codec import MessageError, RemoteError, encoding_of
 from shared.topics import ERRORS, QUERIES, TIP, TOPICS, QueryTopic, Topic
@@ -246,6 +246,25 @@ def test_io_threads_size_zenohs_pools_for_the_process_only(endpoint: str) -> Non
     default, _ = _threads_of_a_process_with_one_session(endpoint, 0)
     assert one <= 4 < default  # main thread, Zenoh's one worker, its sender (and a helper), against Zenoh's own pools
     assert not left_behind  # child processes size their own pools
+
+
+def test_a_local_router_takes_another_port_when_its_free_one_was_taken(monkeypatch) -> None:
+    import shared.bus
+
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        busy = f"tcp/127.0.0.1:{taken.getsockname()[1]}"
+        picks = iter([busy, free_endpoint()])
+        monkeypatch.setattr(shared.bus, "free_endpoint", lambda: next(picks))
+        router, endpoint = open_local_router()
+        with router, Bus(BusConfig(mode="client", connect=[endpoint], multicast_scouting=False), "agent") as bus:
+            assert endpoint != busy
+            assert "router" in bus.alive()
+
+        monkeypatch.setattr(shared.bus, "free_endpoint", lambda: busy)
+        with pytest.raises(BusError, match=f"{busy}.*Address already in use"):
+            open_local_router(attempts=2)
 
 
 def test_the_router_service_forwards_a_burst_without_closing_a_link(tmp_path, monkeypatch) -> None:

@@ -14,8 +14,7 @@ from pathlib import Path
 
 import pytest
 
-from services.cli.up import free_endpoint
-from shared.bus import Bus, zenoh_config
+from shared.bus import Bus, free_endpoint, zenoh_config
 from shared.bus_config import BusConfig
 from shared.topics import SERVICES
 
