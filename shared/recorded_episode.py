@@ -49,13 +49,6 @@ def episodes_in(recording: Recording) -> list[int]:
     return list(dict.fromkeys(d.episode for d in _decoded(recording, DECISION.path, TriggerDecision)))
 
 
-def unsummarised(recording: Recording, episodes: list[int]) -> list[int]:
-    """Those of ``episodes`` (:func:`episodes_in`'s) without an episode summary: the agent stopped
-    (or the recording did) before the episode's end, so the recording holds only part of it."""
-    summarised = {s.episode for s in _decoded(recording, EPISODE.path, EpisodeSummary)}
-    return [e for e in episodes if e not in summarised]
-
-
 @dataclass(frozen=True)
 class RebuiltEpisode:
     """The log of one recorded episode and how much of the episode the recording held.

@@ -17,7 +17,8 @@ from mcap.writer import CompressionType, Writer
 
 import shared
 from shared.codec import MessageError, decode, encoding_of, json_schema
-from shared.recording_read import Recording
+from shared.messages import EpisodeSummary, Message, TriggerDecision
+from shared.recording_read import RecordedMessage, Recording
 from shared.topics import UnknownKeyError, model_for_key
 
 PROFILE = ""  # plain JSON channels (no ROS profile)
@@ -86,20 +87,63 @@ class RecordingWriter:
             self.closed = True
 
 
-def undecodable(recording: Recording) -> dict[str, int]:
-    """Messages per key that are not a valid message of their key's model (as the recorder checked
-    them before writing: strictly): damaged payloads. Keys without a model are not counted."""
-    bad: collections.Counter[str] = collections.Counter()
-    for message in recording.messages:
+class Tally:
+    """What :func:`summarize` counts, one message at a time: give :meth:`add` to
+    :func:`shared.recording_read.read_recording` as ``keep`` and no message is held.
+
+    Attributes:
+        per_key: messages per key.
+        undecodable: per key, messages that are not a valid message of their key's model (as the
+            recorder checked them before writing: strictly): damaged payloads. Keys without a model
+            are not counted.
+        unverified: per key, messages from chunks that fail their CRC check.
+        start_ns, end_ns: the earliest and latest log time, ns (None before the first message).
+        episodes: ids of the episodes with a decision, in order of appearance.
+        summarised: ids of the episodes with a summary.
+    """
+
+    def __init__(self) -> None:
+        self.per_key: collections.Counter[str] = collections.Counter()
+        self.undecodable: collections.Counter[str] = collections.Counter()
+        self.unverified: collections.Counter[str] = collections.Counter()
+        self.start_ns: int | None = None
+        self.end_ns: int | None = None
+        self.episodes: dict[int, None] = {}
+        self.summarised: set[int] = set()
+
+    def add(self, message: RecordedMessage) -> None:
+        """Count ``message``."""
+        self.per_key[message.key] += 1
+        self.unverified[message.key] += not message.intact
+        t = message.log_time_ns
+        self.start_ns = t if self.start_ns is None else min(self.start_ns, t)
+        self.end_ns = t if self.end_ns is None else max(self.end_ns, t)
+        decoded = self._decoded(message)
+        if isinstance(decoded, TriggerDecision):
+            self.episodes.setdefault(decoded.episode)
+        elif isinstance(decoded, EpisodeSummary):
+            self.summarised.add(decoded.episode)
+
+    def _decoded(self, message: RecordedMessage) -> Message | None:
+        """The message as its key's model (strictly, else counted undecodable and read as the agent's
+        messages are read elsewhere, with coercion); None for a key without a model or a payload
+        that does not decode."""
         try:
             model = model_for_key(message.key)
         except UnknownKeyError:
-            continue
+            return None
         try:
-            decode(model, message.data, message.key, message.encoding, strict=True)
+            return decode(model, message.data, message.key, message.encoding, strict=True)
         except MessageError:
-            bad[message.key] += 1
-    return dict(sorted(bad.items()))
+            self.undecodable[message.key] += 1
+        try:
+            return decode(model, message.data, message.key, message.encoding)
+        except MessageError:
+            return None
+
+    def unsummarised(self) -> list[int]:
+        """The episodes with a decision but no summary: the agent (or the recording) stopped during them."""
+        return [e for e in self.episodes if e not in self.summarised]
 
 
 def decoded_metadata(recording: Recording) -> dict[str, dict[str, object]]:
@@ -116,8 +160,9 @@ def decoded_metadata(recording: Recording) -> dict[str, dict[str, object]]:
     return {name: {key: value(text) for key, text in record.items()} for name, record in recording.metadata.items()}
 
 
-def summarize(recording: Recording) -> dict[str, object]:
-    """Messages per key, time span, completeness and damage of a recording.
+def summarize(recording: Recording, tally: Tally | None = None) -> dict[str, object]:
+    """Messages per key, time span, completeness and damage of a recording (``tally``: its
+    messages counted as they were read, when ``recording`` does not hold them).
 
     ``complete`` is True only for a finished, undamaged file whose every message decodes;
     ``missing`` (None when the file has no intact statistics) counts per key the messages the
@@ -125,20 +170,23 @@ def summarize(recording: Recording) -> dict[str, object]:
     is not a valid message of their key; ``unverified`` the messages read from chunks that fail
     their CRC check (they may decode and still differ from what was written).
     """
-    counts = collections.Counter(m.key for m in recording.messages)
-    times = [m.log_time_ns for m in recording.messages]
-    bad = undecodable(recording)
+    if tally is None:
+        tally = Tally()
+        for message in recording.messages:
+            tally.add(message)
+    start, end = tally.start_ns, tally.end_ns
+    bad = dict(sorted((+tally.undecodable).items()))
     return {
         "path": str(recording.path),
         "complete": recording.complete and not bad,
         "finished": recording.finished,
-        "messages": len(recording.messages),
-        "per_key": dict(sorted(counts.items())),
+        "messages": tally.per_key.total(),
+        "per_key": dict(sorted(tally.per_key.items())),
         "undecodable": bad,
-        "unverified": dict(sorted(collections.Counter(m.key for m in recording.messages if not m.intact).items())),
-        "missing": recording.missing(),
+        "unverified": dict(sorted((+tally.unverified).items())),
+        "missing": recording.missing(tally.per_key),
         "damaged": [str(d) for d in recording.damage],
-        "start_ns": min(times) if times else None,
-        "end_ns": max(times) if times else None,
-        "duration_s": (max(times) - min(times)) / 1e9 if times else 0.0,
+        "start_ns": start,
+        "end_ns": end,
+        "duration_s": (end - start) / 1e9 if start is not None else 0.0,
     }

@@ -4,6 +4,9 @@ A recorder that is killed leaves an unfinished file: the reader reads every comp
 the file is just not ``finished``. A damaged file is read as far as its bytes allow: each chunk
 is checked against its CRC, a broken record is skipped up to the next intact chunk, and each
 damaged place becomes a :class:`Damage` saying what was lost. Damaged bytes never raise.
+
+A reader given ``keep`` hands each message over as it is read instead of holding them all, so that
+a summary of a large recording needs about as much memory as the file's size.
 """
 
 from __future__ import annotations
@@ -11,6 +14,7 @@ from __future__ import annotations
 import collections
 import io
 import zlib
+from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
@@ -33,7 +37,7 @@ from shared.mcap_records import (
 )
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, slots=True)
 class RecordedMessage:
     """One message of a recording; ``intact`` is False for one read from a chunk that fails its CRC
     check, whose bytes may differ from those written."""
@@ -69,6 +73,7 @@ class Recording:
     """Every readable message of a file, in file order, and what could not be read.
 
     Attributes:
+        messages: the messages read (empty when :func:`read_recording` handed them to ``keep``).
         finished: the file ends with its footer (the recorder closed it); False for a killed recorder's file.
         damage: the damaged places, in file order; every message read around them is kept.
         expected: messages per key as the file's own statistics count them (a finished file with an
@@ -91,16 +96,21 @@ class Recording:
         """Keys in order of first appearance."""
         return list(dict.fromkeys(m.key for m in self.messages))
 
-    def missing(self) -> dict[str, int] | None:
-        """Messages per key that the file's statistics count but that were not read; None when unknown."""
+    def missing(self, read: collections.Counter[str] | None = None) -> dict[str, int] | None:
+        """Messages per key that the file's statistics count but that were not read (``read``: the
+        messages read per key, when they were not kept); None when unknown."""
         if self.expected is None:
             return None
-        read = collections.Counter(m.key for m in self.messages)
+        read = read if read is not None else collections.Counter(m.key for m in self.messages)
         return {key: n - read[key] for key, n in sorted(self.expected.items()) if n > read[key]}
 
 
-def read_recording(path: Path) -> Recording:
+def read_recording(path: Path, keep: Callable[[RecordedMessage], None] | None = None) -> Recording:
     """Read ``path``: every intact message, and a :class:`Damage` for each place that is not.
+
+    With ``keep``, each message is passed to it in file order and not stored in the recording.
+    (A message read before its channel's schema record then carries ``schema=None``; the
+    recorder always writes the schema first.)
 
     A truncated tail (killed recorder) ends the read without damage: the file is just not
     ``finished``. Damaged bytes never raise: a chunk that fails its CRC check is read as far as
@@ -117,7 +127,7 @@ def read_recording(path: Path) -> Recording:
     data = path.read_bytes()
     if not data.startswith(MAGIC):
         raise EtdeepcError(f"{path}: not an MCAP file")
-    return _Reader(path, data).read()
+    return _Reader(path, data, keep).read()
 
 
 class _Reader:
@@ -127,9 +137,12 @@ class _Reader:
     are known even where their record in the data section is damaged.
     """
 
-    def __init__(self, path: Path, data: bytes) -> None:
+    def __init__(self, path: Path, data: bytes, keep: Callable[[RecordedMessage], None] | None = None) -> None:
         self.data = data
         self.recording = Recording(path)
+        self.collect = keep is None  # the messages go into the recording
+        self.keep = self.recording.messages.append if keep is None else keep
+        self.read_count = 0  # messages read so far
         self.schemas: dict[int, str] = {}
         self.channels: dict[int, tuple[str, int, str | None]] = {}  # id -> (key, schema id, encoding)
         self.unnamed: list[tuple[int, int]] = []  # (message index, schema id) of messages read before their schema
@@ -227,7 +240,7 @@ class _Reader:
         """Read the records of the chunk at ``pos``; one that fails its CRC check is read as far as
         its records go, and its messages outside its time span are dropped."""
         damaged = crc != 0 and zlib.crc32(records) != crc
-        read, dropped, offset, lost = len(self.recording.messages), collections.Counter(), 0, None
+        read, dropped, offset, lost = self.read_count, collections.Counter(), 0, None
         while offset < len(records):
             try:
                 opcode, length = RECORD.unpack_from(records, offset)
@@ -249,7 +262,7 @@ class _Reader:
         problems = [f"{n} messages dropped ({why})" for why, n in dropped.items()] + ([lost] if lost else [])
         if damaged or problems:
             self._damaged(pos, f"chunk{' fails its CRC check (damaged bytes inside)' if damaged else ''}; "
-                          f"{len(self.recording.messages) - read} messages read from it" +
+                          f"{self.read_count - read} messages read from it" +
                           "".join(f"; {p}" for p in problems))
 
     def _definition(self, opcode: int, body: bytes) -> None:
@@ -275,10 +288,11 @@ class _Reader:
             return "log time outside the chunk's time span"
         key, schema_id, encoding = self.channels[channel_id]
         schema = self.schemas.get(schema_id)
-        if schema is None and schema_id:
-            self.unnamed.append((len(self.recording.messages), schema_id))
-        self.recording.messages.append(RecordedMessage(key, log_time, publish_time, body[MESSAGE.size:], schema,
-                                                       encoding, intact=span is None))
+        if schema is None and schema_id and self.collect:
+            self.unnamed.append((self.read_count, schema_id))
+        self.keep(RecordedMessage(key, log_time, publish_time, body[MESSAGE.size:], schema, encoding,
+                                  intact=span is None))
+        self.read_count += 1
         return None
 
 

@@ -10,25 +10,24 @@ from __future__ import annotations
 import argparse
 import logging
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from services.cli.options import PLOT_SUFFIXES, check_reward_rho, emit_json, output_file
 from shared.metrics import rmse_window
 
+if TYPE_CHECKING:
+    from shared.recording_read import Recording
+
 log = logging.getLogger(__name__)
 
 
-def _recording(path: Path):
-    from shared.recording_read import read_recording
-
-    recording = read_recording(path)
+def _warn_if_incomplete(path: Path, recording: Recording, read: int) -> None:
+    """Say when ``recording`` (``read`` messages read) is damaged or unfinished."""
     if recording.damage:
         more = f" (and {len(recording.damage) - 1} more damaged places)" if len(recording.damage) > 1 else ""
-        log.warning("%s is damaged: %s%s; showing its %d readable messages", path, recording.damage[0], more,
-                    len(recording.messages))
+        log.warning("%s is damaged: %s%s; showing its %d readable messages", path, recording.damage[0], more, read)
     elif not recording.finished:
-        log.warning("%s is unfinished (recorder killed?): showing its %d readable messages", path,
-                    len(recording.messages))
-    return recording
+        log.warning("%s is unfinished (recorder killed?): showing its %d readable messages", path, read)
 
 
 def _state(record: dict) -> str:
@@ -41,13 +40,14 @@ def _state(record: dict) -> str:
 
 def cmd_summary(args: argparse.Namespace) -> int:
     """Messages per key, duration and the episodes of a recording."""
-    from shared.recorded_episode import episodes_in, unsummarised
-    from shared.recording import decoded_metadata, summarize
+    from shared.recording import Tally, decoded_metadata, summarize
+    from shared.recording_read import read_recording
 
-    recording = _recording(args.file)
-    episodes = episodes_in(recording)
-    record = summarize(recording) | {"episodes": episodes, "unsummarised": unsummarised(recording, episodes),
-                                     "metadata": decoded_metadata(recording)}
+    tally = Tally()  # the messages are counted as they are read, not kept
+    recording = read_recording(args.file, tally.add)
+    _warn_if_incomplete(args.file, recording, tally.per_key.total())
+    record = summarize(recording, tally) | {"episodes": list(tally.episodes), "unsummarised": tally.unsummarised(),
+                                            "metadata": decoded_metadata(recording)}
     if record["unsummarised"]:
         log.warning("%s: episode(s) %s have no summary: the recording holds only their start (stopped during "
                     "them?)", args.file, ", ".join(map(str, record["unsummarised"])))
@@ -83,11 +83,13 @@ def cmd_plot(args: argparse.Namespace) -> int:
     """Tracking plot of one recorded episode (default: the last), with its metrics."""
     from services.cli.plots import plot_episodes
     from shared.recorded_episode import rebuild
+    from shared.recording_read import read_recording
 
     if args.rho is not None:
         check_reward_rho(args.rho)
     out = output_file(args.out or args.file.with_suffix(".png"), "out", PLOT_SUFFIXES)
-    recording = _recording(args.file)
+    recording = read_recording(args.file)
+    _warn_if_incomplete(args.file, recording, len(recording.messages))
     rebuilt = rebuild(recording, args.episode, args.rho)
     problems = rebuilt.problems()
     for problem in problems:

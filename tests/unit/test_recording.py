@@ -15,8 +15,8 @@ from shared.codec import encode
 from shared.episode import run_episode
 from shared.errors import EtdeepcError
 from shared.messages import ArmState, EpisodeSummary, TipPose
-from shared.recorded_episode import rebuild_episode
-from shared.recording import RecordingWriter, summarize
+from shared.recorded_episode import episodes_in, rebuild_episode
+from shared.recording import RecordingWriter, Tally, summarize
 from shared.recording_read import MAGIC, read_recording
 from shared.references import circle
 from shared.topics import DECISION, EPISODE, STATE, TIP, UnknownKeyError
@@ -155,6 +155,10 @@ def test_damage_never_raises_and_never_passes_for_complete(tmp_path, episode_byt
         path = _write(tmp_path / f"noise{seed}.mcap", _noise(episode_bytes, seed, **kind))
         recording = read_recording(path)
         summary = summarize(recording)
+        tally = Tally()
+        streamed = read_recording(path, tally.add)  # counted as read, not kept: the same summary
+        assert not streamed.messages and summarize(streamed, tally) == summary, (seed, kind)
+        assert list(tally.episodes) == episodes_in(recording), (seed, kind)
         if summary["complete"]:
             assert recording.messages == written, (seed, kind)
         assert all(message in written for message in recording.messages if message.intact), (seed, kind)
