@@ -42,6 +42,8 @@ from shared.trigger.policies import TriggerPolicy
 log = logging.getLogger(__name__)
 
 POSE_QUEUE = 1024  # lockstep: tip poses kept unread; a step reads its own within milliseconds of its arrival
+LOCKSTEP_DEADLINE_S = 1.0  # default solve deadline in lockstep, s
+SOLVER_WAIT_S = 1.0  # before an episode, how long at least to wait for the session to know a solver, s
 
 
 class AgentSettings(SingleWorkerSettings):
@@ -59,7 +61,9 @@ class AgentSettings(SingleWorkerSettings):
     settle_s: float | None = Field(None, ge=0, le=MAX_WAIT_S,
                                    description="wall clock: wait after a command before reading the "
                                    "pose, s (default: 0.1 s or half the period, whichever is shorter)")
-    solve_deadline_s: WaitSeconds = Field(1.0, description="a solve not answered by then counts as failed, s")
+    solve_deadline_s: WaitSeconds | None = Field(
+        None, description="a solve not answered by then counts as failed, s (default: 1 s in lockstep; on a wall "
+        "clock half of what a step leaves after its settle time, so that a late solve cannot make the step late)")
     pose_timeout_s: WaitSeconds = Field(5.0, description="give up an episode when the plant is silent this long, s")
     autostart: int = Field(0, ge=0, description="episodes to run on start-up, once `require` are alive")
     require: list[ServiceName] = Field(["plant", "mocap", "solver"], description="services awaited before autostart")
@@ -67,14 +71,31 @@ class AgentSettings(SingleWorkerSettings):
     exit_when_done: bool = Field(False, description="exit after the autostart episodes")
 
     @model_validator(mode="after")
-    def _settle_within_the_period(self) -> AgentSettings:
-        """On a wall clock the pose is read within the control period (else every episode would fail)."""
+    def _fit_the_clock(self) -> AgentSettings:
+        """On a wall clock the pose is read within the control period (else every episode would fail);
+        an unset solve deadline is set for the clock."""
         if self.clock == "wallclock":
             try:
-                settle_time(self.settle_s, self.rate_hz)
+                left = self.time_left_s()
             except InputError as exc:
                 raise ValueError(str(exc)) from None
+            if self.solve_deadline_s is None:
+                self.solve_deadline_s = 0.5 * left
+        elif self.solve_deadline_s is None:
+            self.solve_deadline_s = LOCKSTEP_DEADLINE_S
         return self
+
+    def time_left_s(self) -> float:
+        """Wall clock: what a step leaves for its work (the solve above all) after its settle time, s."""
+        return 1.0 / self.rate_hz - settle_time(self.settle_s, self.rate_hz)
+
+    def late_solve_warning(self) -> str | None:
+        """Why a solve that takes its whole deadline would make a wall-clock step late, or None."""
+        if self.clock != "wallclock" or self.solve_deadline_s < (left := self.time_left_s()):
+            return None
+        return (f"solve_deadline_s {self.solve_deadline_s:g} s is not shorter than the {left:g} s a step of the "
+                f"{self.rate_hz:g} Hz clock leaves after its settle time: a slow solve will make steps late "
+                "(the clock stretches) instead of the plan buffer supplying them")
 
 
 class Agent:
@@ -113,7 +134,7 @@ class Agent:
         if policy is not None:
             self.policy.set(policy)
         episode, self.next_episode = self.next_episode, self.next_episode + 1
-        if not self.solver.wait_for_server(s.solve_deadline_s):
+        if not self.solver.wait_for_server(max(s.solve_deadline_s, SOLVER_WAIT_S)):
             log.warning("episode %d: no solver on %s; every step without a plan holds the last command",
                         episode, self.solver.key)
         if s.freeze_heap:
@@ -186,6 +207,8 @@ def checked_start(settings: AgentSettings) -> TriggerPolicy:
 def run(settings: AgentSettings, stop: threading.Event) -> int:
     """Serve episode requests (and run ``autostart`` episodes) until ``stop``."""
     policy = checked_start(settings)  # bad settings are named before the session is tried
+    if warning := settings.late_solve_warning():
+        log.warning("%s", warning)
     with open_bus(settings, "agent") as bus:
         agent = Agent(settings, bus, stop, policy)
         runs = bus.serve(RUN)

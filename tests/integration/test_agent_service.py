@@ -98,6 +98,24 @@ def test_a_late_solve_keeps_the_buffer(services, bus: Bus, bus_config, controlle
     assert summary.solve_failures == 1 and deadlines == [0.5] * 5
 
 
+def test_on_a_wall_clock_a_silent_solver_does_not_slow_the_clock(services, bus: Bus, bus_config):
+    """A replica that takes every request and answers none: each step waits the default deadline,
+    which fits the period, holds the last command and stays on the 10 Hz clock (with the former
+    1 s deadline, 10 steps took 10 s)."""
+    services(run_plant, settings_for(PlantSettings, bus_config, clock="wallclock", rate_hz=10.0), "plant")
+    services(run_mocap, settings_for(MocapSettings, bus_config), "mocap")
+    services(run_agent, settings_for(AgentSettings, bus_config, clock="wallclock", rate_hz=10.0), "agent")
+    silent = bus.serve(SOLVE)  # declared, never read
+    bus.wait_alive(["plant", "mocap", "agent"], 30)
+    decisions = bus.fifo(DECISION)
+    summary = bus.client(RUN, 60).call(EpisodeRequest(steps=10))
+    got = [decisions.recv(5) for _ in range(10)]
+    assert (summary.steps, summary.solve_failures) == (10, 10)
+    assert all("no reply within 0.025 s" in d.solve_error for d in got)
+    assert summary.wall_time_s < 3.0  # 1 s on the clock; more only on a loaded machine
+    assert silent.channel.received >= 10  # every step's request reached the replica: the failures are timeouts
+
+
 def test_a_plan_beyond_the_actuator_range_keeps_the_buffer(services, bus: Bus, bus_config, controller):
     def serve(count, request, reply) -> None:  # the second plan is well formed but out of the actuator's reach
         if count == 2:

@@ -53,7 +53,9 @@ def test_wall_clock_episode_runs_on_the_clock(services, bus, bus_config, dataset
     services(run_plant, settings_for(PlantSettings, bus_config, clock="wallclock", rate_hz=2.0), "plant")
     services(run_mocap, settings_for(MocapSettings, bus_config), "mocap")
     services(run_solver, settings_for(SolverSettings, bus_config, dataset=dataset_file), "solver")
-    services(run_agent, settings_for(AgentSettings, bus_config, clock="wallclock", rate_hz=10.0), "agent")
+    # A deadline longer than the default 25 ms, so that a loaded machine does not fail a solve.
+    services(run_agent, settings_for(AgentSettings, bus_config, clock="wallclock", rate_hz=10.0,
+                                     solve_deadline_s=0.5), "agent")
     bus.wait_alive(["plant", "mocap", "solver", "agent"], 60)
     tips = bus.fifo(TIP)
     summary = bus.client(RUN, 60).call(EpisodeRequest(steps=20, seed=1))

@@ -119,6 +119,19 @@ def test_agent_refuses_a_settle_time_beyond_the_wall_clock_period_at_start(capsy
     assert AgentSettings(clock="lockstep", settle_s=0.3).settle_s == 0.3  # unused in lockstep
 
 
+def test_the_agents_solve_deadline_fits_its_clock() -> None:
+    """On a wall clock a solve that times out must leave the step on time: the default deadline is
+    half of what the period leaves after the settle time; a longer one given is kept, with a warning."""
+    assert AgentSettings().solve_deadline_s == 1.0
+    assert AgentSettings(clock="wallclock").solve_deadline_s == pytest.approx(0.5 * (0.25 - 0.1))
+    assert AgentSettings(clock="wallclock", rate_hz=10).solve_deadline_s == pytest.approx(0.5 * (0.1 - 0.05))
+    assert AgentSettings(clock="wallclock").late_solve_warning() is None
+    assert AgentSettings(clock="lockstep", solve_deadline_s=30).late_solve_warning() is None
+    slow = AgentSettings(clock="wallclock", solve_deadline_s=0.15)
+    assert slow.solve_deadline_s == 0.15
+    assert slow.late_solve_warning().startswith("solve_deadline_s 0.15 s is not shorter than the 0.15 s")
+
+
 def test_a_rho_beyond_the_largest_is_refused_everywhere_naming_it() -> None:
     """Past 1e6 a solve outweighs any tracking error; by 1e39 rewards overflow torch's float32 and
     returns overflow at 1e308: every configuration that takes a rho refuses it."""
