@@ -29,7 +29,8 @@ class RecordingWriter:
     """Append bus messages to an MCAP file.
 
     Args:
-        path: the .mcap file (created, parents too).
+        path: the .mcap file, created with its parents (:class:`FileExistsError` if it exists: a
+            recording is never overwritten, not even by a writer started at the same moment).
         chunk_size_bytes: chunk size; small chunks bound what a crash loses.
         metadata: string pairs stored as the file's ``etdeepc`` metadata record.
     """
@@ -37,7 +38,7 @@ class RecordingWriter:
     def __init__(self, path: Path, chunk_size_bytes: int = 32 * 1024, metadata: dict[str, str] | None = None) -> None:
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._file = self.path.open("wb")
+        self._file = self.path.open("xb")
         self._writer = Writer(self._file, chunk_size=chunk_size_bytes, compression=CompressionType.NONE)
         self._writer.start(profile=PROFILE, library=LIBRARY)
         if metadata:

@@ -115,21 +115,36 @@ def check_args(args: argparse.Namespace) -> None:
     parse_policy(args.policy)
     check_spec(args.reference, ArmParams(), args.steps)
     check_reward_rho(args.rho)
+    check_data_source(args.dataset, args.data_seed)
+    if args.dataset is not None:  # read once here: a bad file is named before any service starts
+        Dataset.load(args.dataset)
+    # the outputs last: checking them creates their directories, which bad input should not leave behind
     if args.plot is not None:
         output_file(args.plot, "plot", PLOT_SUFFIXES)
     if args.out_dir is not None and any(output_dir(args.out_dir, "out_dir").glob("*")):
         # its logs, services.json and recording would be overwritten before the recorder refused
         raise InputError("out_dir", f"{args.out_dir} is not empty (an earlier run?); name a new directory")
-    check_data_source(args.dataset, args.data_seed)
-    if args.dataset is not None:  # read once here: a bad file is named before any service starts
-        Dataset.load(args.dataset)
+
+
+def new_run_dir(parent: Path, name: str) -> Path:
+    """A directory ``parent/name`` made for this run alone: ``name-2``, ``name-3``, ... when another
+    run (one started in the same second) has it."""
+    parent.mkdir(parents=True, exist_ok=True)
+    path, k = parent / name, 1
+    while True:
+        try:
+            path.mkdir()
+            return path
+        except FileExistsError:
+            k += 1
+            path = parent / f"{name}-{k}"
 
 
 def run_up(args: argparse.Namespace) -> dict:
     """Start, run one episode, stop; returns the result record."""
     check_args(args)
     start = time.perf_counter()
-    run_dir = args.out_dir or Path("runs") / f"up-{datetime.now(UTC).strftime('%Y%m%dT%H%M%SZ')}"
+    run_dir = args.out_dir or new_run_dir(Path("runs"), f"up-{datetime.now(UTC).strftime('%Y%m%dT%H%M%SZ')}")
     run_dir.mkdir(parents=True, exist_ok=True)
     request = EpisodeRequest(policy=args.policy, reference=args.reference, steps=args.steps, seed=args.seed,
                              rho=args.rho)

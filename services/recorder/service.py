@@ -68,6 +68,8 @@ class Recorder:
         try:
             self.writer = RecordingWriter(settings.out, settings.chunk_size_bytes,
                                           {"arm_id": bus.arm_id, "key_expr": settings.key_expr, **made_by})
+        except FileExistsError:  # since the check at start: another recorder on the same file
+            raise InputError("out", f"{settings.out} exists; the recorder does not overwrite a recording") from None
         except OSError as exc:
             raise InputError("out", f"{settings.out}: cannot write it ({exc.strerror or exc})") from None
         self.bus = bus

@@ -212,6 +212,22 @@ def test_a_recording_removed_under_the_recorder_is_reported_lost(services, bus: 
     assert recorder.stop() == 2 and not out.exists()
 
 
+def test_a_recording_that_appears_after_the_recorders_check_is_not_overwritten(bus, tmp_path):
+    """Two recorders started at once on one file both pass the check at start; the file is then
+    created exclusively, so the second is refused, naming ``out``, and the first's bytes stay."""
+    from services.recorder.service import Recorder
+
+    out = tmp_path / "same.mcap"
+    first = Recorder(RecorderSettings(out=out), bus)
+    first.writer.flush()
+    written = out.read_bytes()
+    with pytest.raises(InputError) as info:
+        Recorder(RecorderSettings(out=out), bus)
+    assert info.value.field == "out" and "does not overwrite" in str(info.value)
+    assert out.read_bytes() == written
+    first.writer.close()
+
+
 def test_an_output_the_recorder_cannot_write_is_named_and_left_alone(bus_config):
     unwritable = Path("/proc/etdeepc-recording.mcap")  # no one may create a file there, not even root
     with pytest.raises(InputError) as info:

@@ -110,7 +110,15 @@ def test_up_names_an_unreadable_data_set_before_starting_any_service(tmp_path):
     done = subprocess.run([*ETDEEPC, "up", "--no-trainer", "--dataset", str(junk), "--out-dir", str(run_dir)],
                           cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert done.returncode == 2 and f"{junk}: not a readable etdeepc data set" in done.stderr
-    assert not (run_dir / "services.json").exists()
+    assert not run_dir.exists()  # bad input leaves no run directory behind
+
+
+def test_runs_started_in_the_same_second_get_directories_of_their_own(tmp_path):
+    from services.cli.up import new_run_dir
+
+    made = [new_run_dir(tmp_path / "runs", "up-20261220T042055Z") for _ in range(3)]
+    assert [p.name for p in made] == ["up-20261220T042055Z", "up-20261220T042055Z-2", "up-20261220T042055Z-3"]
+    assert all(p.is_dir() for p in made)
 
 
 def test_up_names_the_episode_timeout_it_ran_out_of(tmp_path, dataset_file):
