@@ -16,6 +16,7 @@ from __future__ import annotations
 import argparse
 import logging
 import time
+from collections.abc import Callable
 
 from services.cli.evaluate import REPORTED
 from services.cli.options import emit_json, key_values, positive_float, positive_int, seed_arg
@@ -51,13 +52,29 @@ def describe(summary: EpisodeSummary) -> str:
             f"{summary.seed}, rho {summary.rho:g}): {key_values(values, _SHOWN)}")
 
 
+def may_answer(request: EpisodeRequest, sent_at: float, slack_s: float = 1.0) -> Callable[[EpisodeSummary], bool]:
+    """Whether a summary on ``agent/episode`` can be that of ``request``, sent at ``sent_at``
+    (monotonic s): the fields the request set are the summary's, and the episode started after it
+    (within ``slack_s``). Another client's episode or a replayed summary fails one or the other."""
+    # what the request asked for (a policy file's summary names the policy otherwise)
+    wanted = request.model_dump(include={"reference", "steps", "seed", "rho"}, exclude_none=True)
+
+    def accept(summary: EpisodeSummary) -> bool:
+        ran = summary.model_dump(include=set(wanted))
+        return ran == wanted and summary.wall_time_s <= time.monotonic() - sent_at + slack_s
+
+    return accept
+
+
 def summary_after_a_lost_query(bus: Bus, summaries: Subscription[EpisodeSummary], left_s: float,
-                               absent_s: float) -> EpisodeSummary | None:
-    """The next summary on ``agent/episode`` within ``left_s`` s; None sooner once no agent has been
-    alive for ``absent_s`` s (a restarted router is back, with the agent's token, in seconds)."""
+                               absent_s: float, accept: Callable[[EpisodeSummary], bool] | None = None,
+                               ) -> EpisodeSummary | None:
+    """The next summary on ``agent/episode`` (for which ``accept`` holds) within ``left_s`` s; None
+    sooner once no agent has been alive for ``absent_s`` s (a restarted router is back, with the
+    agent's token, in seconds)."""
     deadline, absent_since = time.monotonic() + left_s, None
     while (left := deadline - time.monotonic()) > 0:
-        if (summary := summaries.recv(min(left, 1.0))) is not None:
+        if (summary := summaries.recv_where(accept, min(left, 1.0))) is not None:
             return summary
         if "agent" in bus.alive():
             absent_since = None
@@ -91,7 +108,8 @@ def cmd_run(args: argparse.Namespace) -> int:
             # The query ended before its deadline. A router that restarted loses the query, not the
             # episode: the agent's summary of it may still come.
             log.warning("%s after %.1f s; waiting for the episode's summary on agent/episode", exc, waited_s)
-            summary = summary_after_a_lost_query(bus, summaries, args.timeout_s - waited_s, args.wait_s)
+            summary = summary_after_a_lost_query(bus, summaries, args.timeout_s - waited_s, args.wait_s,
+                                                 may_answer(request, started))
             if summary is None:
                 return timed_out(args.command, TimeoutError(
                     f"{exc} after {waited_s:.1f} s, before --timeout-s: the agent or the router went away (no "

@@ -340,3 +340,25 @@ def test_a_cached_baseline_matches_its_target_to_rounding(tmp_path):
     assert _cached(path, target_rate=0.3998, seeds=[0, 1], data_seed=0) is not None  # another summation order
     assert _cached(path, target_rate=0.40, seeds=[0, 1], data_seed=0) is None
     assert _cached(path, target_rate=0.3998, seeds=[0, 2], data_seed=0) is None
+
+
+def test_after_a_lost_query_run_takes_only_a_summary_that_can_be_its_episodes():
+    """A replayed summary, an earlier episode or another client's ends while `run` waits on
+    agent/episode: only one with the request's fields, begun after the request, is taken."""
+    import time
+
+    from services.cli.run_episode import may_answer
+    from shared.messages import EpisodeRequest, EpisodeSummary
+
+    def summary(**fields) -> EpisodeSummary:
+        base = {"policy": "periodic", "reference": "circle", "seed": 3, "rho": 1.0, "clock": "lockstep",
+                "steps": 50, "rmse_mm": 0.2, "rmse_full_mm": 0.3, "trigger_rate": 1.0, "decision_time_s": 0.01,
+                "return": -9.0, "solves": 50, "solve_failures": 0, "wall_time_s": 0.5}
+        return EpisodeSummary.model_validate(base | fields)
+
+    accept = may_answer(EpisodeRequest(steps=50, seed=3, policy="models/x.zip"), time.monotonic() - 2.0)
+    assert accept(summary())
+    assert not accept(summary(steps=200))  # another client's episode
+    assert not accept(summary(seed=4))
+    assert not accept(summary(wall_time_s=30.0))  # begun long before the request: an earlier one, or replayed
+    assert may_answer(EpisodeRequest(), time.monotonic())(summary(steps=200, seed=None))  # nothing to tell apart
