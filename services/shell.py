@@ -86,13 +86,15 @@ def check_environment(cls: type[ServiceSettings], environ: Mapping[str, str]) ->
 
 
 def settings_problem(cls: type[ServiceSettings], exc: SettingsError) -> str:
-    """``exc`` in words: for a value the environment gave that does not parse (a list or a group
-    is JSON), the variable and the parser's reason."""
-    source = re.fullmatch(r'error parsing value for field "(\w+)" from source "EnvSettingsSource"', str(exc))
+    """``exc`` in words: for a value the environment or the command line gave that does not parse
+    (a list or a group is JSON), the variable or option and the parser's reason."""
+    source = re.fullmatch(r'error parsing value for field "(\w+)" from source "(Env|Cli)SettingsSource"', str(exc))
     if source is None or exc.__cause__ is None:
         return str(exc)
-    var = cls.model_config.get("env_prefix", "").upper() + source.group(1).upper()
-    return f"{var}: not a valid value for {source.group(1)} (lists and groups are JSON): {exc.__cause__}"
+    field = source.group(1)
+    given = (cls.model_config.get("env_prefix", "").upper() + field.upper() if source.group(2) == "Env"
+             else "--" + field.replace("_", "-"))
+    return f"{given}: not a valid value for {field} (lists and groups are JSON): {exc.__cause__}"
 
 
 def install_stop_signals(stop: threading.Event) -> None:

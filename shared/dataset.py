@@ -72,7 +72,8 @@ class Dataset:
         except FileNotFoundError:
             raise DatasetError(f"{path}: no such data set file") from None
         except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as exc:
-            reason = "not an .npz archive" if "pickle" in str(exc) else str(exc)
+            reason = ("it holds Python objects, which are never loaded from a file" if "pickle" in str(exc)
+                      else str(exc))
             raise DatasetError(f"{path}: not a readable etdeepc data set ({reason})") from None
         if not isinstance(meta, dict):
             raise DatasetError(f"{path}: meta is a JSON {type(meta).__name__}, expected an object")

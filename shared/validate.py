@@ -36,4 +36,6 @@ def first_problem(exc: ValidationError) -> InputError:
     dotted location, or the model's name; a validator's own message without pydantic's "Value error, ")."""
     first = exc.errors()[0]
     field = ".".join(str(part) for part in first["loc"]) or exc.title
-    return InputError(field, f"{first['msg'].removeprefix('Value error, ')} (got {first.get('input')!r})")
+    message = first["msg"].removeprefix("Value error, ")
+    # a model's own check (no location) names its fields itself; its input is the whole model
+    return InputError(field, f"{message} (got {first.get('input')!r})" if first["loc"] else message)

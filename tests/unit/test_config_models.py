@@ -218,3 +218,18 @@ def test_a_group_whose_environment_variable_is_not_json_names_the_variable(monke
     err = capsys.readouterr().err.strip()
     assert err.startswith("invalid settings: ETDEEPC_PLANT_EFFECTS: not a valid value for effects")
     assert "Expecting ',' delimiter" in err and len(err.splitlines()) == 1
+
+
+def test_a_list_option_that_is_not_json_names_the_option(capsys) -> None:
+    from services.mocap.service import MocapSettings
+
+    assert main(MocapSettings, lambda _settings, _stop: 0, ["--offset-mm", "[1,2,nan]"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("invalid settings: --offset-mm: not a valid value for offset_mm (lists and groups are JSON)")
+    assert len(err.splitlines()) == 1
+
+
+def test_a_check_across_settings_names_its_field_without_echoing_every_setting(capsys) -> None:
+    assert main(AgentSettings, lambda _settings, _stop: 0, ["--clock", "wallclock", "--settle-s", "0.3"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err == "invalid settings: AgentSettings: settle_s: 0.3 s must lie in [0, 0.25) s, the control period"

@@ -82,6 +82,13 @@ def test_a_single_npy_array_under_an_npz_name_is_refused(tmp_path):
         Dataset.load(path)
 
 
+def test_an_archive_of_python_objects_is_named_so_and_never_unpickled(tmp_path):
+    path = tmp_path / "objects.npz"
+    np.savez(path, u_steps=np.array([object()] * 3, dtype=object), y_mm=np.zeros((3, 3)), meta="{}")
+    with pytest.raises(DatasetError, match="it holds Python objects, which are never loaded from a file"):
+        Dataset.load(path)
+
+
 @pytest.mark.parametrize(("scale_u", "shift_y", "match"), [(10.0, 0.0, "u_steps reaches 17640 steps"),
                                                              (1e200, 0.0, "u_steps reaches 1.764e"),
                                                              (1.0, 1e6, r"y_mm reaches 1\.0000\de\+06 mm")])
