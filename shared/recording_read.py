@@ -151,6 +151,8 @@ class _Reader:
     def read(self) -> Recording:
         end = self._summary()
         pos = len(MAGIC)
+        if pos < end and self.data[pos] != Opcode.HEADER:  # every writer's first record, flushed at once
+            self._damaged(pos, f"the file starts with a {record_name(self.data[pos])} record, not a header")
         while pos < end:
             try:
                 pos = self._record(pos, end)
@@ -212,11 +214,11 @@ class _Reader:
         if end - pos < RECORD.size:
             raise UnreadableError("the data ends inside a record header", at_end=True)
         opcode, length = RECORD.unpack_from(self.data, pos)
+        if opcode not in KNOWN:  # first: noise is no killed writer's last record, whatever length it reads as
+            raise UnreadableError(f"unknown record type {record_name(opcode)}")
         if length > end - pos - RECORD.size:
             raise UnreadableError(f"{record_name(opcode)} record of {length} bytes runs past the end of the data",
                                    at_end=True)
-        if opcode not in KNOWN:
-            raise UnreadableError(f"unknown record type {record_name(opcode)}")
         lo, hi = pos + RECORD.size, pos + RECORD.size + length
         if opcode == Opcode.CHUNK:
             self._chunk(pos, *chunk_records(self.data, lo, hi))

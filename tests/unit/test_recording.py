@@ -246,6 +246,16 @@ def test_a_cleanly_cut_file_is_unfinished_not_damaged(tmp_path, episode_bytes):
                                   f"the log covers steps 0-{rebuilt.steps - 1}"]
 
 
+def test_noise_after_the_magic_is_damage_not_an_unfinished_file(tmp_path):
+    """A killed recorder's file holds a header and whole records; random bytes after the magic
+    (whatever length their first record reads as) are damage."""
+    for seed in range(40):
+        rng = random.Random(seed)
+        path = _write(tmp_path / f"noise{seed}.mcap", MAGIC + bytes(rng.randrange(256) for _ in range(5000)))
+        recording = read_recording(path)
+        assert recording.damage and not recording.messages, seed
+
+
 def test_a_directory_is_not_a_recording(tmp_path):
     with pytest.raises(EtdeepcError, match=f"{tmp_path}: is a directory"):
         read_recording(tmp_path)
