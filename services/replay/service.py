@@ -12,17 +12,19 @@ replayed as far as it goes.
 
 from __future__ import annotations
 
+import collections
 import logging
 import threading
 import time
 from pathlib import Path
+from typing import NamedTuple
 
 from pydantic import Field, field_validator
 from pydantic_settings import SettingsConfigDict
 
 from services.shell import ServiceSettings, declare_ready
 from shared.bus import open_bus
-from shared.codec import encoding_of
+from shared.codec import MessageError, decode, encoding_of
 from shared.errors import EtdeepcError
 from shared.limits import WaitSeconds
 from shared.recording_read import RecordedMessage, read_recording
@@ -53,12 +55,21 @@ class ReplaySettings(ServiceSettings):
         return value
 
 
-def selected(messages: list[RecordedMessage], patterns: list[str]) -> tuple[list[RecordedMessage], set[str], int]:
-    """The messages to replay, the unknown keys skipped and how many policy announcements were held
-    back: the messages on known keys matching ``patterns``, or with none, on every known key but
-    :data:`POLICY`'s."""
+class Selection(NamedTuple):
+    """What of a recording is replayed, and what is not."""
+
+    messages: list[RecordedMessage]  # to replay, in file order
+    unknown: set[str]  # keys without a model
+    held: int  # policy announcements held back
+    undecodable: dict[str, int]  # per key, payloads that are not a valid message of the key's model
+
+
+def selected(messages: list[RecordedMessage], patterns: list[str]) -> Selection:
+    """The messages on known keys matching ``patterns`` (with none, on every known key but
+    :data:`POLICY`'s) whose payloads are valid messages of their key's model (strictly, as the
+    recorder checked them), and what was left out."""
     unknown: set[str] = set()
-    keep, held = [], 0
+    keep, held, undecodable = [], 0, collections.Counter()
     for message in messages:
         if patterns and not any(key_matches(p, message.key) for p in patterns):
             continue
@@ -69,9 +80,14 @@ def selected(messages: list[RecordedMessage], patterns: list[str]) -> tuple[list
             continue
         if not patterns and topic is POLICY:
             held += 1
-        else:
-            keep.append(message)
-    return keep, unknown, held
+            continue
+        try:
+            decode(topic.model, message.data, message.key, message.encoding, strict=True)
+        except MessageError:
+            undecodable[message.key] += 1
+            continue
+        keep.append(message)
+    return Selection(keep, unknown, held, dict(undecodable))
 
 
 def run(settings: ReplaySettings, stop: threading.Event) -> int:
@@ -81,16 +97,19 @@ def run(settings: ReplaySettings, stop: threading.Event) -> int:
         more = f" (and {len(recording.damage) - 1} more damaged places)" if len(recording.damage) > 1 else ""
         raise EtdeepcError(f"{settings.file}: damaged MCAP data at {recording.damage[0]}{more}; not replayed "
                            "(`etdeepc mcap summary` says what is readable)")
-    messages, unknown, held = selected(recording.messages, settings.keys)
+    messages, unknown, held, undecodable = selected(recording.messages, settings.keys)
     if not messages:
         wanted = f"matches {settings.keys}" if settings.keys else f"is not {POLICY.path}"
         raise EtdeepcError(f"{settings.file}: none of its {len(recording.messages)} messages is on a key that "
-                           f"{wanted} and has a model")
+                           f"{wanted} and has a model, and whose payload is valid")
     if held:
         log.info("%d policy announcement(s) not replayed: they would switch a running agent's policy "
                  "(--keys 'softarm/*/%s' replays them)", held, POLICY.path)
     for key in sorted(unknown):
         log.warning("%s: no model is bound to this key; its messages are not replayed", key)
+    for key, count in sorted(undecodable.items()):
+        log.warning("%s: %d message(s) are not valid %s messages (damaged payloads?); not replayed", key, count,
+                    model_for_key(key).__name__)
     if not recording.finished:
         log.warning("%s is unfinished (recorder killed?): replaying the %d readable messages", settings.file,
                     len(recording.messages))

@@ -247,15 +247,31 @@ def test_replay_refuses_what_it_cannot_replay(recorded_episode, tmp_path):
 
 
 def test_replay_holds_back_policy_announcements_unless_its_keys_name_them():
-    def on(path: str) -> RecordedMessage:
-        return RecordedMessage(f"softarm/arm0/{path}", 0, 0, b"{}", None, None)
+    from shared.codec import encode
+    from shared.messages import PolicyAnnouncement
 
-    recording = [on("mocap/tip"), on("trainer/policy"), on("plant/temperature")]
-    keep, unknown, held = selected(recording, [])
+    def on(path: str, message) -> RecordedMessage:
+        return RecordedMessage(f"softarm/arm0/{path}", 0, 0, encode(message), None, None)
+
+    announcement = PolicyAnnouncement(job_id="j", path="p.zip", sha256="0" * 64, algorithm="ppo", rho=1.0, seed=0,
+                                      steps=200)
+    recording = [on("mocap/tip", TipPose(x_mm=0.0, y_mm=0.0, z_mm=-93.0)), on("trainer/policy", announcement),
+                 on("plant/temperature", TipPose(x_mm=0.0, y_mm=0.0, z_mm=-93.0))]
+    keep, unknown, held, undecodable = selected(recording, [])
     assert [m.key for m in keep] == ["softarm/arm0/mocap/tip"] and held == 1  # it would switch a running agent
-    assert unknown == {"softarm/arm0/plant/temperature"}
-    keep, _, held = selected(recording, ["softarm/*/trainer/**"])
+    assert unknown == {"softarm/arm0/plant/temperature"} and undecodable == {}
+    keep, _, held, _ = selected(recording, ["softarm/*/trainer/**"])
     assert [m.key for m in keep] == ["softarm/arm0/trainer/policy"] and held == 0
+
+
+def test_replay_leaves_out_payloads_that_are_not_their_keys_messages():
+    """An intact file may still hold bytes no receiver could take (another writer's CBOR, say)."""
+    tip = "softarm/arm0/mocap/tip"
+    good = RecordedMessage(tip, 0, 0, TipPose(x_mm=0.0, y_mm=0.0, z_mm=-93.0).model_dump_json().encode(), None, None)
+    bad = [RecordedMessage(tip, 1, 1, payload, None, None)
+           for payload in (b"\xa3ax\x00", b'{"x_mm": "0", "y_mm": 0, "z_mm": -93}')]  # CBOR; a number as a string
+    keep, _, _, undecodable = selected([good, *bad], [])
+    assert keep == [good] and undecodable == {tip: 2}
 
 
 def test_a_recording_that_starts_mid_episode_is_named_not_plotted(recorded_episode, tmp_path):
