@@ -94,11 +94,14 @@ def sweep_config(args: argparse.Namespace):
     for field, values in (("algos", algos), ("rhos", rhos)):
         if len(set(values)) < len(values):
             raise InputError(field, f"{getattr(args, field)!r} names a value twice: its cells would count twice")
+    labels = [f"{r:g}" for r in rhos]  # as the cells' directories and the baselines' files name them
+    if clash := next((label for label in labels if labels.count(label) > 1), None):
+        same = " and ".join(repr(r) for r, label in zip(rhos, labels, strict=True) if label == clash)
+        raise InputError("rhos", f"{same} would share the files of rho{clash}; give values that differ in their "
+                         "first 6 significant digits")
     train = {"reference": {"kind": args.reference}, "randomisation": {"enabled": args.randomise},
              "normalisation": {"enabled": args.normalise}, "selection": args.selection,
              "data_seed": args.data_seed}
-    if args.hyper:
-        raise InputError("hyper", "per-algorithm overrides are not supported in a sweep; use `etdeepc train`")
     return validated(SweepConfig, {"algos": algos, "rhos": rhos, "seeds": parse_seeds(args.seeds), "steps": args.steps,
                                    "eval_seeds": parse_seeds(args.eval_seeds, "eval_seeds"), "train": train,
                                    "clarabel_algos": ["ppo"] if args.clarabel_seeds != "none" else []})

@@ -82,7 +82,6 @@ def add_train_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--selection", default="validation",
                    help="checkpoint: validation (the default: best on the validation circles, never the test "
                         "circle) | last")
-    p.add_argument("--hyper", default=None, help='JSON overrides of the algorithm settings, e.g. \'{"gamma": 0.99}\'')
     p.add_argument("--data-seed", type=seed_arg, default=0, help="noise seed of the ramp-and-hold data set (default 0)")
 
 
@@ -93,5 +92,6 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--rho", type=float, required=True, help="price of one solve in the reward (> 0)")
     p.add_argument("--seed", type=seed_arg, default=0, help="seed of the run (default 0)")
     p.add_argument("--out", type=Path, required=True, help="output directory")
+    p.add_argument("--hyper", default=None, help='JSON overrides of the algorithm settings, e.g. \'{"gamma": 0.99}\'')
     add_train_options(p)
     p.set_defaults(func=cmd_train)

@@ -150,11 +150,13 @@ def _keep_interrupted(model, meta: dict, validator: _Validator, config: TrainCon
             save_policy(best, out_dir / files["best_so_far"], meta | {"checkpoint": "validation", **validator.best})
             validator.best_path.unlink()
         record = {"config": config.model_dump(mode="json"), "steps_run": steps, "wall_s": wall_s,
-                  "stopped_by": f"{type(exc).__name__}: {exc}", "best_so_far": validator.best, "files": files,
-                  "provenance": provenance(seed=config.seed)}
+                  "stopped_by": ": ".join(part for part in (type(exc).__name__, str(exc)) if part),
+                  "best_so_far": validator.best, "files": files, "provenance": provenance(seed=config.seed)}
         write_text_atomically(out_dir / INTERRUPTED, json.dumps(record, indent=2, default=str) + "\n")
-        log.warning("%s rho=%g seed=%d stopped at step %d of %d: its weights and best checkpoint so far are in %s",
-                    config.algo, config.rho, config.seed, steps, config.steps, out_dir)
+        kept = "its weights and best checkpoint so far are" if "best_so_far" in files else \
+            "its weights are (no validation had run yet)"
+        log.warning("%s rho=%g seed=%d stopped at step %d of %d: %s in %s", config.algo, config.rho, config.seed,
+                    steps, config.steps, kept, out_dir)
     except Exception:
         log.exception("could not keep the interrupted run's files in %s", out_dir)
 

@@ -335,7 +335,7 @@ def test_a_run_whose_weights_stop_being_finite_is_called_diverged(tmp_path, monk
     assert not (tmp_path / "config.json").exists() and not (tmp_path / "policy.zip").exists()  # no policy to offer
 
 
-def test_sigterm_stops_a_training_run_as_ctrl_c_does(tmp_path, monkeypatch) -> None:
+def test_sigterm_stops_a_training_run_as_ctrl_c_does(tmp_path, monkeypatch, caplog) -> None:
     from shared.rl import training
 
     def terminated_at_300(done: int, _total: int) -> None:
@@ -349,6 +349,8 @@ def test_sigterm_stops_a_training_run_as_ctrl_c_does(tmp_path, monkeypatch) -> N
     out = tmp_path / "run"
     assert main(["-q", "train", "--algo", "ppo", "--rho", "1", "--steps", "1000", "--out", str(out)]) == 143
     record = json.loads((out / "interrupted.json").read_text())
-    assert record["stopped_by"].startswith("Terminated") and record["steps_run"] >= 300
+    assert record["stopped_by"] == "Terminated" and record["steps_run"] >= 300  # no empty message after it
+    assert record["best_so_far"] is None and "best_so_far" not in record["files"]  # stopped before a validation
+    assert "its weights are (no validation had run yet) in" in caplog.text
     assert (out / "interrupted.zip").is_file() and not (out / "config.json").exists()
     assert signal.getsignal(signal.SIGTERM) == default

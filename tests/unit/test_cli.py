@@ -88,6 +88,7 @@ def test_bad_input_gives_one_clear_line(capsys, dataset_file, args, needle):
     (["compare", "--seeds", "0,1,0"], "seeds: seed(s) 0 given twice"),
     (["sweep", "--algos", "ppo,ppo"], "algos: 'ppo,ppo' names a value twice"),
     (["sweep", "--rhos", "1,1.0"], "rhos: '1,1.0' names a value twice"),
+    (["sweep", "--rhos", "0.1,0.1000001"], "rhos: 0.1 and 0.1000001 would share the files of rho0.1"),
     (["sweep", "--rhos", "0.5,,1"], "rhos: '0.5,,1' has an empty item"),
     (["compare", "--threshold", "nan"], "--threshold: must be a number >= 0"),
     (["sweep", "--algos", "ppo,"], "algos: 'ppo,' has an empty item"),
