@@ -129,8 +129,9 @@ def cmd_compare(args: argparse.Namespace) -> int:
     names = [policy.name for policy in policies]
     for spec, name in zip(specs, names, strict=True):
         if names.count(name) > 1:
-            raise InputError("policy", f"{spec} is named {name!r} like another policy of the comparison "
-                                       "(copy or rename its file to tell them apart)")
+            hint = ("copy or rename its file to tell them apart" if spec.endswith(".zip") else
+                    "compare already has periodic and --threshold's rule; give --policy only policy files")
+            raise InputError("policy", f"{spec} is named {name!r} like another policy of the comparison ({hint})")
     plot = args.plot and output_file(args.plot, "plot", PLOT_SUFFIXES)
     controller = controller_from_args(args)
     rows: dict[str, list[dict]] = {}

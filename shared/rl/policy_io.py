@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 import zipfile
 from collections.abc import Callable
 from pathlib import Path
@@ -73,6 +74,9 @@ def load_model(path: Path):
         model = ALGO_CLASSES[algo].load(path, device="cpu")
     except Exception as exc:  # SB3 raises many types for a damaged or foreign archive
         why = " ".join(str(exc).split())  # torch's state-dict errors run over many lines
+        if found := re.search(r"WeightsUnpickler error: (.*?)(?: Check the documentation|$)", why):
+            # not torch's advice around it, to load without weights_only: that would unpickle an untrusted file
+            why = f"its weights are not plain tensors ({found.group(1).rstrip('.')}); such a file is never unpickled"
         why = why if len(why) <= 240 else why[:240] + "..."
         raise InputError(str(path), f"cannot load the {algo} policy ({type(exc).__name__}: {why})") from None
     obs, act = model.observation_space, model.action_space

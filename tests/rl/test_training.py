@@ -192,6 +192,18 @@ def test_a_policy_file_with_weights_of_the_wrong_shape_is_one_line_naming_it(tmp
     assert len(err.splitlines()) == 1 and len(err) < 400
 
 
+def test_weights_that_are_not_plain_tensors_are_refused_without_advice_to_unpickle_them(tmp_path, capsys) -> None:
+    committed = Path(__file__).parents[2] / "models" / "ppo_rho1_seed0" / "policy.zip"
+    pickled = tmp_path / "pickled.zip"
+    with zipfile.ZipFile(committed) as old, zipfile.ZipFile(pickled, "w") as new:
+        for item in old.infolist():
+            new.writestr(item, b"garbage" * 100 if item.filename == "policy.pth" else old.read(item.filename))
+    assert main(["evaluate", "--policy", str(pickled)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "its weights are not plain tensors (" in err and "never unpickled" in err
+    assert "weights_only" not in err and len(err.splitlines()) == 1
+
+
 def test_policy_files_whose_normalisation_disagrees_with_their_network_are_named(tmp_path) -> None:
     committed = Path(__file__).parents[2] / "models" / "ppo_rho1_seed0" / "policy.zip"  # raw: a +-1000 mm box
     scales = {"error_mm": 0.08, "delta_mm": 0.04, "stage_cost": 0.06}
