@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import csv
 import math
+import re
 from pathlib import Path
 
 import numpy as np
@@ -15,6 +16,9 @@ from shared.limits import MAX_EPISODE_STEPS
 from shared.references import EPISODE_STEPS, check_workspace, circle, multistep
 
 MAX_PATH_CHARS = 4096  # Linux's PATH_MAX: no longer name opens
+# a number as a spreadsheet writes one (nan and inf too, which are refused by name later), not
+# everything Python's float() takes ("1_0" is 10 to it)
+PLAIN_NUMBER = re.compile(r"[+-]?(?:\d+\.?\d*|\.\d+)(?:[eE][+-]?\d+)?|[+-]?(?:nan|inf|infinity)", re.IGNORECASE)
 
 
 def from_csv(path: Path, params: ArmParams) -> np.ndarray:
@@ -31,9 +35,7 @@ def from_csv(path: Path, params: ArmParams) -> np.ndarray:
             raise InputError(str(path), "not a regular file")
         with Path(path).open(newline="", encoding="utf-8-sig") as handle:
             reader = csv.DictReader(handle)
-            missing = {"x_mm", "y_mm", "z_mm"} - set(reader.fieldnames or [])
-            if missing:
-                raise InputError(str(path), f"missing column(s) {sorted(missing)}; need x_mm,y_mm,z_mm")
+            _check_header(path, reader.fieldnames or [])
             rows, lines, last = [], [], reader.line_num
             for row in reader:
                 where = f"{path} line {reader.line_num}"
@@ -48,13 +50,7 @@ def from_csv(path: Path, params: ArmParams) -> np.ndarray:
                 if None in row.values():  # fewer
                     given = sum(value is not None for value in row.values())
                     raise InputError(where, f"{given} fields, the header names {named}")
-                try:
-                    point = {name: float(row[name]) for name in ("x_mm", "y_mm", "z_mm")}
-                except ValueError:
-                    raise InputError(where, f"not a number in {row}") from None
-                if bad := [name for name, value in point.items() if not math.isfinite(value)]:
-                    raise InputError(where, f"{bad[0]} is {row[bad[0]].strip()}, not a finite number")
-                rows.append(list(point.values()))
+                rows.append(_point(where, row))
                 lines.append(reader.line_num)
     except OSError as exc:
         raise InputError(str(path), f"cannot read reference file ({exc.strerror})") from None
@@ -63,6 +59,25 @@ def from_csv(path: Path, params: ArmParams) -> np.ndarray:
     if not rows:
         raise InputError(str(path), "no rows")
     return check_workspace(np.array(rows), params, field=str(path), where=lambda row: f"{path} line {lines[row]}")
+
+
+def _check_header(path: Path, header: list[str]) -> None:
+    """The header names x_mm, y_mm and z_mm, each once (else :class:`InputError` naming the file)."""
+    if missing := {"x_mm", "y_mm", "z_mm"} - set(header):
+        raise InputError(str(path), f"missing column(s) {sorted(missing)} in the header {','.join(header)!r}; "
+                                    "need x_mm,y_mm,z_mm")
+    if twice := sorted({name for name in header if header.count(name) > 1}):
+        raise InputError(str(path), f"the header names {', '.join(twice)} twice; which one is meant?")
+
+
+def _point(where: str, row: dict[str, str]) -> list[float]:
+    """[x, y, z] mm of a row, each a plain finite number (else :class:`InputError` naming ``where``)."""
+    if not all(PLAIN_NUMBER.fullmatch(row[name].strip()) for name in ("x_mm", "y_mm", "z_mm")):
+        raise InputError(where, f"not a number in {row}")
+    point = {name: float(row[name]) for name in ("x_mm", "y_mm", "z_mm")}
+    if bad := [name for name, value in point.items() if not math.isfinite(value)]:
+        raise InputError(where, f"{bad[0]} is {row[bad[0]].strip()}, not a finite number")
+    return list(point.values())
 
 
 def by_name(spec: str, params: ArmParams, steps: int = EPISODE_STEPS) -> np.ndarray:

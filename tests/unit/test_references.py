@@ -63,8 +63,15 @@ def test_file_reference(tmp_path, params):
         by_name(f"file:{bad}", params)
     missing = tmp_path / "cols.csv"
     missing.write_text("x,y,z\n0,0,-93\n")
-    with pytest.raises(InputError, match="missing column"):
+    with pytest.raises(InputError, match="missing column.* in the header 'x,y,z'"):
         by_name(f"file:{missing}", params)
+    twice = tmp_path / "twice.csv"
+    twice.write_text("x_mm,y_mm,z_mm,x_mm\n0,0,-93,5\n")  # a reader keeping the last x_mm would use 5
+    with pytest.raises(InputError, match="the header names x_mm twice"):
+        by_name(f"file:{twice}", params)
+    plain = tmp_path / "plain.csv"
+    plain.write_text("x_mm,y_mm,z_mm\n.5, -0.5 ,-93.0\n+1e-3,0,-9.3E1\n")  # what spreadsheets write
+    assert np.allclose(by_name(f"file:{plain}", params), [[0.5, -0.5, -93.0], [1e-3, 0.0, -93.0]])
     with pytest.raises(InputError, match="cannot read"):
         by_name(f"file:{tmp_path / 'nope.csv'}", params)
     with pytest.raises(InputError, match="unknown reference"):
@@ -90,6 +97,8 @@ def test_file_reference(tmp_path, params):
     ("0,nan,-93", "line 3: y_mm is nan, not a finite number"),
     ("0,0,-inf", "line 3: z_mm is -inf, not a finite number"),
     ("1e300,0,-93", "line 3: [1e+300, 0.0, -93.0] mm is outside the workspace"),
+    ("1_0,0,-93", "line 3: not a number in"),  # Python's float() reads 10
+    ("0x1,0,-93", "line 3: not a number in"),
 ])
 def test_every_bad_value_of_a_reference_file_is_named_by_its_line(tmp_path, params, recwarn, row, needle):
     path = tmp_path / "ref.csv"
