@@ -9,9 +9,10 @@
 #
 # Recordings and training runs land in ./runs: create it first, writable by uid 1000 (the services'
 # user: `mkdir runs && sudo chown 1000 runs`); compose refuses to start without it. The router is
-# published on this host only: ETDEEPC_PUBLISH_ADDRESS=0.0.0.0 (or one interface's address) lets a
-# solver on another machine in, and with it anyone on that network (the router has no access
-# control, and in the hw profile a plant/command moves the arm). Every service connects to the
+# published on this host only: ETDEEPC_PUBLISH_ADDRESS=0.0.0.0 lets a solver on another machine in,
+# and with it anyone on that network (the router has no access control, and in the hw profile a
+# plant/command moves the arm). One interface's address opens that interface alone, but then not
+# loopback, which the hw profile's mocap (on the host's network) connects to. Every service connects to the
 # router as a client (deploy/zenoh/client.json5); multicast scouting is off everywhere. Build with
 # TORCH_INDEX_URL set to an index of torch's CPU wheels (see deploy/Dockerfile). See
 # docs/distributed.md.
@@ -73,7 +74,8 @@ services:
     <<: *service
     profiles: [sim, hw]
     # Collects the ramp-and-hold data set on start (seed 0, ~2 s); to serve a file from `etdeepc collect`
-    # instead, put it in ./runs and set ETDEEPC_SOLVER_DATASET=/data/runs/<file>.npz.
+    # instead, put it in ./runs and add ETDEEPC_SOLVER_DATASET: /data/runs/<file>.npz to this service's
+    # environment (a variable of the shell that runs compose does not reach the container).
     command: [services.solver, --zenoh-config, /etc/etdeepc/zenoh/client.json5]
     healthcheck:
       test: [CMD, etdeepc, alive, solver, --zenoh-config, /etc/etdeepc/zenoh/client.json5]
