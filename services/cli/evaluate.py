@@ -70,6 +70,19 @@ def warn_if_shorter_than_the_rmse_window(steps: int) -> None:
                     "start transient included", steps, RMSE_WINDOW)
 
 
+def warn_if_trained_on_other_data(spec: str, controller) -> None:
+    """Say when the policy file ``spec`` was trained against the controller of another data set
+    (its observations come from another model's plans); files that do not record it pass."""
+    if not spec.endswith(".zip"):
+        return
+    from shared.rl.policy_io import read_meta
+
+    trained, here = read_meta(Path(spec)).get("data_seed"), controller.dataset.meta.get("seed")
+    if trained is not None and here is not None and trained != here:
+        log.warning("%s was trained on the data set of seed %s; this controller is built from seed %s's "
+                    "(--data-seed %s evaluates it as trained)", spec, trained, here, trained)
+
+
 def cmd_evaluate(args: argparse.Namespace) -> int:
     """Run one policy on one reference and report the metrics of :mod:`shared.metrics`."""
     policy = parse_policy(args.policy)
@@ -81,6 +94,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         raise InputError("save", f"{save} is a data set{' (the --dataset of this run)' if read_here else ''}; "
                                  "choose another file for the episode log")
     controller = controller_from_args(args)
+    warn_if_trained_on_other_data(args.policy, controller)
     run = twin_episode(controller, policy, reference, args.seed, args.rho, show_progress=True)
     metrics = run.metrics()
     warn_if_shorter_than_the_rmse_window(metrics["steps"])
@@ -134,6 +148,8 @@ def cmd_compare(args: argparse.Namespace) -> int:
             raise InputError("policy", f"{spec} is named {name!r} like another policy of the comparison ({hint})")
     plot = args.plot and output_file(args.plot, "plot", PLOT_SUFFIXES)
     controller = controller_from_args(args)
+    for spec in args.policy:
+        warn_if_trained_on_other_data(spec, controller)
     rows: dict[str, list[dict]] = {}
     shown: dict[str, EpisodeLog] = {}
     for policy in progress(policies, desc="policies", unit="policy"):

@@ -189,7 +189,7 @@ def run_training(config: TrainConfig, out_dir: Path, on_progress: Callable[[int,
     scales = env.nominal_scales()
     meta = {"algo": config.algo, "rho": config.rho, "seed": config.seed, "env": config.env_config().model_dump(),
             "scales": None if scales is None else scales.to_dict(), "hyper": hyper.model_dump(),
-            "eval_temperature": getattr(hyper, "eval_temperature", None)}
+            "eval_temperature": getattr(hyper, "eval_temperature", None), "data_seed": config.data_seed}
     validator = _Validator(model, env, meta, out_dir, config, solve, timings)
     curve = CurveRecorder(out_dir / "curve.csv", validator if config.selection == "validation" else None)
     callbacks = [curve, PhaseTimer(timings)]

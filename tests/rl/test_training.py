@@ -78,6 +78,7 @@ def test_run_training_writes_policy_curve_and_provenance(tmp_path) -> None:
     with zipfile.ZipFile(policy) as archive:
         meta = json.loads(archive.read("etdeepc.json"))
     assert meta["algo"] == "ppo" and meta["rho"] == 1.0 and meta["checkpoint"] == "validation"
+    assert meta["data_seed"] == 0  # the data set whose controller made its observations
     assert meta["episode"] == record["selected"]["episode"]
 
 
@@ -170,6 +171,18 @@ def _with_meta(source: Path, target: Path, edit) -> Path:
             data = old.read(item.filename)
             new.writestr(item, json.dumps(edit(json.loads(data))) if item.filename == "etdeepc.json" else data)
     return target
+
+
+def test_evaluating_a_policy_on_another_data_set_than_its_own_is_said(tmp_path, caplog, dataset) -> None:
+    committed = Path(__file__).parents[2] / "models" / "ppo_rho1_seed0" / "policy.zip"
+    dataset_file = dataset.save(tmp_path / "dataset.npz")  # seed 0's
+    for trained, warned in ((3, True), (0, False)):
+        policy = _with_meta(committed, tmp_path / f"seed{trained}.zip", lambda meta, s=trained: meta | {"data_seed": s})
+        caplog.clear()
+        argv = ["evaluate", "--policy", str(policy), "--dataset", str(dataset_file), "--steps", "5"]
+        assert main(argv) == 0
+        said = f"was trained on the data set of seed {trained}; this controller is built from seed 0's" in caplog.text
+        assert said == warned, trained
 
 
 def test_a_policy_file_with_weights_of_the_wrong_shape_is_one_line_naming_it(tmp_path, capsys) -> None:
