@@ -199,13 +199,7 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     clarabel = {"runs": [r for p in periodic_clarabel for r in p["runs"]]} if periodic_clarabel else None
     rows = table.learned_rows(results) + table.baseline_rows(periodic_fast, clarabel, _thresholds(results, sweep, out))
     found = table.checks(rows)
-    header = (f"# Table I: {', '.join(sweep.algos)} x rho {sweep.rhos} x seeds {sweep.seeds}, {sweep.steps} steps\n\n"
-              "Test: the paper's circle; PPO and DQN act greedily, A2C samples softmax(logits / 0.5) as the "
-              f"reference's A2C test; noise seeds {sweep.eval_seeds}; RMSE over the last 144 "
-              "steps; mean ± std over training seeds (periodic and threshold: over noise seeds). Return = sum of "
-              "-(3.33 ||e||² + ρ δ) over 200 steps. Time = summed solve time per episode, fast backend, and "
-              f"Clarabel (noise seed {sweep.eval_seeds[0]} for RL rows). Checkpoints selected on validation "
-              "circles, never on the test circle.")
+    header = _header(sweep)
     made_by = provenance(seeds=sweep.seeds)  # before the tables are rewritten, which would make the tree dirty
     record = {"rows": rows, "checks": found, "sweep": sweep.model_dump(mode="json"),
               "clarabel_seeds": clarabel_seeds, "provenance": made_by}
@@ -214,6 +208,19 @@ def cmd_sweep(args: argparse.Namespace) -> int:
                      out / "table1.json": json.dumps(record, indent=2) + "\n"})
     print((out / "table1.md").read_text())
     return 0
+
+
+def _header(sweep) -> str:
+    """The table's title and how its rows were measured (only what this sweep ran)."""
+    greedy = [name.upper() for name in ("ppo", "dqn") if name in sweep.algos]
+    acting = ([f"{' and '.join(greedy)} act{'s' if len(greedy) == 1 else ''} greedily"] if greedy else []) + \
+        (["A2C samples softmax(logits / 0.5) as the reference's A2C test"] if "a2c" in sweep.algos else [])
+    clarabel = (f", and Clarabel (noise seed {sweep.eval_seeds[0]} for RL rows)" if sweep.clarabel_algos else "")
+    return (f"# Table I: {', '.join(sweep.algos)} x rho {sweep.rhos} x seeds {sweep.seeds}, {sweep.steps} steps\n\n"
+            f"Test: the paper's circle; {', '.join(acting)}; noise seeds {sweep.eval_seeds}; RMSE over the last 144 "
+            "steps; mean ± std over training seeds (periodic and threshold: over noise seeds). Return = sum of "
+            f"-(3.33 ||e||² + ρ δ) over 200 steps. Time = summed solve time per episode, fast backend{clarabel}. "
+            "Checkpoints selected on validation circles, never on the test circle.")
 
 
 def _warn_if_another_grid(path: Path, sweep: dict) -> None:

@@ -292,3 +292,15 @@ def test_a_cell_another_sweep_works_on_is_refused_and_left_alone(tmp_path) -> No
         assert list(directory.iterdir()) == []
     finally:
         os.close(holder)
+
+
+def test_the_tables_header_describes_only_what_the_sweep_ran():
+    from services.cli.sweep import _header
+    from shared.rl.sweep import SweepConfig
+
+    results = Path(__file__).parents[2] / "results"
+    full = SweepConfig.model_validate(json.loads((results / "table1.json").read_text())["sweep"])
+    assert _header(full) in (results / "table1.md").read_text()  # the committed table's, word for word
+    ppo_only = _header(full.model_copy(update={"algos": ["ppo"], "clarabel_algos": []}))
+    assert "PPO acts greedily;" in ppo_only and "A2C" not in ppo_only and "DQN" not in ppo_only
+    assert "Clarabel" not in ppo_only and "fast backend. Checkpoints" in ppo_only
