@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import logging
 import sys
 from pathlib import Path
 
@@ -13,6 +14,8 @@ from services.cli.options import output_dir, seed_arg
 from shared.errors import InputError
 from shared.limits import MAX_RHO
 from shared.rl.config import check_algo, validated
+
+log = logging.getLogger(__name__)
 
 
 def check_rho(rho: float) -> float:
@@ -58,13 +61,23 @@ def cmd_train(args: argparse.Namespace) -> int:
     check_out_dir(args.out)
     from shared.rl.training import run_training
 
-    with tqdm(total=config.steps, desc=f"{config.algo} rho={config.rho:g} seed={config.seed}", unit="step",
-              disable=not sys.stderr.isatty(), dynamic_ncols=True) as bar:
-        def on_progress(done: int, total: int) -> None:
-            bar.update(done - bar.n)
+    bars: list[tqdm] = []  # opened at the first step, after the data set is collected: its rate is training's
 
+    def on_progress(done: int, total: int) -> None:
+        if not bars:
+            bars.append(tqdm(total=total, desc=f"{config.algo} rho={config.rho:g} seed={config.seed}", unit="step",
+                             disable=not sys.stderr.isatty(), dynamic_ncols=True))
+        bars[0].update(done - bars[0].n)
+
+    try:
         policy = run_training(config, args.out, on_progress)
+    finally:
+        for bar in bars:
+            bar.close()
     record = json.loads((Path(args.out) / "config.json").read_text())
+    if record["steps_run"] != config.steps:  # PPO and A2C learn from whole rollouts
+        log.warning("%d steps run, not the %d asked for: %s collects rollouts of %d steps", record["steps_run"],
+                    config.steps, config.algo, record["hyperparameters"].get("n_steps"))
     selected = record["selected"]
     print(f"policy {policy} (checkpoint: {selected.get('episode', 'final')}); curve {Path(args.out) / 'curve.csv'}; "
           f"{record['timings']['total_s']:.1f} s")

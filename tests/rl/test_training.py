@@ -379,3 +379,8 @@ def test_sigterm_stops_a_training_run_as_ctrl_c_does(tmp_path, monkeypatch, capl
     assert "its weights are (no validation had run yet) in" in caplog.text
     assert (out / "interrupted.zip").is_file() and not (out / "config.json").exists()
     assert signal.getsignal(signal.SIGTERM) == default
+
+
+def test_a_run_that_trains_more_steps_than_asked_says_why(tmp_path, caplog) -> None:
+    assert main(["-q", "train", "--algo", "ppo", "--rho", "1", "--steps", "100", "--out", str(tmp_path / "r")]) == 0
+    assert "200 steps run, not the 100 asked for: ppo collects rollouts of 200 steps" in caplog.text
