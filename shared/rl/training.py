@@ -195,7 +195,8 @@ def run_training(config: TrainConfig, out_dir: Path, on_progress: Callable[[int,
     callbacks = [curve, PhaseTimer(timings)]
     if on_progress is not None:
         callbacks.append(ProgressReporter(on_progress, config.steps))
-    for stale in (INTERRUPTED, "interrupted.zip", "best_so_far.zip"):  # of an earlier run into this directory
+    # of an earlier run into this directory (the checkpoint in the making too, of a worker that was killed)
+    for stale in (INTERRUPTED, "interrupted.zip", "best_so_far.zip", validator.best_path.name):
         (out_dir / stale).unlink(missing_ok=True)
     start = time.perf_counter()
     try:

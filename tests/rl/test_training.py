@@ -101,9 +101,10 @@ def test_an_interrupted_run_keeps_its_weights_and_best_checkpoint_and_says_where
     assert load_policy(tmp_path / "interrupted.zip").name.startswith("ppo:")
     assert load_policy(tmp_path / "best_so_far.zip").name.startswith("ppo:")
     assert not (tmp_path / "config.json").exists() and not (tmp_path / "best.part.zip").exists()
-    run_training(config.model_copy(update={"steps": 200}), tmp_path)  # a finished run into the same directory
+    (tmp_path / "best.part.zip").write_bytes(b"of a worker killed while it saved a checkpoint")
+    run_training(config.model_copy(update={"steps": 200, "selection": "last"}), tmp_path)  # into the same directory
     assert (tmp_path / "config.json").is_file()
-    stale = ("interrupted.json", "interrupted.zip", "best_so_far.zip")
+    stale = ("interrupted.json", "interrupted.zip", "best_so_far.zip", "best.part.zip")
     assert not [name for name in stale if (tmp_path / name).exists()]
 
 
