@@ -60,9 +60,9 @@ class AgentSettings(SingleWorkerSettings):
     rate_hz: float = Field(4.0, gt=0, description="control rate of the wall clock, Hz")
     settle_s: float | None = Field(None, ge=0, le=MAX_WAIT_S,
                                    description="wall clock: wait after a command before reading the "
-                                   "pose, s (default: 0.1 s or half the period, whichever is shorter)")
+                                   "pose, s (None: 0.1 s or half the period, whichever is shorter)")
     solve_deadline_s: WaitSeconds | None = Field(
-        None, description="a solve not answered by then counts as failed, s (default: 1 s in lockstep; on a wall "
+        None, description="a solve not answered by then counts as failed, s (None: 1 s in lockstep; on a wall "
         "clock half of what a step leaves after its settle time, so that a late solve cannot make the step late)")
     pose_timeout_s: WaitSeconds = Field(5.0, description="give up an episode when the plant is silent this long, s")
     autostart: int = Field(0, ge=0, description="episodes to run on start-up, once `require` are alive")

@@ -37,7 +37,7 @@ from shared.topics import ALL_KEYS, RECORDER_STATUS, UnknownKeyError, model_for_
 log = logging.getLogger(__name__)
 
 
-def default_path() -> Path:
+def new_recording_in_runs() -> Path:
     """runs/recording-<UTC time>.mcap"""
     return Path("runs") / f"recording-{datetime.now(UTC).strftime('%Y%m%dT%H%M%SZ')}.mcap"
 
@@ -47,8 +47,8 @@ class RecorderSettings(ServiceSettings):
 
     model_config = SettingsConfigDict(env_prefix="ETDEEPC_RECORDER_", cli_prog_name="python -m services.recorder")
 
-    out: Path = Field(default_factory=default_path,
-                      description="MCAP file to write, a new one (default runs/recording-<UTC time>.mcap)")
+    out: Path = Field(default_factory=new_recording_in_runs,
+                      description="MCAP file to write, a new one (runs/recording-<UTC time>.mcap unless given)")
     key_expr: str = Field(ALL_KEYS, description="what to record (a Zenoh key expression)")
     chunk_size_bytes: int = Field(32 * 1024, ge=1024, description="MCAP chunk size, bytes")
     flush_interval_s: WaitSeconds = Field(0.5, description="longest time a message waits before reaching the file, s")

@@ -43,7 +43,7 @@ class ReplaySettings(ServiceSettings):
     file: Path = Field(description="MCAP recording to replay")
     speed: float = Field(1.0, ge=0, le=1e6, description="1 = real time, >1 faster, 0 = as fast as possible "
                                                          f"(else at least {MIN_SPEED:g})")
-    keys: list[str] = Field([], description="key expressions to replay (default: every known key but trainer/policy)")
+    keys: list[str] = Field([], description="key expressions to replay ([]: every known key but trainer/policy)")
     wait_for: list[ServiceName] = Field([], description="services whose liveliness tokens must be present first")
     peer_timeout_s: WaitSeconds = Field(60.0, description="how long to wait for `wait_for`, s")
 

@@ -31,7 +31,7 @@ class RouterSettings(ServiceSettings):
 
     mode: str = Field("router", pattern="^router$", description="always router")
     connect: list[str] = Field([], description="other routers to mesh with")
-    listen: list[str] = Field(["tcp/127.0.0.1:7447"], description="endpoints to listen on (default: this host only; "
+    listen: list[str] = Field(["tcp/127.0.0.1:7447"], description="endpoints to listen on (loopback: this host only; "
                               "tcp/0.0.0.0:7447 opens the router, which has no access control, to every network)")
     io_threads: int = Field(0, ge=0, le=MAX_IO_THREADS,
                             description=IO_THREADS_HELP + " (1 saves about 0.1 ms a loop step, but a subscriber "

@@ -34,7 +34,7 @@ class SolverSettings(SingleWorkerSettings):
 
     model_config = SettingsConfigDict(env_prefix="ETDEEPC_SOLVER_", cli_prog_name="python -m services.solver")
 
-    dataset: Path | None = Field(None, description="data set (.npz from `etdeepc collect`); default: collect now")
+    dataset: Path | None = Field(None, description="data set (.npz from `etdeepc collect`); None: collect one now")
     data_seed: Seed = Field(0, description="noise seed when the data set is collected here")
     rank: Rank = Field("full", description="SVD truncation r >= 1, or 'full' for the numerical rank")
     backend: Literal["fast", "clarabel"] = Field("fast", description="QP backend")
