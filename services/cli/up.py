@@ -149,8 +149,8 @@ def run_up(args: argparse.Namespace) -> dict:
     request = EpisodeRequest(policy=args.policy, reference=args.reference, steps=args.steps, seed=args.seed,
                              rho=args.rho)
     router, endpoint = open_local_router()
-    children = service_args(args, endpoint, run_dir)
     with router, ProcessGroup(run_dir / "logs", stop_order=STOP_ORDER) as group:
+        children = service_args(args, endpoint, run_dir)
         for name, argv in children.items():
             group.start(name, f"services.{name}", argv)
         (run_dir / "services.json").write_text(json.dumps(
