@@ -11,17 +11,19 @@ finished cells are kept and an earlier table is left as it was.
 from __future__ import annotations
 
 import argparse
+import atexit
 import json
 import logging
 import math
 import multiprocessing
 import os
+import signal
 import sys
 from concurrent.futures import Future, ProcessPoolExecutor, as_completed
 from pathlib import Path
 
 from services.cli.options import output_dir, parse_seeds
-from services.cli.processes import die_with
+from services.cli.processes import die_with, sigterm_interrupts
 from services.cli.train import add_train_options, check_rho
 from shared.errors import EtdeepcError, InputError
 from shared.files import write_together
@@ -41,9 +43,16 @@ def _worker_init(level: int, parent: int) -> None:
 
 
 def _cell_task(cell, sweep, out: Path) -> dict:
+    """One cell in a worker. A stopping sweep's SIGTERM interrupts it as Ctrl-C does, so its run keeps
+    what it reached (``interrupted.*``); the worker then exits rather than take another task."""
     from shared.rl.sweep import run_cell
 
-    return run_cell(cell, sweep, out)
+    try:
+        with sigterm_interrupts():
+            return run_cell(cell, sweep, out)
+    except KeyboardInterrupt:
+        atexit._run_exitfuncs()  # what os._exit skips: the release of this process's semaphores among others
+        os._exit(128 + signal.SIGINT)
 
 
 def _cached(path: Path, **settings: object) -> dict | None:

@@ -201,6 +201,28 @@ def test_an_interrupted_sweep_trains_no_further_cell(tmp_path, monkeypatch, how)
     assert signal.getsignal(signal.SIGTERM) == default
 
 
+def test_a_sweep_stopped_during_a_cell_keeps_what_the_cell_reached(tmp_path) -> None:
+    """SIGTERM to a running sweep: its worker's training stops as `etdeepc train` does, keeping its
+    weights (interrupted.*), and the worker leaves nothing for the resource tracker to clean up."""
+    cell = tmp_path / "runs" / "ppo_rho1_seed0"
+    argv = [sys.executable, "-m", "services.cli.main", "sweep", "--algos", "ppo", "--rhos", "1", "--seeds", "0",
+            "--steps", "50000", "--eval-seeds", "0", "--clarabel-seeds", "none", "--jobs", "1", "--out", str(tmp_path)]
+    sweep = subprocess.Popen(argv, cwd=Path(__file__).parents[2], stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 120
+        while not (cell / "curve.csv").is_file() and time.monotonic() < deadline:  # training has begun
+            time.sleep(0.2)
+        time.sleep(1.0)
+        sweep.send_signal(signal.SIGTERM)
+        _, err = sweep.communicate(timeout=60)
+    finally:
+        sweep.kill()
+    assert sweep.returncode == 143, err[-2000:]
+    assert json.loads((cell / "interrupted.json").read_text())["stopped_by"] == "Terminated"
+    assert (cell / "interrupted.zip").is_file() and not (cell / "result.json").exists()
+    assert "leaked semaphore" not in err
+
+
 def test_table_rows_do_not_depend_on_the_order_cells_finished_in() -> None:
     def cell(seed: int, rate: float) -> dict:
         mean = {"return": -200.0 - rate, "trigger_rate": rate, "rmse_mm": rate / 3, "decision_time_s": 0.01}
