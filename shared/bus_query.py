@@ -94,7 +94,7 @@ class Server(Generic[Q, R]):
     def __init__(self, bus: Bus, topic: QueryTopic[Q, R]) -> None:
         self.bus, self.topic, self.key = bus, topic, topic.key(bus.arm_id)
         self._key_expr = zenoh.KeyExpr(self.key)
-        self.channel: FifoChannel[tuple[zenoh.Query, float]] = FifoChannel()  # (query, arrival, monotonic s)
+        self.channel: FifoChannel[tuple[zenoh.Query, float]] = FifoChannel()  # (query, its arrival: monotonic s)
         self._queryable = bus.session.declare_queryable(self.key, self._arrived)
 
     def _arrived(self, query: zenoh.Query) -> None:

@@ -6,8 +6,9 @@ from __future__ import annotations
 import numpy as np
 
 from shared.errors import InputError
+from shared.references import CIRCLE_PERIOD
 
-RMSE_WINDOW = 144  # one period of the circle; excludes the start transient
+RMSE_WINDOW = CIRCLE_PERIOD  # samples: one period of the circle, which excludes the start transient
 REWARD_WEIGHT = 3.33  # W = 3.33 I
 
 

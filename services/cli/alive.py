@@ -16,8 +16,8 @@ def cmd_alive(args: argparse.Namespace) -> int:
         try:
             bus.wait_alive(args.services, args.timeout_s)
         except TimeoutError as exc:
-            print(exc, file=sys.stderr)
-            return 1
+            print(f"etdeepc: error: alive: {exc}", file=sys.stderr)
+            return 1  # not 3 as other timeouts: healthchecks and scripts read 1 as "not (yet) alive"
     print(f"alive: {', '.join(args.services)}")
     return 0
 

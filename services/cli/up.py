@@ -45,7 +45,8 @@ from shared.topics import RUN
 
 log = logging.getLogger(__name__)
 
-LOCKSTEP_DEADLINE_S = 2.0  # the agent's solve deadline in a lockstep run, s
+UP_LOCKSTEP_DEADLINE_S = 2.0  # the agent's solve deadline in a lockstep `up`, s: twice the agent's default, so that
+# a loaded machine's slow solve does not break the match with `evaluate`
 STOP_ORDER = ["agent", "trainer", "solver", "mocap", "plant", "recorder"]  # the recorder last: it sees everything
 
 
@@ -54,7 +55,7 @@ def service_args(args: argparse.Namespace, endpoint: str, run_dir: Path) -> dict
     bus = ["--connect", endpoint, "--mode", "client", "--log-level", "INFO"]
     data = ["--dataset", str(args.dataset)] if args.dataset else ["--data-seed", str(args.data_seed or 0)]
     clock = ["--clock", args.clock, "--rate-hz", str(args.rate_hz)]
-    deadline_s = args.solve_deadline_s or (LOCKSTEP_DEADLINE_S if args.clock == "lockstep" else None)
+    deadline_s = args.solve_deadline_s or (UP_LOCKSTEP_DEADLINE_S if args.clock == "lockstep" else None)
     deadline = ["--solve-deadline-s", str(deadline_s)] if deadline_s is not None else []  # else the agent's default
     children = {
         "recorder": [*bus, "--out", str(run_dir / "recording.mcap")],
@@ -231,7 +232,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--data-seed", type=seed_arg, default=None,
                    help="noise seed of a collected data set (default 0; not with --dataset)")
     p.add_argument("--solve-deadline-s", type=positive_float, default=None,
-                   help=f"the agent's deadline per solve, s (default: {LOCKSTEP_DEADLINE_S:g} in lockstep, generous "
+                   help=f"the agent's deadline per solve, s (default: {UP_LOCKSTEP_DEADLINE_S:g} in lockstep, generous "
                    "so that it stays exact; on a wall clock the agent's default, which fits the period)")
     p.add_argument("--no-trainer", dest="trainer", action="store_false", help="do not start the trainer")
     p.add_argument("--out-dir", type=Path, default=None,

@@ -28,7 +28,7 @@ from shared.codec import MessageError, decode, encoding_of
 from shared.errors import EtdeepcError
 from shared.limits import WaitSeconds
 from shared.recording_read import RecordedMessage, read_recording
-from shared.topics import POLICY, ServiceName, UnknownKeyError, key_matches, model_for_key, topic_for_key
+from shared.topics import POLICY, ROOT, ServiceName, UnknownKeyError, key_matches, model_for_key, topic_for_key
 
 log = logging.getLogger(__name__)
 
@@ -104,7 +104,7 @@ def run(settings: ReplaySettings, stop: threading.Event) -> int:
                            f"{wanted} and has a model, and whose payload is valid")
     if held:
         log.info("%d policy announcement(s) not replayed: they would switch a running agent's policy "
-                 "(--keys 'softarm/*/%s' replays them)", held, POLICY.path)
+                 "(--keys '%s/*/%s' replays them)", held, ROOT, POLICY.path)
     for key in sorted(unknown):
         log.warning("%s: no model is bound to this key; its messages are not replayed", key)
     for key, count in sorted(undecodable.items()):

@@ -99,8 +99,8 @@ class Trainer:
                 request.fail("busy", f"{len(self.running)} job(s) running: {', '.join(sorted(self.running))}")
                 return
             self.jobs += 1
-            job_id = (f"{config.algo}-rho{config.rho:g}-seed{config.seed}-{time.strftime('%Y%m%dT%H%M%S')}"
-                      f"-{self.jobs}")
+            utc = time.strftime("%Y%m%dT%H%M%SZ", time.gmtime())  # as recordings and `up` runs are named
+            job_id = f"{config.algo}-rho{config.rho:g}-seed{config.seed}-{utc}-{self.jobs}"
             self.running.add(job_id)
         out_dir = self.settings.out_dir / job_id
         request.reply(TrainAccepted(job_id=job_id, out_dir=str(out_dir)))

@@ -55,7 +55,8 @@ def check_steps(steps: object, actuator: Actuator, field: str = "steps") -> np.n
 
 
 def lengths_from_steps(steps: np.ndarray, module: TendonModel, actuator: Actuator) -> np.ndarray:
-    """Tendon lengths (mm), l_i = L - u_i * mm_per_step, clipped to [0.70 L, 1.15 L].
+    """Tendon lengths (mm), l_i = L - u_i * mm_per_step, clipped to [min_length_frac L, max_length_frac L]
+    of ``actuator`` (0.70 L and 1.15 L).
 
     Args:
         steps: (3,) absolute motor positions; positive steps shorten a tendon.

@@ -11,7 +11,7 @@ alpha = phi / 2, b_i = a_i - g and d_i = d cos(b_i):
 5. l_i = (L k_b - 2 t0_i) / kc_i
 
 This module states the equations once, vectorised, for the general solvers and the tests; the fast
-Newton solver of :mod:`shared.arm.fk` uses an algebraically equivalent reduced form.
+Newton solver of :mod:`shared.arm.reduced_newton` uses an algebraically equivalent reduced form.
 """
 
 from __future__ import annotations

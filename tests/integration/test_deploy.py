@@ -199,7 +199,8 @@ def test_alive_command_for_healthchecks(endpoint):
         missing = subprocess.run([sys.executable, "-m", "services.cli.main", "alive", "solver", "plant", "--connect",
                                   endpoint, "--timeout-s", "0.5"], cwd=ROOT, capture_output=True, text=True, timeout=60)
     assert ok.returncode == 0, ok.stderr
-    assert missing.returncode == 1 and "plant" in missing.stderr and not missing.stdout
+    assert missing.returncode == 1 and not missing.stdout
+    assert missing.stderr.strip() == "etdeepc: error: alive: not alive after 0.5 s: plant"
 
 
 def test_no_router_is_one_line_naming_the_endpoints_tried(tmp_path):
