@@ -14,7 +14,6 @@ import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, replace
-from typing import Literal
 
 import numpy as np
 
@@ -22,7 +21,7 @@ from shared.arm.params import ArmParams
 from shared.deepc.config import DeePCConfig
 from shared.episode import EpisodeLog, run_episode
 from shared.errors import EtdeepcError
-from shared.messages import ArmCommand, EpisodeSummary, SolveReply, SolveRequest, TriggerDecision
+from shared.messages import ArmCommand, Clock, EpisodeSummary, SolveReply, SolveRequest, TriggerDecision
 from shared.reference_files import by_name
 from shared.remote_plant import LockstepLink, PlantPorts, WallClockLink
 from shared.remote_solve import RemoteSolve
@@ -46,7 +45,7 @@ class EpisodePlan:
     steps: int = 200
     seed: int | None = 0
     rho: float = 0.5
-    clock: Literal["lockstep", "wallclock"] = "lockstep"
+    clock: Clock = "lockstep"
     rate_hz: float = 4.0
     settle_s: float | None = None
     pose_timeout_s: float = 5.0

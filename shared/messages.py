@@ -17,6 +17,8 @@ from shared.limits import MAX_EPISODE_STEPS, MAX_RHO, MAX_TRAIN_STEPS, EpisodeId
 
 Vec3 = tuple[float, float, float]
 Reason = Literal["skip", "policy", "empty", "horizon", "failed"]
+Clock = Literal["lockstep", "wallclock"]  # as fast as possible, one pose per command; or at a rate
+Backend = Literal["fast", "clarabel"]  # the QP backends of shared.deepc
 
 
 def now_ns() -> int:
@@ -64,7 +66,7 @@ class ArmState(Message):
     sim_tip_mm: Vec3 | None = Field(None, description="twin's noisy tip measurement, mm (None on hardware)")
     fresh: bool = True
     fk_branch: str | None = Field(None, description="forward-kinematics branch of the twin")
-    clock: Literal["lockstep", "wallclock"] = "lockstep"
+    clock: Clock = "lockstep"
 
 
 class ResetRequest(Message):
@@ -145,7 +147,7 @@ class EpisodeSummary(Message):
     reference: str
     seed: Seed | None
     rho: float
-    clock: Literal["lockstep", "wallclock"]
+    clock: Clock
     steps: int = Field(ge=0)
     rmse_mm: float
     rmse_full_mm: float

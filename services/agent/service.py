@@ -13,7 +13,6 @@ from __future__ import annotations
 import logging
 import threading
 import time
-from typing import Literal
 
 from pydantic import Field, model_validator
 from pydantic_settings import SettingsConfigDict
@@ -27,6 +26,7 @@ from shared.deepc.config import DeePCConfig
 from shared.errors import EtdeepcError, InputError
 from shared.limits import MAX_EPISODE_STEPS, MAX_RHO, MAX_WAIT_S, Seed, WaitSeconds
 from shared.messages import (
+    Clock,
     EpisodeRequest,
     EpisodeSummary,
     PolicyAnnouncement,
@@ -56,7 +56,7 @@ class AgentSettings(SingleWorkerSettings):
     steps: int = Field(200, ge=1, le=MAX_EPISODE_STEPS, description="episode length, samples")
     seed: Seed = Field(0, description="measurement-noise seed of the plant for an episode")
     rho: float = Field(0.5, ge=0, le=MAX_RHO, description="trigger penalty of the reported return")
-    clock: Literal["lockstep", "wallclock"] = Field("lockstep", description="must match the plant's clock")
+    clock: Clock = Field("lockstep", description="must match the plant's clock")
     rate_hz: float = Field(4.0, gt=0, description="control rate of the wall clock, Hz")
     settle_s: float | None = Field(None, ge=0, le=MAX_WAIT_S,
                                    description="wall clock: wait after a command before reading the "

@@ -5,10 +5,12 @@ from __future__ import annotations
 import argparse
 import functools
 from collections.abc import Callable
+from typing import get_args
 
 from services.cli.host_steal import cpu_times, steal_fraction
 from services.cli.options import add_controller_options, controller_from_args, emit_json, positive_int, seed_arg
 from services.cpu_latency import CPU_LATENCY_HELP, cpu_latency_request
+from shared.messages import Backend
 from shared.provenance import provenance
 
 
@@ -151,7 +153,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--repeats", type=int, default=1,
                    help="episodes, each with fresh processes; percentiles over all of them (default 1)")
     p.add_argument("--policy", default="periodic", help="trigger policy of the agent (default periodic)")
-    p.add_argument("--backend", choices=("fast", "clarabel"), default="fast", help="solver backend (default fast)")
+    p.add_argument("--backend", choices=get_args(Backend), default="fast", help="solver backend (default fast)")
     p.add_argument("--mode", choices=("client", "peer"), default="client",
                    help="client: everything through the router (default); peer: direct links after discovery")
     p.add_argument("--router-io-threads", type=int, choices=(0, 1), default=0,

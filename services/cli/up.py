@@ -19,6 +19,7 @@ import threading
 import time
 from datetime import UTC, datetime
 from pathlib import Path
+from typing import get_args
 
 from services.cli.evaluate import REPORTED, warn_if_shorter_than_the_rmse_window
 from services.cli.options import (
@@ -39,7 +40,7 @@ from shared.bus_query import DeadlineError
 from shared.dataset import Dataset
 from shared.errors import EtdeepcError, InputError
 from shared.files import write_text_atomically
-from shared.messages import EpisodeRequest, EpisodeSummary
+from shared.messages import Backend, Clock, EpisodeRequest, EpisodeSummary
 from shared.provenance import provenance
 from shared.topics import RUN
 
@@ -224,10 +225,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--steps", type=positive_int, default=200, help="episode length (default 200)")
     p.add_argument("--seed", type=seed_arg, default=0, help="measurement-noise seed (default 0)")
     p.add_argument("--rho", type=float, default=0.5, help="trigger penalty of the reported return (default 0.5)")
-    p.add_argument("--clock", choices=("lockstep", "wallclock"), default="lockstep",
+    p.add_argument("--clock", choices=get_args(Clock), default="lockstep",
                    help="lockstep (deterministic, as fast as possible; the default) or wall clock at --rate-hz")
     p.add_argument("--rate-hz", type=positive_float, default=4.0, help="rate of the wall clock (default 4)")
-    p.add_argument("--backend", choices=("fast", "clarabel"), default="fast", help="solver backend (default fast)")
+    p.add_argument("--backend", choices=get_args(Backend), default="fast", help="solver backend (default fast)")
     p.add_argument("--dataset", type=Path, default=None, help="data set file (default: the solver collects one)")
     p.add_argument("--data-seed", type=seed_arg, default=None,
                    help="noise seed of a collected data set (default 0; not with --dataset)")

@@ -35,7 +35,7 @@ from shared.arm.twin import SimArm
 from shared.bus import Bus, Publisher, Request, Subscription, open_bus
 from shared.errors import EtdeepcError, InputError
 from shared.limits import Seed
-from shared.messages import ArmCommand, ArmState, ResetRequest
+from shared.messages import ArmCommand, ArmState, Clock, ResetRequest
 from shared.topics import COMMAND, RESET, STATE
 from shared.wire import branch_name, vec3
 
@@ -53,7 +53,7 @@ class PlantSettings(SingleWorkerSettings):
     arm: Literal["twin", "serial"] = Field("twin", description="the digital twin, or the Arduino serial bridge")
     serial_port: str = Field("/dev/ttyACM0", description="serial device of the Arduino (arm = serial)")
     baud_rate: int = Field(1_000_000, gt=0, description="serial speed of the Arduino firmware (arm = serial)")
-    clock: Literal["lockstep", "wallclock"] = Field(
+    clock: Clock = Field(
         "lockstep", description="answer every command in order, or the newest one and stream the state on a clock")
     rate_hz: float = Field(4.0, gt=0, description="wall clock: sample the held command again 1.5 periods of "
                                                   "this rate after an answer or a reset, then once a period, Hz")

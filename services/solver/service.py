@@ -14,7 +14,6 @@ import os
 import socket
 import threading
 from pathlib import Path
-from typing import Literal
 
 from pydantic import Field, field_validator
 from pydantic_settings import SettingsConfigDict
@@ -23,7 +22,7 @@ from services.shell import SingleWorkerSettings, answer_requests, declare_ready
 from shared.bus import Request, open_bus
 from shared.deepc.config import Rank, checked_rank
 from shared.limits import Seed
-from shared.messages import SolveReply, SolveRequest
+from shared.messages import Backend, SolveReply, SolveRequest
 from shared.topics import SOLVE
 
 log = logging.getLogger(__name__)
@@ -37,7 +36,7 @@ class SolverSettings(SingleWorkerSettings):
     dataset: Path | None = Field(None, description="data set (.npz from `etdeepc collect`); None: collect one now")
     data_seed: Seed = Field(0, description="noise seed when the data set is collected here")
     rank: Rank = Field("full", description="SVD truncation r >= 1, or 'full' for the numerical rank")
-    backend: Literal["fast", "clarabel"] = Field("fast", description="QP backend")
+    backend: Backend = Field("fast", description="QP backend")
     replica: str = Field(f"{socket.gethostname()}-{os.getpid()}", description="name of this replica in replies")
 
     _rank = field_validator("rank")(checked_rank)

@@ -2,13 +2,16 @@
 
 from __future__ import annotations
 
+from typing import get_args
+
 from shared.deepc.clarabel_backend import ClarabelSolver
 from shared.deepc.fast import FastSolver
 from shared.deepc.plan import Solver
 from shared.deepc.problem import DeePCProblem
 from shared.errors import InputError
+from shared.messages import Backend
 
-BACKENDS = ("fast", "clarabel")
+BACKENDS = get_args(Backend)
 
 
 def make_solver(name: str, problem: DeePCProblem) -> Solver:

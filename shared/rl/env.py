@@ -163,7 +163,11 @@ class SoftArmTriggerEnv(gym.Env[np.ndarray, np.int64]):
 
     def episode_stats(self) -> dict[str, float]:
         """Totals of the episode so far: returns (scaled and raw), trigger rate, and the RMSE (mm) over
-        its last 144 steps (all of them while there are fewer), as :func:`shared.metrics.rmse_mm`."""
+        its last :data:`shared.metrics.RMSE_WINDOW` steps (all of them while there are fewer).
+
+        The RMSE is :func:`shared.metrics.rmse_mm`'s, from the squared errors kept step by step (an
+        environment keeps no trajectory); summed in step order, it may differ from that function's
+        pairwise sum in the last bits, and the committed training curves were written so."""
         if self._stats is None:
             raise ResetNeeded("no episode yet: call reset() first")
         stats = self._stats
