@@ -1,9 +1,13 @@
-"""The plant service's bookkeeping: which commands move the arm."""
+"""The plant's side of the protocol (:class:`shared.plant_host.PlantHost`): which commands move the arm."""
 
 from __future__ import annotations
 
-from services.plant.service import PlantSettings, TwinPlant
+import time
+
+from shared.arm.params import ArmParams
+from shared.arm.twin import SimArm
 from shared.messages import ArmCommand, ArmState, ResetRequest
+from shared.plant_host import PlantHost
 
 
 class Outbox:
@@ -14,13 +18,9 @@ class Outbox:
         self.sent.append(state)
 
 
-class Reset:
-    def __init__(self, episode: int, seed: int) -> None:
-        self.message = ResetRequest(episode=episode, seed=seed)
-        self.replies: list[ArmState] = []
-
-    def reply(self, state: ArmState) -> None:
-        self.replies.append(state)
+def twin_host(out: Outbox, clock: str = "lockstep", now=time.monotonic) -> PlantHost:
+    params = ArmParams()
+    return PlantHost(SimArm(params, seed=0), params.actuator, clock, out.put, now=now)
 
 
 def command(episode: int, step: int, steps: float = 100.0) -> ArmCommand:
@@ -29,24 +29,24 @@ def command(episode: int, step: int, steps: float = 100.0) -> ArmCommand:
 
 def test_only_the_reset_episode_moves_the_arm_each_step_once_in_order() -> None:
     out = Outbox()
-    plant = TwinPlant(PlantSettings(), out)
-    plant.reset(Reset(episode=2, seed=0))
-    assert plant.apply(command(2, 0), bus=None)
-    assert not plant.apply(command(1, 1, steps=900.0), bus=None)  # a replayed or stale episode
-    assert not plant.apply(command(2, 0, steps=900.0), bus=None)  # step 0 again
-    assert plant.apply(command(2, 1), bus=None)
+    plant = twin_host(out)
+    plant.reset(ResetRequest(episode=2, seed=0))
+    assert plant.apply(command(2, 0))
+    assert not plant.apply(command(1, 1, steps=900.0))  # a replayed or stale episode
+    assert not plant.apply(command(2, 0, steps=900.0))  # step 0 again
+    assert plant.apply(command(2, 1))
     assert [(s.episode, s.step) for s in out.sent] == [(2, -1), (2, 0), (2, 1)]
     assert all(s.motor_steps[0] == (0.0 if s.step < 0 else 100.0) for s in out.sent)
     assert plant.ignored == 2
-    plant.reset(Reset(episode=3, seed=0))
-    assert plant.apply(command(3, 0), bus=None), "a reset starts the step count again"
+    plant.reset(ResetRequest(episode=3, seed=0))
+    assert plant.apply(command(3, 0)), "a reset starts the step count again"
 
 
 def test_before_any_reset_the_plant_follows_the_first_command() -> None:
     out = Outbox()
-    plant = TwinPlant(PlantSettings(), out)
-    assert plant.apply(command(7, 4), bus=None)
-    assert not plant.apply(command(8, 5), bus=None)
+    plant = twin_host(out)
+    assert plant.apply(command(7, 4))
+    assert not plant.apply(command(8, 5))
     assert [(s.episode, s.step) for s in out.sent] == [(7, 4)]
     plant.hold(0.0)  # sampled again with the held command: same step and command, a new measurement
     held, answer = out.sent[-1], out.sent[-2]
@@ -59,9 +59,9 @@ def test_a_held_sample_waits_half_a_period_more_after_an_answer() -> None:
     effects, e.g. the latency line, by one sample more); once holding, one sample a period."""
     now = [0.0]
     out = Outbox()
-    plant = TwinPlant(PlantSettings(clock="wallclock"), out, now=lambda: now[0])
-    plant.reset(Reset(episode=2, seed=0))
-    assert plant.apply(command(2, 0), bus=None)
+    plant = twin_host(out, "wallclock", now=lambda: now[0])
+    plant.reset(ResetRequest(episode=2, seed=0))
+    assert plant.apply(command(2, 0))
     now[0] = 0.26  # the next command of a 4 Hz agent is 10 ms late
     plant.hold(0.25)
     assert [s.step for s in out.sent] == [-1, 0], "no held sample one period after an answer"
@@ -79,13 +79,13 @@ def test_a_repeated_last_command_gets_its_answer_again_without_moving_the_arm() 
     """A link that lost the answer (a router restarted meanwhile) sends the command again: the same
     state comes back, and the run continues as if nothing had happened."""
     once, twice = Outbox(), Outbox()
-    plain, repeated = TwinPlant(PlantSettings(), once), TwinPlant(PlantSettings(), twice)
+    plain, repeated = twin_host(once), twin_host(twice)
     for plant in (plain, repeated):
-        plant.reset(Reset(episode=2, seed=5))
-        assert plant.apply(command(2, 0), bus=None)
-    assert not repeated.apply(command(2, 0), bus=None)  # the repeat is answered, not applied
+        plant.reset(ResetRequest(episode=2, seed=5))
+        assert plant.apply(command(2, 0))
+    assert not repeated.apply(command(2, 0))  # the repeat is answered, not applied
     for plant in (plain, repeated):
-        assert plant.apply(command(2, 1, steps=300.0), bus=None)
+        assert plant.apply(command(2, 1, steps=300.0))
     assert twice.sent[2] == twice.sent[1]  # the answer of step 0, again
 
     def content(states: list[ArmState]) -> list[dict]:
