@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import logging
 from dataclasses import dataclass
 from pathlib import Path
@@ -58,3 +59,13 @@ def build_controller(dataset: Dataset, config: DeePCConfig | None = None, backen
              len(dataset.u_steps) - config.depth + 1, model.rank, model.r)
     problem = DeePCProblem(model)
     return Controller(dataset, model, problem, make_solver(backend, problem))
+
+
+def default_controller(data_seed: int = 0) -> Controller:
+    """The paper's controller on a fresh ramp-and-hold data set, built once per process and seed."""
+    return _controller(int(data_seed))
+
+
+@functools.lru_cache(maxsize=4)
+def _controller(data_seed: int) -> Controller:
+    return build_controller(load_dataset(None, data_seed))

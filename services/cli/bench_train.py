@@ -17,9 +17,10 @@ import numpy as np
 import torch as th
 from tqdm import tqdm
 
+from shared.controller import default_controller
 from shared.rl.agents import hyperparameters, make_model
 from shared.rl.callbacks import Timings
-from shared.rl.env import SoftArmTriggerEnv, default_controller
+from shared.rl.env import SoftArmTriggerEnv
 from shared.rl.training import TrainConfig, run_training
 
 REFERENCE_STEPS = 50_000

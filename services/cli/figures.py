@@ -91,7 +91,7 @@ def _draw(args: argparse.Namespace, runs: dict[tuple[str, float, int], Path], cu
           into: Path) -> tuple[dict, dict]:
     """Run the episodes and draw every figure into ``into``; returns (the equal-rate summary, the
     record of figures.json with the figures' paths there)."""
-    from shared.rl.env import default_controller
+    from shared.controller import default_controller
     from shared.rl.policy_io import load_policy
 
     controller = default_controller(args.data_seed)

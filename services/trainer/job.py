@@ -32,7 +32,10 @@ if TYPE_CHECKING:
     from multiprocessing.connection import Connection
     from multiprocessing.synchronize import Event
 
+    import numpy as np
+
     from shared.controller import Controller
+    from shared.deepc.plan import Plan
     from shared.messages import SolveReply, SolveRequest
     from shared.rl.training import TrainConfig
     from shared.trigger.loop import SolveFn
@@ -123,9 +126,12 @@ def _remote_solve(spec: JobSpec, conn: Connection, cancel: Event) -> SolveFn:
     remote = RemoteSolve(ask_trainer, horizon, ArmParams().actuator.max_abs_steps, spec.solve_deadline_s)
     failed = 0  # remote solves in a row without a plan
 
-    def solve_remotely(u_ini, y_ini, ref):  # the loop's SolveFn
-        # A failed solve forces the next step's, so a dead solver fails every step: the plant then
-        # holds its last command for the rest of the job and the policy learns nothing of DeePC.
+    def solve_remotely(u_ini: np.ndarray, y_ini: np.ndarray, ref: np.ndarray) -> Plan:
+        """The loop's SolveFn: (T_ini, 3) steps, (T_ini, 3) mm and (N, 3) mm -> the remote plan.
+
+        A failed solve forces the next step's, so a dead solver fails every step: the plant then
+        holds its last command for the rest of the job and the policy learns nothing of DeePC.
+        """
         nonlocal failed
         try:
             plan = remote(u_ini, y_ini, ref)

@@ -14,7 +14,6 @@ held commands, and announces nothing; so does a job whose process dies (its exit
 from __future__ import annotations
 
 import contextlib
-import json
 import logging
 import multiprocessing
 import signal
@@ -110,7 +109,7 @@ class Trainer:
 
     def train(self, job_id: str, job: TrainRequest, config: TrainConfig, out_dir: Path) -> None:
         """Run one job in its own process to the end; its outcome goes on the bus either way."""
-        from shared.rl.env import default_controller
+        from shared.controller import default_controller
 
         reached = 0  # steps done at the last progress report
 
@@ -211,12 +210,10 @@ class Trainer:
 def steps_run(out_dir: Path, reported: int) -> int:
     """The steps a stopped job ran: as its ``interrupted.json`` records them, else ``reported`` (those
     done at its last progress report, which comes every 100 steps)."""
-    from shared.rl.training import INTERRUPTED
+    from shared.rl.training import interrupted_steps
 
-    try:
-        return max(reported, int(json.loads((out_dir / INTERRUPTED).read_text())["steps_run"]))
-    except (OSError, ValueError, KeyError, TypeError):
-        return reported
+    recorded = interrupted_steps(out_dir)
+    return reported if recorded is None else max(reported, recorded)
 
 
 def _describe_exit(code: int | None) -> str:

@@ -17,7 +17,6 @@ The environment composes the core's pieces and copies none of their logic: the t
 
 from __future__ import annotations
 
-import functools
 import math
 from typing import Any
 
@@ -29,7 +28,7 @@ from gymnasium.error import ResetNeeded
 from shared.arm.effects import NonIdealEffects
 from shared.arm.params import ArmParams
 from shared.arm.twin import SimArm
-from shared.controller import Controller, build_controller, load_dataset
+from shared.controller import Controller, default_controller
 from shared.errors import InputError
 from shared.metrics import RMSE_WINDOW, stage_reward
 from shared.references import check_workspace
@@ -53,16 +52,6 @@ def proposal(action: object) -> bool:
     if value.size == 1 and (value.dtype == bool or np.issubdtype(value.dtype, np.integer)) and value.item() in (0, 1):
         return bool(value.item())
     raise InputError("action", f"must be 0 or 1 (Discrete(2)), got {action!r}")
-
-
-def default_controller(data_seed: int = 0) -> Controller:
-    """The paper's controller on a fresh ramp-and-hold data set, built once per process and seed."""
-    return _controller(int(data_seed))
-
-
-@functools.lru_cache(maxsize=4)
-def _controller(data_seed: int) -> Controller:
-    return build_controller(load_dataset(None, data_seed))
 
 
 class SoftArmTriggerEnv(gym.Env[np.ndarray, np.int64]):

@@ -25,7 +25,7 @@ from typing import Annotated, Any
 from pydantic import BaseModel, ConfigDict, Field
 
 from shared.arm.params import ArmParams
-from shared.controller import Controller
+from shared.controller import Controller, default_controller
 from shared.episode import twin_episode
 from shared.errors import EtdeepcError, InputError
 from shared.files import write_text_atomically
@@ -34,7 +34,6 @@ from shared.provenance import provenance
 from shared.references import circle
 from shared.rl.agents import Algo
 from shared.rl.config import ALGOS, validated
-from shared.rl.env import default_controller
 from shared.rl.evaluation import mean_metrics
 from shared.rl.policy_io import load_policy
 from shared.rl.training import MAX_TRAIN_SEED, TrainConfig, run_training

@@ -32,7 +32,7 @@ import torch as th
 from pydantic import BaseModel, ConfigDict, Field
 from stable_baselines3.common.callbacks import CallbackList
 
-from shared.controller import Controller
+from shared.controller import Controller, default_controller
 from shared.errors import EtdeepcError, InputError
 from shared.files import write_text_atomically
 from shared.limits import MAX_ENV_EPISODE_STEPS, MAX_RHO, MAX_TRAIN_STEPS, Seed
@@ -41,7 +41,7 @@ from shared.rl.agents import Algo, hyperparameters, make_model
 from shared.rl.callbacks import CurveRecorder, PhaseTimer, ProgressReporter, TimedEnv, Timings
 from shared.rl.config import EnvConfig, NormalisationConfig, RandomisationConfig, ReferenceConfig
 from shared.rl.curriculum import VALIDATION_SEED_BASE, validation_references
-from shared.rl.env import SoftArmTriggerEnv, default_controller
+from shared.rl.env import SoftArmTriggerEnv
 from shared.rl.evaluation import evaluate, mean_metrics, score
 from shared.rl.policy_io import learned, save_policy
 from shared.trigger.loop import SolveFn
@@ -129,6 +129,14 @@ class _Validator:
 
 
 INTERRUPTED = "interrupted.json"
+
+
+def interrupted_steps(out_dir: Path) -> int | None:
+    """The steps a run stopped in ``out_dir`` had run, as its ``interrupted.json`` says; None without one."""
+    try:
+        return int(json.loads((Path(out_dir) / INTERRUPTED).read_text())["steps_run"])
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
 
 
 def _weights_finite(model) -> bool:

@@ -144,8 +144,8 @@ class _Sink:
 
 
 def test_a_remote_solver_job_whose_solver_dies_fails_and_announces_nothing(tmp_path):
+    from shared.controller import default_controller
     from shared.remote_solve import answer
-    from shared.rl.env import default_controller
     from shared.rl.training import TrainConfig
 
     solver = default_controller().solver
@@ -171,8 +171,8 @@ def test_a_remote_solver_job_whose_solver_dies_fails_and_announces_nothing(tmp_p
 
 def test_a_remote_solver_job_rides_out_solves_that_fail_now_and_then(tmp_path):
     """Only failures in a row mean the solver is gone: one every other solve is a flaky link, and the job goes on."""
+    from shared.controller import default_controller
     from shared.remote_solve import answer
-    from shared.rl.env import default_controller
     from shared.rl.training import TrainConfig
 
     solver = default_controller().solver
