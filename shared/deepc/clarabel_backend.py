@@ -51,9 +51,7 @@ class ClarabelSolver:
         if solution.status not in _OK:
             raise SolverError(f"Clarabel: {solution.status}")
         g = np.asarray(solution.x)
-        cfg, model = problem.config, problem.model
-        u = (model.uf @ g).reshape(cfg.horizon, model.m) * cfg.u_scale_steps
-        y = (model.yf @ g).reshape(cfg.horizon, model.p) * cfg.y_scale_mm
+        u, y = problem.unscaled(problem.model.uf @ g, problem.model.yf @ g)
         u_act, y_act = problem.active_bounds(g, tol=ACTIVE_TOL)
         return Plan(u, y, int(u_act.sum() + y_act.sum()), self.name, int(solution.iterations),
                     g if want_g else None)

@@ -32,7 +32,7 @@ class FastSolver:
 
     def __init__(self, problem: DeePCProblem) -> None:
         self.problem = problem
-        model, cfg = problem.model, problem.config
+        model = problem.model
         n_eq = model.up.shape[0]
         if model.r <= n_eq:
             raise SolverError(f"r = {model.r} leaves no freedom beyond the {n_eq} past-input equalities")
@@ -58,7 +58,6 @@ class FastSolver:
         self._upper = np.concatenate((problem.u_upper, problem.y_upper))
         self._n_u = n_u
         self._qp: daqp.Model | None = None
-        self._shape = (cfg.horizon, model.m, model.p)
 
     def __getstate__(self) -> dict:
         """A copy (pickled, e.g. for a training job's process) starts cold: DAQP's workspace, the
@@ -103,8 +102,5 @@ class FastSolver:
         return np.asarray(v), int(info["iterations"]), active
 
     def _plan(self, uy: np.ndarray, active: int, iterations: int, g: np.ndarray | None) -> Plan:
-        cfg = self.problem.config
-        horizon, m, p = self._shape
-        u = uy[: self._n_u].reshape(horizon, m) * cfg.u_scale_steps
-        y = uy[self._n_u:].reshape(horizon, p) * cfg.y_scale_mm
+        u, y = self.problem.unscaled(uy[: self._n_u], uy[self._n_u:])
         return Plan(u, y, active, self.name, iterations, g)

@@ -95,6 +95,13 @@ class DeePCProblem:
         n_y, n_u, n_p, n_g = self.row_blocks
         return np.concatenate((self.sqrt_q * inst.ref, np.zeros(n_u), self.sqrt_ly * inst.y_ini, np.zeros(n_g)))
 
+    def unscaled(self, u: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The plan in physical units: (m N,) scaled inputs and (p N,) scaled outputs, time-major, ->
+        ((N, m) steps, (N, p) mm)."""
+        cfg, model = self.config, self.model
+        return (u.reshape(cfg.horizon, model.m) * cfg.u_scale_steps,
+                y.reshape(cfg.horizon, model.p) * cfg.y_scale_mm)
+
     # -- evaluation of a candidate --------------------------------------------------------------
 
     def cost(self, g: np.ndarray, inst: ScaledInstance) -> float:
