@@ -11,7 +11,7 @@ from __future__ import annotations
 import argparse
 import sys
 import threading
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from pathlib import Path
 from typing import TypeVar
 
@@ -72,9 +72,10 @@ def wait_for_service(bus: Bus, client: Client, service: str, timeout_s: float, p
         raise TimeoutError(f"the {service} is alive, but these services it needs are {exc}") from None
 
 
-def call(client: Client[Q, R], request: Q) -> R:
+def call(client: Client[Q, R], request: Q, each_poll: Callable[[], None] | None = None) -> R:
     """``client.call(request)`` in a helper thread, so that Ctrl-C stops the wait (a Zenoh query
-    blocks the thread that waits for its reply until its deadline)."""
+    blocks the thread that waits for its reply until its deadline); ``each_poll`` runs in the
+    caller's thread meanwhile, every 0.2 s, and may raise to stop waiting."""
     result: dict[str, object] = {}
 
     def ask() -> None:
@@ -87,6 +88,8 @@ def call(client: Client[Q, R], request: Q) -> R:
     worker.start()
     while worker.is_alive():
         worker.join(_POLL_S)
+        if each_poll is not None:
+            each_poll()
     if "error" in result:
         raise result["error"]  # type: ignore[misc]
     return result["reply"]  # type: ignore[return-value]

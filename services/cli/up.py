@@ -15,7 +15,6 @@ import argparse
 import importlib.util
 import json
 import logging
-import threading
 import time
 from datetime import UTC, datetime
 from pathlib import Path
@@ -35,6 +34,7 @@ from services.cli.options import (
     seed_arg,
 )
 from services.cli.processes import ProcessGroup
+from services.cli.remote import call
 from shared.bus import Bus, open_local_router
 from shared.bus_query import DeadlineError
 from shared.dataset import Dataset
@@ -84,28 +84,14 @@ def wait_ready(router: Bus, group: ProcessGroup, names: list[str], timeout_s: fl
 
 
 def _episode(router: Bus, group: ProcessGroup, request: EpisodeRequest, timeout_s: float) -> EpisodeSummary:
-    """Ask the agent for the episode; the query runs in a helper thread so Ctrl-C stays responsive."""
-    result: dict[str, object] = {}
-
-    def call() -> None:
-        try:
-            client = router.client(RUN, timeout_s)
-            client.wait_for_server(timeout_s)
-            result["summary"] = client.call(request)
-        except (EtdeepcError, TimeoutError) as exc:
-            result["error"] = exc
-
-    worker = threading.Thread(target=call, daemon=True, name="episode")
-    worker.start()
-    while worker.is_alive():
-        worker.join(0.2)
-        group.check()
-    if isinstance(result.get("error"), DeadlineError):
-        raise EtdeepcError(f"the episode did not end within --episode-timeout-s {timeout_s:g} s ({result['error']}); "
+    """Ask the agent for the episode, watching the services meanwhile (a child that exits ends the wait)."""
+    client = router.client(RUN, timeout_s)
+    client.wait_for_server(timeout_s)
+    try:
+        return call(client, request, each_poll=group.check)
+    except DeadlineError as exc:
+        raise EtdeepcError(f"the episode did not end within --episode-timeout-s {timeout_s:g} s ({exc}); "
                            f"the services' logs are in {group.log_dir}") from None
-    if "error" in result:
-        raise result["error"]  # type: ignore[misc]
-    return result["summary"]  # type: ignore[return-value]
 
 
 def check_args(args: argparse.Namespace) -> None:
