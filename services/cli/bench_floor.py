@@ -15,6 +15,11 @@ the solve, building and encoding messages) and the threads it wakes colder; the 
 what Zenoh, the thread hand-overs and the host take at that moment. The relays use their own arm
 id, so their tokens and keys never meet the services'.
 
+This is the one module outside the bus adapter that declares Zenoh publishers, subscribers and
+queries itself: the adapter's typed ones decode and validate, which is the work the floor leaves
+out. It opens its sessions through the adapter and declares with the adapter's options (express,
+no consolidation, the adapter's encodings).
+
 Run as ``python -m services.cli.bench_floor agent|solver <endpoint> client|peer`` (by :func:`measure_floor`).
 """
 
