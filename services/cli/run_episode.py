@@ -66,12 +66,12 @@ def may_answer(request: EpisodeRequest, sent_at: float, slack_s: float = 1.0) ->
     return accept
 
 
-def summary_after_a_lost_query(bus: Bus, summaries: Subscription[EpisodeSummary], left_s: float,
-                               absent_s: float, accept: Callable[[EpisodeSummary], bool] | None = None,
-                               ) -> EpisodeSummary | None:
-    """The next summary on ``agent/episode`` (for which ``accept`` holds) within ``left_s`` s; None
-    sooner once no agent has been alive for ``absent_s`` s (a restarted router is back, with the
-    agent's token, in seconds)."""
+def summary_after_a_lost_query(bus: Bus, summaries: Subscription[EpisodeSummary], request: EpisodeRequest,
+                               sent_at: float, left_s: float, absent_s: float) -> EpisodeSummary | None:
+    """The next summary on ``agent/episode`` that can be ``request``'s (sent at ``sent_at``,
+    monotonic s; :func:`may_answer`) within ``left_s`` s; None sooner once no agent has been alive
+    for ``absent_s`` s (a restarted router is back, with the agent's token, in seconds)."""
+    accept = may_answer(request, sent_at)
     deadline, absent_since = time.monotonic() + left_s, None
     while (left := deadline - time.monotonic()) > 0:
         if (summary := summaries.recv_where(accept, min(left, 1.0))) is not None:
@@ -108,8 +108,8 @@ def cmd_run(args: argparse.Namespace) -> int:
             # The query ended before its deadline. A router that restarted loses the query, not the
             # episode: the agent's summary of it may still come.
             log.warning("%s after %.1f s; waiting for the episode's summary on agent/episode", exc, waited_s)
-            summary = summary_after_a_lost_query(bus, summaries, args.timeout_s - waited_s, args.wait_s,
-                                                 may_answer(request, started))
+            summary = summary_after_a_lost_query(bus, summaries, request, started, args.timeout_s - waited_s,
+                                                 args.wait_s)
             if summary is None:
                 return timed_out(args.command, TimeoutError(
                     f"{exc} after {waited_s:.1f} s, before --timeout-s: the agent or the router went away (no "

@@ -116,6 +116,13 @@ def test_on_a_wall_clock_a_silent_solver_does_not_slow_the_clock(services, bus: 
     assert silent.channel.received >= 10  # every step's request reached the replica: the failures are timeouts
 
 
+def test_an_agent_whose_deadline_outlasts_its_period_says_so_at_start(services, bus: Bus, bus_config, caplog):
+    with caplog.at_level(logging.WARNING, logger="services.agent.service"):
+        services(run_agent, settings_for(AgentSettings, bus_config, clock="wallclock", solve_deadline_s=0.2), "agent")
+        bus.wait_alive(["agent"], 30)
+    assert "solve_deadline_s 0.2 s is not shorter than the 0.15 s a step of the 4 Hz clock leaves" in caplog.text
+
+
 def test_a_plan_beyond_the_actuator_range_keeps_the_buffer(services, bus: Bus, bus_config, controller):
     def serve(count, request, reply) -> None:  # the second plan is well formed but out of the actuator's reach
         if count == 2:

@@ -90,6 +90,27 @@ def test_run_names_an_agent_that_went_away_mid_episode(bus_config, endpoint, cap
                     "before --timeout-s: the agent or the router went away")
 
 
+def test_after_a_lost_query_run_waits_past_a_summary_that_is_not_its_episodes(bus, bus_config):
+    """Another client's episode ends first (another seed): `run` prints the one it asked for."""
+    from services.cli.run_episode import summary_after_a_lost_query
+    from shared.messages import EpisodeRequest
+
+    def summary(seed: int) -> EpisodeSummary:
+        return EpisodeSummary(policy="periodic", reference="circle", seed=seed, rho=0.5, clock="lockstep", steps=20,
+                              rmse_mm=0.2, rmse_full_mm=0.3, trigger_rate=1.0, decision_time_s=0.01, return_=-9.0,
+                              solves=20, solve_failures=0, wall_time_s=0.1)
+
+    summaries = bus.fifo(EPISODE)
+    with Bus(bus_config, "trainer") as agent_side:
+        episodes = agent_side.publisher(EPISODE)
+        assert episodes.wait_for_subscribers(5)
+        sent_at = time.monotonic()
+        episodes.put(summary(seed=4))
+        episodes.put(summary(seed=3))
+        got = summary_after_a_lost_query(bus, summaries, EpisodeRequest(steps=20, seed=3), sent_at, 10, 10)
+    assert got is not None and got.seed == 3
+
+
 def test_train_job_follows_its_progress_to_the_announced_policy(services, bus, bus_config, endpoint, tmp_path,
                                                                  capsys):
     pytest.importorskip("shared.rl.training")

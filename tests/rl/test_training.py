@@ -179,11 +179,12 @@ def test_evaluating_a_policy_on_another_data_set_than_its_own_is_said(tmp_path, 
     dataset_file = dataset.save(tmp_path / "dataset.npz")  # seed 0's
     for trained, warned in ((3, True), (0, False)):
         policy = _with_meta(committed, tmp_path / f"seed{trained}.zip", lambda meta, s=trained: meta | {"data_seed": s})
-        caplog.clear()
-        argv = ["evaluate", "--policy", str(policy), "--dataset", str(dataset_file), "--steps", "5"]
-        assert main(argv) == 0
-        said = f"was trained on the data set of seed {trained}; this controller is built from seed 0's" in caplog.text
-        assert said == warned, trained
+        options = ["--policy", str(policy), "--dataset", str(dataset_file), "--steps", "5"]
+        for argv in (["evaluate", *options], ["compare", *options, "--seeds", "0"]):
+            caplog.clear()
+            assert main(argv) == 0
+            said = f"trained on the data set of seed {trained}; this controller is built from seed 0's" in caplog.text
+            assert said == warned, (argv[0], trained)
 
 
 def test_a_policy_file_with_weights_of_the_wrong_shape_is_one_line_naming_it(tmp_path, capsys) -> None:
@@ -385,3 +386,9 @@ def test_sigterm_stops_a_training_run_as_ctrl_c_does(tmp_path, monkeypatch, capl
 def test_a_run_that_trains_more_steps_than_asked_says_why(tmp_path, caplog) -> None:
     assert main(["-q", "train", "--algo", "ppo", "--rho", "1", "--steps", "100", "--out", str(tmp_path / "r")]) == 0
     assert "200 steps run, not the 100 asked for: ppo collects rollouts of 200 steps" in caplog.text
+
+
+def test_a_policy_file_records_the_data_set_it_was_trained_against(tmp_path) -> None:
+    config = TrainConfig(algo="ppo", rho=1.0, seed=0, steps=200, data_seed=3, selection="last")
+    with zipfile.ZipFile(run_training(config, tmp_path)) as archive:
+        assert json.loads(archive.read("etdeepc.json"))["data_seed"] == 3

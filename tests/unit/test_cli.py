@@ -363,3 +363,51 @@ def test_after_a_lost_query_run_takes_only_a_summary_that_can_be_its_episodes():
     assert not accept(summary(seed=4))
     assert not accept(summary(wall_time_s=30.0))  # begun long before the request: an earlier one, or replayed
     assert may_answer(EpisodeRequest(), time.monotonic())(summary(steps=200, seed=None))  # nothing to tell apart
+
+
+def test_up_gives_the_agent_its_lockstep_deadline_and_leaves_the_wall_clock_one_to_it(tmp_path):
+    import argparse
+
+    from services.cli.up import UP_LOCKSTEP_DEADLINE_S, service_args
+
+    def agent_argv(clock: str, deadline: float | None) -> list[str]:
+        args = argparse.Namespace(dataset=None, data_seed=None, clock=clock, rate_hz=4.0, backend="fast",
+                                  policy="periodic", solve_deadline_s=deadline, trainer=False)
+        return service_args(args, "tcp/127.0.0.1:1", tmp_path)["agent"]
+
+    assert agent_argv("lockstep", None)[-2:] == ["--solve-deadline-s", str(UP_LOCKSTEP_DEADLINE_S)]
+    assert "--solve-deadline-s" not in agent_argv("wallclock", None)  # the agent's default fits the period
+    assert agent_argv("wallclock", 0.05)[-2:] == ["--solve-deadline-s", "0.05"]
+
+
+def test_a_bench_record_without_a_start_reading_has_no_steal_fraction(capsys):
+    import argparse
+
+    from services.cli.bench import _report
+
+    _report({"p50_ms": 1.0}, argparse.Namespace(json=True))  # a command that took no start reading
+    assert _json_tail(capsys)["host_steal_fraction"] is None
+
+
+def test_compare_tells_a_rule_given_twice_from_two_files_of_one_name(capsys, tmp_path):
+    import shutil
+
+    committed = Path(__file__).parents[2] / "models" / "ppo_rho1_seed0" / "policy.zip"
+    assert main(["compare", "--policy", "periodic"]) == 2
+    assert "(compare already has periodic and --threshold's rule; give --policy only policy files)" in \
+        capsys.readouterr().err
+    copy = tmp_path / "ppo_rho1_seed0" / "policy.zip"  # named after its directory, as the committed one
+    copy.parent.mkdir()
+    shutil.copy(committed, copy)
+    assert main(["compare", "--policy", str(committed), "--policy", str(copy)]) == 2
+    assert "(copy or rename its file to tell them apart)" in capsys.readouterr().err
+
+
+def test_mcap_summary_counts_the_readable_messages_it_warns_about(capsys, caplog, tmp_path):
+    path = _episode_recording(tmp_path / "r.mcap")
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(path.read_bytes()[: path.stat().st_size // 2])
+    assert main(["mcap", "summary", str(cut), "--json"]) == 0
+    record = _json_tail(capsys)
+    assert f"is unfinished (recorder killed?): showing its {record['messages']} readable messages" in caplog.text
+    assert record["messages"] > 0

@@ -167,3 +167,10 @@ def test_io_threads_hand_zenohs_runtimes_but_sending_to_one_pool():
 def test_arm_id_must_be_one_key_chunk():
     with pytest.raises(ValueError, match="arm id 'arm/0' must be letters"):
         BusConfig(arm_id="arm/0")
+
+
+def test_the_router_service_listens_on_loopback_unless_told_otherwise():
+    """It has no access control, and in the hw profile a plant/command moves the arm."""
+    from services.router.service import RouterSettings
+
+    assert RouterSettings().listen == ["tcp/127.0.0.1:7447"]

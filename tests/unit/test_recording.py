@@ -256,6 +256,40 @@ def test_noise_after_the_magic_is_damage_not_an_unfinished_file(tmp_path):
         assert recording.damage and not recording.messages, seed
 
 
+def test_an_unknown_record_is_damage_wherever_it_lies_and_whatever_length_it_claims(tmp_path, episode_bytes):
+    import struct
+
+    third = _chunk_offsets(episode_bytes)[2]  # a record boundary
+    before = len(read_recording(_write(tmp_path / "cut.mcap", episode_bytes[:third])).messages)
+    tail = episode_bytes[:third] + b"\x77" + struct.pack("<Q", 2**40) + b"x" * 50  # not a killed writer's record
+    recording = read_recording(_write(tmp_path / "tail.mcap", tail))
+    assert [d.offset for d in recording.damage] == [third] and "unknown record type 0x77" in recording.damage[0].what
+    assert len(recording.messages) == before
+    inside = episode_bytes[:third] + b"\x77" + struct.pack("<Q", 10) + b"0123456789" + episode_bytes[third:]
+    recording = read_recording(_write(tmp_path / "inside.mcap", inside))
+    unknown = [d for d in recording.damage if "unknown record type 0x77" in d.what]
+    assert [d.offset for d in unknown] == [third]  # (the summary after it no longer matches its offsets either)
+    assert len(recording.messages) == 3 * STEPS + 1  # the chunks after it are read
+
+
+def test_a_payload_that_decodes_only_with_coercion_is_undecodable_but_names_its_episode(tmp_path, episode_bytes):
+    """As the recorder checks payloads (strictly), "episode": "5" is damage; the episode it names still counts."""
+    messages = read_recording(_write(tmp_path / "whole.mcap", episode_bytes)).messages
+    path = tmp_path / "coerced.mcap"
+    writer = RecordingWriter(path)
+    first = True
+    for message in messages:
+        data = message.data
+        if message.key == DECISION.key() and first:
+            data, first = data.replace(b'"episode":5,', b'"episode":"5",', 1), False
+            assert data != message.data
+        writer.write(message.key, data, message.log_time_ns)
+    writer.close()
+    tally = Tally()
+    recording = read_recording(path, tally.add)
+    assert summarize(recording, tally)["undecodable"] == {DECISION.key(): 1} and list(tally.episodes) == [5]
+
+
 def test_a_directory_is_not_a_recording(tmp_path):
     with pytest.raises(EtdeepcError, match=f"{tmp_path}: is a directory"):
         read_recording(tmp_path)
