@@ -151,6 +151,7 @@ def test_bad_episode_request_and_bad_commands_leave_services_running(services, b
     assert info.value.reply.field == "reference" and "does-not-exist.csv" in info.value.reply.message
     with pytest.raises(RemoteError) as info:  # a good policy in a bad request is not taken up
         run.call(EpisodeRequest(policy="threshold:5", reference="square"))
+    assert info.value.reply.field == "reference"
     for key, body, field in ((bus.key(RUN), b'{"steps": 1000000000}', "steps"),  # its reference alone: 10^9 rows
                              (bus.key(RUN), b'{"steps": 3, "rho": 1e308}', "rho"),  # the return would overflow
                              (bus.key(RUN), b'{"steps": 3, "seed": -1}', "seed"),
@@ -175,8 +176,10 @@ def test_bad_episode_request_and_bad_commands_leave_services_running(services, b
     with Bus(bus_config, "replay") as other:  # a command of another episode, e.g. from a recording
         stale = other.publisher(COMMAND)
         assert stale.wait_for_subscribers(5)
-        while states.recv(0.2) is not None:  # the episode's own states
-            pass
+        last = None
+        while last is None or (last.episode, last.step) != (summary.episode, summary.steps - 1):
+            last = states.recv(10)  # the episode's own states, to its last
+            assert last is not None, "the episode's last state never came"
         stale.put(ArmCommand(episode=summary.episode - 1, step=3, motor_steps=(300.0, 0.0, 0.0)))
         assert states.recv(0.5) is None  # the plant stays where the episode left it
 

@@ -68,10 +68,11 @@ def test_bench_loop_splits_solving_and_skipping_steps():
 
 
 def test_bench_loop_names_a_bad_setting():
-    for args, field in ((["--repeats", "0"], "repeats"), (["--steps", "20"], "steps")):
+    for args, said in ((["--repeats", "0"], "repeats: must be at least 1, got 0"),
+                       (["--steps", "20"], "steps: must exceed the 20 warm-up steps, got 20")):
         done = subprocess.run([sys.executable, "-m", "services.cli.main", "bench", "loop", *args], cwd=ROOT,
                               capture_output=True, text=True, timeout=60)
-        assert done.returncode == 2 and field in done.stderr, done.stderr
+        assert done.returncode == 2 and done.stderr.strip() == f"etdeepc: error: {said}", done.stderr
 
 
 def test_bench_recorder_counts_every_message():

@@ -221,10 +221,14 @@ def test_a_reset_refused_leaves_no_episode_to_step(controller) -> None:
 
 
 def test_pinned_reference_is_tracked(controller) -> None:
+    """The pinned reference is the one the errors are measured against: the same start pose (same
+    plant seed) read against the circle and its reverse gives errors that differ by r_0 - r'_0."""
     reference = circle(ArmParams())
     env = SoftArmTriggerEnv(controller=controller)
-    env.reset(seed=0, options={"reference": reference.tolist(), "plant_seed": np.int64(2)})
+    forward, _ = env.reset(seed=0, options={"reference": reference.tolist(), "plant_seed": np.int64(2)})
     np.testing.assert_array_equal(env.reference, reference)
+    backward, _ = env.reset(seed=0, options={"reference": reference[::-1].copy(), "plant_seed": np.int64(2)})
+    np.testing.assert_allclose(forward[:3] - backward[:3], reference[0] - reference[-1], atol=1e-4)
 
 
 def test_episode_stats_rmse_so_far_is_over_the_steps_taken(controller) -> None:

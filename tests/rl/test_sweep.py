@@ -125,13 +125,18 @@ def test_a_cell_result_without_its_evaluation_is_evaluated_again_and_a_damaged_b
 def test_a_killed_sweep_takes_its_workers_with_it(tmp_path) -> None:
     sweep = subprocess.Popen([sys.executable, "-m", "services.cli.main", "sweep", "--algos", "ppo", "--rhos", "1",
                               "--seeds", "0-3", "--steps", "20000", "--clarabel-seeds", "none", "--eval-seeds", "0",
-                              "--jobs", "2", "--out", str(tmp_path)], cwd=ROOT, stderr=subprocess.DEVNULL)
+                              "--jobs", "2", "--out", str(tmp_path)], cwd=ROOT, stderr=subprocess.PIPE, text=True)
     children = Path(f"/proc/{sweep.pid}/task/{sweep.pid}/children")
-    deadline = time.monotonic() + 120
-    while not (tmp_path / "runs" / "ppo_rho1_seed1").is_dir():  # both workers are training
-        assert time.monotonic() < deadline and sweep.poll() is None, "the sweep's workers did not start"
-        time.sleep(0.2)
-    workers = [int(pid) for pid in children.read_text().split()]
+    try:
+        deadline = time.monotonic() + 120
+        while not (tmp_path / "runs" / "ppo_rho1_seed1").is_dir():  # both workers are training
+            assert time.monotonic() < deadline and sweep.poll() is None, "the sweep's workers did not start"
+            time.sleep(0.2)
+        workers = [int(pid) for pid in children.read_text().split()]
+    except BaseException:
+        sweep.terminate()  # it stops its workers: nothing goes on training after a failed start
+        print(sweep.communicate(timeout=60)[1][-2000:])
+        raise
     sweep.kill()
     sweep.wait(10)
 

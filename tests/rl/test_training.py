@@ -367,6 +367,7 @@ def test_sigterm_stops_a_training_run_as_ctrl_c_does(tmp_path, monkeypatch, capl
 
     def terminated_at_300(done: int, _total: int) -> None:
         if done >= 300:
+            assert signal.getsignal(signal.SIGTERM) is not signal.SIG_DFL  # else the signal would end pytest
             signal.raise_signal(signal.SIGTERM)  # main() turns it into an interrupt: pytest lives on
 
     real = training.run_training

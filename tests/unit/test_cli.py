@@ -121,7 +121,10 @@ def test_bad_input_is_refused_before_any_work(capsys, tmp_path, argv, needle):
     out = {"collect": ["--out", str(tmp_path / "d.npz")], "sweep": ["--out", str(tmp_path / "sweep")],
            "figures": ["--out", str(tmp_path / "figures")], "train": ["--out", str(tmp_path / "train")],
            "up": ["--out-dir", str(tmp_path / "up")]}.get(argv[0], [])
-    assert main([*argv, *out]) == 2
+    # a small grid first (the case's own options override it): a check that regressed lets a short run through
+    small = {"sweep": ["--algos", "ppo", "--rhos", "1", "--seeds", "0", "--steps", "200", "--jobs", "1",
+                       "--eval-seeds", "0", "--clarabel-seeds", "none"]}.get(argv[0], [])
+    assert main([argv[0], *small, *argv[1:], *out]) == 2
     err = capsys.readouterr().err
     assert needle in err and "Traceback" not in err and len(err.strip().splitlines()) == 1
     assert not (tmp_path / "d.npz").exists() and not list(tmp_path.glob("*/*"))

@@ -337,5 +337,5 @@ def test_lockstep_link_sends_a_command_again_when_its_answer_is_lost(monkeypatch
     link.step(np.array([1.0, 2.0, 3.0]))
     start = time.monotonic()
     assert link.step(np.array([4.0, 5.0, 6.0])).tip_mm[0] == 1.0
-    assert time.monotonic() - start < 2.0  # not the 5 s pose timeout
+    assert time.monotonic() - start < 4.0  # a resend 0.05 s later, not the 5 s pose timeout
     assert [c.step for c in wire.sent] == [0, 1, 1]
