@@ -35,8 +35,9 @@ from services.cli.up import wait_ready
 from services.shell import serve_in_thread, settle_heap
 from shared.arm.params import ArmParams
 from shared.arm.twin import SimArm
-from shared.bus import Bus, Request, open_local_router
+from shared.bus import Bus, Request
 from shared.bus_config import BusConfig
+from shared.bus_router import open_local_router
 from shared.errors import EtdeepcError, InputError
 from shared.messages import ArmState, EpisodeRequest, EpisodeSummary, ResetRequest, TipPose
 from shared.policy_spec import parse_policy

@@ -14,7 +14,7 @@ import time
 from pathlib import Path
 
 from services.cli.processes import ProcessGroup
-from shared.bus import open_local_router
+from shared.bus_router import open_local_router
 from shared.messages import StatusRequest, TipPose
 from shared.recording_read import read_recording
 from shared.topics import RECORDER_STATUS, TIP

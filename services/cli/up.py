@@ -35,8 +35,9 @@ from services.cli.options import (
 )
 from services.cli.processes import ProcessGroup
 from services.cli.remote import call
-from shared.bus import Bus, open_local_router
+from shared.bus import Bus
 from shared.bus_query import DeadlineError
+from shared.bus_router import open_local_router
 from shared.dataset import Dataset
 from shared.errors import EtdeepcError, InputError
 from shared.files import write_text_atomically

@@ -12,8 +12,9 @@ from pathlib import Path
 
 import pytest
 
-from shared.bus import Bus, open_local_router
+from shared.bus import Bus
 from shared.bus_config import BusConfig
+from shared.bus_router import open_local_router
 from shared.dataset import Dataset
 
 

@@ -14,8 +14,9 @@ import pytest
 
 from services.cli.processes import ProcessGroup
 from shared import messages as m
-from shared.bus import Bus, BusError, free_endpoint, open_local_router
+from shared.bus import Bus, BusError
 from shared.bus_config import BusConfig
+from shared.bus_router import free_endpoint, open_local_router
 from shared.codec import MessageError, RemoteError, encoding_of
 from shared.topics import ERRORS, QUERIES, TIP, TOPICS, QueryTopic, Topic
 
@@ -249,20 +250,20 @@ def test_io_threads_size_zenohs_pools_for_the_process_only(endpoint: str) -> Non
 
 
 def test_a_local_router_takes_another_port_when_its_free_one_was_taken(monkeypatch) -> None:
-    import shared.bus
+    import shared.bus_router
 
     with socket.socket() as taken:
         taken.bind(("127.0.0.1", 0))
         taken.listen()
         busy = f"tcp/127.0.0.1:{taken.getsockname()[1]}"
         picks = iter([busy, free_endpoint()])
-        monkeypatch.setattr(shared.bus, "free_endpoint", lambda: next(picks))
+        monkeypatch.setattr(shared.bus_router, "free_endpoint", lambda: next(picks))
         router, endpoint = open_local_router()
         with router, Bus(BusConfig(mode="client", connect=[endpoint], multicast_scouting=False), "agent") as bus:
             assert endpoint != busy
             assert "router" in bus.alive()
 
-        monkeypatch.setattr(shared.bus, "free_endpoint", lambda: busy)
+        monkeypatch.setattr(shared.bus_router, "free_endpoint", lambda: busy)
         with pytest.raises(BusError, match=f"{busy}.*Address already in use"):
             open_local_router(attempts=2)
 

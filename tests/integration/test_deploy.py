@@ -14,8 +14,9 @@ from pathlib import Path
 
 import pytest
 
-from shared.bus import Bus, free_endpoint, zenoh_config
+from shared.bus import Bus, zenoh_config
 from shared.bus_config import BusConfig
+from shared.bus_router import free_endpoint
 from shared.topics import SERVICES
 
 ROOT = Path(__file__).resolve().parents[2]

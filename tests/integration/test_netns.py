@@ -21,8 +21,8 @@ from services.mocap.service import run as run_mocap
 from services.plant.service import PlantSettings
 from services.plant.service import run as run_plant
 from shared.arm.twin import SimArm
-from shared.bus import open_router
 from shared.bus_config import BusConfig
+from shared.bus_router import open_router
 from shared.episode import run_episode
 from shared.messages import EpisodeRequest
 from shared.policy_spec import parse_policy
