@@ -23,6 +23,7 @@ from services.cli.options import (
 )
 from services.cli.plots import plot_episodes
 from shared.arm.params import ArmParams
+from shared.controller import Controller
 from shared.dataset import is_dataset_file
 from shared.episode import EpisodeLog, twin_episode
 from shared.errors import InputError
@@ -70,7 +71,7 @@ def warn_if_shorter_than_the_rmse_window(steps: int) -> None:
                     "start transient included", steps, RMSE_WINDOW)
 
 
-def warn_if_trained_on_other_data(spec: str, controller) -> None:
+def warn_if_trained_on_other_data(spec: str, controller: Controller) -> None:
     """Say when the policy file ``spec`` was trained against the controller of another data set
     (its observations come from another model's plans); files that do not record it pass."""
     if not spec.endswith(".zip"):
