@@ -4,7 +4,6 @@ multicast scouting off), client sessions on it, and services run in threads with
 
 from __future__ import annotations
 
-import socket
 import threading
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
@@ -14,15 +13,13 @@ import pytest
 
 from shared.bus import Bus
 from shared.bus_config import BusConfig
-from shared.bus_router import open_local_router
+from shared.bus_router import free_endpoint, open_local_router
 from shared.dataset import Dataset
 
 
 def free_port() -> int:
     """A TCP port on 127.0.0.1 that nothing listens on right now."""
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        return sock.getsockname()[1]
+    return int(free_endpoint().rsplit(":", 1)[1])
 
 
 @pytest.fixture
