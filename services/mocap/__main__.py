@@ -1,4 +1,4 @@
-"""``python -m services.mocap``: tip poses from the twin (NatNet later)."""
+"""``python -m services.mocap``: tip poses from the twin or from OptiTrack (NatNet)."""
 
 import sys
 

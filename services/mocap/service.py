@@ -1,24 +1,31 @@
 """The mocap reader: tip poses on ``mocap/tip``.
 
-Its source is the twin here: the simulated measurement in each ``plant/state`` becomes one tip
-pose (calibration offset added, frames counted, gaps reported as stale: a warning behind a
-wall-clock plant, an info line behind a lockstep one, which is quiet between episodes). The NatNet (OptiTrack)
-reader of the hardware set-up plugs in as ``--source natnet``.
+With ``--source twin`` the simulated measurement in each ``plant/state`` becomes one tip pose
+(calibration offset added, frames counted, gaps reported as stale: a warning behind a wall-clock
+plant, an info line behind a lockstep one, which is quiet between episodes).
+
+With ``--source natnet`` (the real arm) each OptiTrack frame's rigid body of the tip becomes one
+pose (axes mapped, m -> mm, offset added, ``frame`` = the NatNet frame number), labelled with the
+episode and step of the newest ``plant/state`` (episode 0, step None before any); a frame where
+the body is untracked or missing publishes nothing (see :class:`shared.hw.natnet_pose.TipTracker`).
 """
 
 from __future__ import annotations
 
+import ipaddress
 import logging
 import threading
 import time
 from typing import Literal
 
-from pydantic import Field
+from pydantic import Field, ValidationInfo, field_validator
 from pydantic_settings import SettingsConfigDict
 
 from services.shell import POLL_S, SingleWorkerSettings, declare_ready
 from shared.bus import open_bus
-from shared.errors import EtdeepcError
+from shared.errors import EtdeepcError, InputError
+from shared.hw.natnet_pose import IDENTITY_AXES, TipTracker, axis_map
+from shared.hw.natnet_reader import NatNetReader
 from shared.limits import WaitSeconds
 from shared.messages import ArmState, TipPose, Vec3
 from shared.topics import STATE, TIP
@@ -38,6 +45,36 @@ class MocapSettings(SingleWorkerSettings):
     natnet_data_port: int = Field(1511, gt=0, lt=65536, description="NatNet data port (UDP)")
     natnet_command_port: int = Field(1510, gt=0, lt=65536, description="NatNet command port (UDP)")
     rigid_body_id: int = Field(1, ge=0, description="OptiTrack rigid body of the tip")
+    natnet_version: Literal["auto", "3.0", "3.1", "4.0", "4.1"] = Field(
+        "auto", description="NatNet version of the stream; auto: ask the server's command port")
+    natnet_server: str = Field("127.0.0.1", description="IPv4 address of the OptiTrack (Motive) host: answers the "
+                               "version query and, in unicast, streams to us")
+    natnet_interface: str = Field("0.0.0.0", description="local IPv4 address of the interface that receives the "
+                                  "frames (multicast membership, unicast socket); 0.0.0.0: the kernel's choice")
+    natnet_transport: Literal["multicast", "unicast"] = Field(
+        "multicast", description="how Motive streams: to the multicast group, or to each connected client")
+    natnet_axes: str = Field(IDENTITY_AXES, description="arm x,y,z from the mocap's axes, each of x, y, z once with "
+                             "an optional sign (Motive's Y-up frame: x,-z,y)")
+
+    @field_validator("natnet_axes")
+    @classmethod
+    def _axes(cls, value: str) -> str:
+        try:
+            axis_map(value)
+        except InputError as exc:  # pydantic names the field itself
+            raise ValueError(exc.message) from None
+        return value
+
+    @field_validator("natnet_interface", "natnet_group")
+    @classmethod
+    def _ipv4(cls, value: str, info: ValidationInfo) -> str:
+        try:
+            address = ipaddress.IPv4Address(value)
+        except ValueError:
+            raise ValueError(f"{value!r} is not an IPv4 address (give the interface's address, not its name)") from None
+        if info.field_name == "natnet_group" and not address.is_multicast:
+            raise ValueError(f"{value} is not a multicast address (224.0.0.0/4)")
+        return value
 
 
 def pose_from_state(state: ArmState, frame: int, offset_mm: Vec3) -> TipPose:
@@ -52,7 +89,7 @@ def pose_from_state(state: ArmState, frame: int, offset_mm: Vec3) -> TipPose:
 def run(settings: MocapSettings, stop: threading.Event) -> int:
     """Forward twin measurements as tip poses until ``stop``."""
     if settings.source == "natnet":
-        raise EtdeepcError("the NatNet reader is not part of this build yet; use --source twin")
+        return run_natnet(settings, stop)
     with open_bus(settings, "mocap") as bus:
         states = bus.fifo(STATE)
         poses = bus.publisher(TIP)
@@ -79,4 +116,42 @@ def run(settings: MocapSettings, stop: threading.Event) -> int:
                 continue
             poses.put(pose)
             frame, last_frame_at, stale = frame + 1, now, False
+    return 0
+
+
+def open_reader(settings: MocapSettings) -> NatNetReader:
+    """The NatNet reader the settings describe (not opened yet)."""
+    return NatNetReader(version=settings.natnet_version, transport=settings.natnet_transport,
+                        server=settings.natnet_server, command_port=settings.natnet_command_port,
+                        group=settings.natnet_group, data_port=settings.natnet_data_port,
+                        interface=settings.natnet_interface)
+
+
+def run_natnet(settings: MocapSettings, stop: threading.Event) -> int:
+    """Publish the OptiTrack tip body of every NatNet frame as a tip pose until ``stop``."""
+    tracker = TipTracker(settings.rigid_body_id, settings.natnet_axes, settings.offset_mm)
+    with open_bus(settings, "mocap") as bus, open_reader(settings) as reader:
+        states = bus.latest(STATE)
+        poses = bus.publisher(TIP)
+        declare_ready(bus, settings)
+        log.info("mocap (NatNet %d.%d, %s from %s) ready on %s", *reader.version, settings.natnet_transport,
+                 settings.natnet_server, bus.key(TIP))
+        episode, step = 0, None
+        last_frame_at, stale = time.monotonic(), False
+        while not stop.is_set():
+            if (state := states.recv(0.0)) is not None:
+                episode, step = state.episode, state.step
+            frame = reader.newest(POLL_S)
+            now = time.monotonic()
+            if frame is None:
+                if not stale and now - last_frame_at > settings.stale_after_s:
+                    log.warning("no NatNet frame for %.1f s: the pose is stale (%d frames so far, %d malformed)",
+                                now - last_frame_at, reader.frames, reader.malformed)
+                    stale = True
+                continue
+            last_frame_at, stale = now, False
+            if (pose := tracker.pose(frame, episode, step)) is not None:
+                poses.put(pose)
+        log.info("NatNet: %d frames, %d poses, %d untracked, %d without the body, %d malformed packets",
+                 reader.frames, tracker.published, tracker.untracked, tracker.missing, reader.malformed)
     return 0

@@ -1,0 +1,191 @@
+"""The socket side of NatNet: :class:`NatNetReader` receives an OptiTrack server's frames.
+
+By multicast it joins the group on a local interface and reads the data port; by unicast it sends
+NAT_CONNECT from its own socket to the server's command port, on which the server then streams
+the frames, and sends a keep-alive every ``keepalive_s``. With ``version="auto"`` it first asks the
+command port (NAT_CONNECT) and takes the version of the NAT_SERVERINFO reply. A thread parses
+the packets; malformed ones are logged and counted, never fatal; :meth:`NatNetReader.newest`
+hands out the newest frame.
+"""
+
+from __future__ import annotations
+
+import logging
+import select
+import socket
+import threading
+import time
+from typing import Literal
+
+from shared.errors import EtdeepcError
+from shared.hw import natnet
+
+log = logging.getLogger(__name__)
+
+RESEND_S = 0.25  # how often an unanswered NAT_CONNECT is sent again
+WARN_EVERY = 1000  # after the first, one malformed packet in this many is logged as a warning
+
+
+class NatNetLinkError(EtdeepcError):
+    """The NatNet server could not be reached, or its sockets could not be opened."""
+
+
+class NatNetReader:
+    """Receive NatNet frames: a context manager with a receiving thread.
+
+    Args:
+        version: "auto" (ask the server) or a supported version such as "4.1".
+        transport: "multicast" or "unicast".
+        server: address of the NatNet server (its command port answers the version query; in
+            unicast it streams to us).
+        command_port: the server's command port.
+        group: multicast group; data_port: multicast data port (0: any, for tests).
+        interface: local IPv4 address receiving the frames ("0.0.0.0": the kernel's choice).
+        keepalive_s: period of the unicast keep-alives, s.
+        connect_timeout_s: how long the version query waits for NAT_SERVERINFO, s.
+    """
+
+    def __init__(self, *, version: str = "auto", transport: Literal["multicast", "unicast"] = "multicast",
+                 server: str = "127.0.0.1", command_port: int = natnet.COMMAND_PORT,
+                 group: str = natnet.MULTICAST_GROUP, data_port: int = natnet.DATA_PORT, interface: str = "0.0.0.0",
+                 keepalive_s: float = 1.0, connect_timeout_s: float = 2.0) -> None:
+        self.given = None if version == "auto" else natnet.parse_version(version)
+        self.transport, self.server, self.command_port = transport, server, command_port
+        self.group, self.data_port, self.interface = group, data_port, interface
+        self.keepalive_s, self.connect_timeout_s = keepalive_s, connect_timeout_s
+        self.version: tuple[int, int] | None = self.given
+        self.server_info: natnet.ServerInfo | None = None
+        self.frames = self.malformed = self.ignored = 0
+        self._cond = threading.Condition()
+        self._frame: natnet.Frame | None = None
+        self._taken = self._seq = 0
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._command: socket.socket | None = None
+        self._data: socket.socket | None = None
+
+    @property
+    def local_address(self) -> tuple[str, int]:
+        """Address of the socket that talks to the command port (and, in unicast, receives the frames)."""
+        if self._command is None:
+            raise NatNetLinkError("the NatNet reader is not open: use it as a context manager")
+        return self._command.getsockname()
+
+    def __enter__(self) -> NatNetReader:
+        try:
+            self._open()
+            if self.given is None:
+                self._discover()
+            elif self.transport == "unicast":
+                self._send(natnet.connect_request())
+        except BaseException:
+            self.close()
+            raise
+        self._thread = threading.Thread(target=self._receive, daemon=True, name="natnet reader")
+        self._thread.start()
+        return self
+
+    def __exit__(self, *_exc: object) -> None:
+        self.close()
+
+    def close(self) -> None:
+        """Stop the thread and close the sockets."""
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(5.0)
+        for sock in (self._command, self._data):
+            if sock is not None:
+                sock.close()
+
+    def newest(self, timeout_s: float) -> natnet.Frame | None:
+        """The newest frame not handed out yet, waiting up to ``timeout_s`` s; None if none came."""
+        with self._cond:
+            if not self._cond.wait_for(lambda: self._seq > self._taken, timeout_s):
+                return None
+            self._taken = self._seq
+            return self._frame
+
+    def _open(self) -> None:
+        try:
+            self._command = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            self._command.bind((self.interface, 0))
+            if self.transport == "multicast":
+                self._data = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+                self._data.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # other clients on this host
+                self._data.bind((self.group, self.data_port))
+                self._data.setsockopt(socket.IPPROTO_IP, socket.IP_ADD_MEMBERSHIP,
+                                      socket.inet_aton(self.group) + socket.inet_aton(self.interface))
+        except OSError as exc:
+            where = (f"join {self.group}:{self.data_port} on interface {self.interface}"
+                     if self._command is not None and self.transport == "multicast" else f"bind {self.interface}")
+            raise NatNetLinkError(f"cannot {where}: {exc.strerror or exc}") from None
+
+    def _send(self, packet: bytes) -> None:
+        try:
+            self._command.sendto(packet, (self.server, self.command_port))
+        except OSError as exc:  # e.g. no route: the keep-alive loop tries again
+            log.warning("NatNet request to %s:%d failed: %s", self.server, self.command_port, exc.strerror or exc)
+
+    def _discover(self) -> None:
+        """Ask the command port for its NAT_SERVERINFO; the version is the one it names."""
+        deadline = time.monotonic() + self.connect_timeout_s
+        sent_at = 0.0
+        while (now := time.monotonic()) < deadline:
+            if now - sent_at >= RESEND_S:
+                self._send(natnet.connect_request())
+                sent_at = now
+            ready, _, _ = select.select([self._command], [], [], max(0.0, min(deadline, sent_at + RESEND_S) - now))
+            if ready:
+                self._handle(self._command.recv(65536))
+                if self.version is not None:
+                    return
+        raise NatNetLinkError(f"no NAT_SERVERINFO from {self.server}:{self.command_port} within "
+                              f"{self.connect_timeout_s:g} s: is Motive streaming and the server address right? "
+                              f"(or give the NatNet version)")
+
+    def _receive(self) -> None:
+        sockets = [s for s in (self._command, self._data) if s is not None]
+        alive_at = time.monotonic()
+        while not self._stop.is_set():
+            ready, _, _ = select.select(sockets, [], [], 0.1)
+            for sock in ready:
+                try:
+                    packet = sock.recv(65536)
+                except OSError as exc:  # e.g. an ICMP "port unreachable" answered a keep-alive
+                    log.debug("NatNet receive: %s", exc)
+                    continue
+                self._handle(packet)
+            if self.transport == "unicast" and time.monotonic() - alive_at >= self.keepalive_s:
+                self._send(natnet.keep_alive_request())
+                alive_at = time.monotonic()
+
+    def _handle(self, packet: bytes) -> None:
+        try:
+            ident = natnet.message_id(packet)
+            if ident == natnet.NAT_FRAMEOFDATA and self.version is not None:
+                frame = natnet.parse_frame(packet, self.version)
+                with self._cond:
+                    self._frame, self._seq = frame, self._seq + 1
+                    self.frames += 1
+                    self._cond.notify_all()
+            elif ident == natnet.NAT_SERVERINFO:
+                self._server_info(natnet.parse_server_info(packet))
+            else:
+                self.ignored += 1
+        except natnet.NatNetError as exc:
+            self.malformed += 1
+            if self.malformed % WARN_EVERY == 1:
+                log.warning("malformed NatNet packet (%d so far, the others are not logged): %s", self.malformed, exc)
+
+    def _server_info(self, info: natnet.ServerInfo) -> None:
+        self.server_info = info
+        if self.given is None and self.version is None:
+            if info.version not in natnet.SUPPORTED_VERSIONS:
+                raise NatNetLinkError(f"{info.app_name} streams NatNet {info.version[0]}.{info.version[1]}; "
+                                      f"supported: {natnet.SUPPORTED}")
+            self.version = info.version
+            log.info("NatNet server %s %s streams NatNet %d.%d", info.app_name,
+                     ".".join(map(str, info.app_version)), *info.version)
+        elif info.version != self.version:
+            log.warning("the server says it streams NatNet %d.%d, but %d.%d was given: frames may not parse",
+                        *info.version, *self.version)

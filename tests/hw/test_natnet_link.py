@@ -1,0 +1,171 @@
+"""The NatNet twin and the reader over real UDP on 127.0.0.1: unicast, multicast on loopback, the
+version query, keep-alives, and malformed packets that are counted, not fatal."""
+
+from __future__ import annotations
+
+import select
+import socket
+import struct
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from shared.hw import natnet
+from shared.hw.natnet_pose import TipTracker
+from shared.hw.natnet_reader import NatNetLinkError, NatNetReader
+from shared.hw.natnet_twin import NatNetTwin, encode_frame
+
+TIP_MM = (12.0, -7.5, -90.0)
+LOOPBACK = "127.0.0.1"
+
+
+def free_udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
+        sock.bind((LOOPBACK, 0))
+        return sock.getsockname()[1]
+
+
+def unicast_reader(twin: NatNetTwin, **fields) -> NatNetReader:
+    return NatNetReader(transport="unicast", server=LOOPBACK, command_port=twin.command_port, interface=LOOPBACK,
+                        **fields)
+
+
+def frame_after(reader: NatNetReader, number: int, timeout_s: float = 3.0) -> natnet.Frame:
+    """The first frame numbered above ``number`` (bounded wait)."""
+    deadline = time.monotonic() + timeout_s
+    while (left := deadline - time.monotonic()) > 0:
+        frame = reader.newest(left)
+        if frame is not None and frame.number > number:
+            return frame
+    raise AssertionError(f"no frame after {number} within {timeout_s} s")
+
+
+@pytest.mark.parametrize("version", ["3.0", "3.1", "4.0", "4.1"])
+def test_unicast_discovers_the_version_and_streams_the_tip(version):
+    with NatNetTwin(lambda: TIP_MM, version=version) as twin, unicast_reader(twin) as reader:
+        assert reader.version == natnet.parse_version(version)
+        assert reader.server_info.app_name == "NatNetTwin" and reader.server_info.multicast is False
+        first = frame_after(reader, 0)
+        second = frame_after(reader, first.number)
+        assert second.timestamp_s > first.timestamp_s >= 0
+        tip = second.rigid_bodies[1]
+        np.testing.assert_allclose(tip.position_m * 1000, TIP_MM, atol=1e-4)  # float32 on the wire
+        assert tip.tracking_valid and list(tip.quaternion) == [0, 0, 0, 1]
+        assert reader.malformed == 0 and twin.clients() == [reader.local_address]
+
+
+def test_a_given_version_needs_no_query_and_the_body_can_go_untracked_or_missing():
+    with NatNetTwin(lambda: TIP_MM, version="3.1", rigid_body_id=5) as twin, \
+            unicast_reader(twin, version="3.1") as reader:
+        assert frame_after(reader, 0).rigid_bodies[5].tracking_valid
+        last = twin.set_body("untracked")
+        assert not frame_after(reader, last).rigid_bodies[5].tracking_valid
+        last = twin.set_body("missing")
+        assert frame_after(reader, last).rigid_bodies == {}
+        last = twin.set_body("tracked")
+        assert frame_after(reader, last).rigid_bodies[5].tracking_valid
+
+
+def test_multicast_on_loopback():
+    """The kernel here delivers multicast on lo when the sender picks 127.0.0.1 as its interface."""
+    port = free_udp_port()
+    with NatNetTwin(lambda: TIP_MM, version="4.1", transport="multicast", data_port=port) as twin, \
+            NatNetReader(transport="multicast", server=LOOPBACK, command_port=twin.command_port, data_port=port,
+                         interface=LOOPBACK) as reader, \
+            NatNetReader(version="4.1", transport="multicast", data_port=port, interface=LOOPBACK) as second:
+        assert reader.server_info.multicast and reader.server_info.data_port == port
+        for client in (reader, second):  # both clients of the group get the stream
+            np.testing.assert_allclose(frame_after(client, 0).rigid_bodies[1].position_m * 1000, TIP_MM, atol=1e-4)
+
+
+def test_the_tracker_maps_axes_and_offset_of_a_streamed_frame():
+    with NatNetTwin(lambda: TIP_MM) as twin, unicast_reader(twin) as reader:
+        frame = frame_after(reader, 0)
+    pose = TipTracker(1, "y,-x,z", (1.0, 2.0, 3.0)).pose(frame, 4, 9)
+    assert (pose.x_mm, pose.y_mm, pose.z_mm) == pytest.approx((-7.5 + 1, -12.0 + 2, -90.0 + 3), abs=1e-3)
+    assert (pose.episode, pose.step, pose.frame, pose.source) == (4, 9, frame.number, "natnet")
+
+
+def test_the_noise_is_seeded():
+    def packets(seed):
+        twin = NatNetTwin(lambda: TIP_MM, noise_mm=0.5, seed=seed)
+        return [twin.packet(n, n / 120) for n in range(1, 4)]
+
+    assert packets(3) == packets(3) != packets(4)
+    frame = natnet.parse_frame(packets(3)[0], (4, 1))
+    offset_mm = frame.rigid_bodies[1].position_m * 1000 - TIP_MM
+    assert 0 < np.abs(offset_mm).max() < 5 * 0.5
+
+
+class FakeServer:
+    """A bare UDP socket on loopback standing in for the server's command port."""
+
+    def __init__(self) -> None:
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.bind((LOOPBACK, 0))
+        self.port = self.sock.getsockname()[1]
+
+    def recv(self, timeout_s: float = 2.0) -> tuple[bytes, tuple[str, int]]:
+        ready, _, _ = select.select([self.sock], [], [], timeout_s)
+        assert ready, f"nothing reached the server within {timeout_s} s"
+        return self.sock.recvfrom(65536)
+
+    def close(self) -> None:
+        self.sock.close()
+
+
+@pytest.fixture
+def server():
+    fake = FakeServer()
+    yield fake
+    fake.close()
+
+
+def test_malformed_packets_are_counted_and_the_next_frame_still_arrives(server, caplog):
+    with NatNetReader(version="3.0", transport="unicast", server=LOOPBACK, command_port=server.port,
+                      interface=LOOPBACK, keepalive_s=0.05) as reader:
+        connect, client = server.recv()
+        assert natnet.message_id(connect) == natnet.NAT_CONNECT and client == reader.local_address
+        for junk in (b"\x07", b"\x07\x00\xff\x00short", struct.pack("<HHi", 7, 4, -3)):
+            server.sock.sendto(junk, client)
+        server.sock.sendto(encode_frame(8, (3, 0), 1, (0.1, 0.2, 0.3), "tracked", 1.0), client)
+        frame = reader.newest(2.0)
+        assert frame is not None and frame.number == 8
+        assert reader.malformed == 3 and reader.frames == 1
+        kinds = {natnet.message_id(server.recv()[0]) for _ in range(3)}
+        assert kinds == {natnet.NAT_KEEPALIVE}  # the keep-alives go on, every 50 ms here
+    warnings = [r.getMessage() for r in caplog.records if "malformed NatNet packet" in r.getMessage()]
+    assert len(warnings) == 1 and "(at byte" in warnings[0]  # one line, not one per packet
+
+
+def test_a_server_that_does_not_answer_the_version_query(server):
+    started = time.monotonic()
+    reader = NatNetReader(transport="unicast", server=LOOPBACK, command_port=server.port, interface=LOOPBACK,
+                          connect_timeout_s=0.3)
+    with pytest.raises(NatNetLinkError, match=f"no NAT_SERVERINFO from 127.0.0.1:{server.port} within 0.3 s"), reader:
+        pass
+    assert time.monotonic() - started < 2.0
+    assert natnet.message_id(server.recv()[0]) == natnet.NAT_CONNECT  # asked, more than once maybe
+
+
+def test_a_server_of_an_unsupported_version_is_refused(server):
+    payload = b"Motive".ljust(256, b"\0") + bytes([3, 2, 0, 0]) + bytes([4, 2, 0, 0])
+    reader = NatNetReader(transport="unicast", server=LOOPBACK, command_port=server.port, interface=LOOPBACK)
+
+    def answer():
+        _, client = server.recv()
+        server.sock.sendto(struct.pack("<HH", natnet.NAT_SERVERINFO, len(payload)) + payload, client)
+
+    thread = threading.Thread(target=answer, daemon=True)
+    thread.start()
+    with pytest.raises(NatNetLinkError, match=r"streams NatNet 4.2; supported: 3.0, 3.1, 4.0, 4.1"), reader:
+        pass
+    thread.join(5)
+
+
+def test_an_interface_that_is_not_on_this_host():
+    reader = NatNetReader(version="4.1", transport="unicast", interface="203.0.113.250")  # a documentation address
+    with pytest.raises(NatNetLinkError, match="cannot bind 203.0.113.250"), reader:
+        pass
