@@ -12,6 +12,11 @@ On a wall clock the arm is also sampled again with the command it holds when no 
 for :data:`HOLD_GRACE` periods, then once a period (a mocap keeps streaming, and with lag or slew
 the arm is still moving); the half period of grace keeps a command that is a little late from
 racing a held sample, which would advance the effects and the noise by one sample more.
+
+The state holds the motor positions the arm applied (the command, or what the arm reports it
+applied: the serial bridge's echo) and the arm's own tip measurement (None from an arm that has
+none). A watchdog (:meth:`PlantHost.watchdog`) sends the arm home once when commands stop coming
+in the middle of an episode; held samples then hold home.
 """
 
 from __future__ import annotations
@@ -61,14 +66,16 @@ class PlantHost:
         self.published_at: float | None = None  # time of the last state; None before any
         self.held = False  # the last state was a held sample, not an answer or a reset
         self.ignored = 0
+        self.commanded_at: float | None = None  # time of the last command applied; None after a reset or homing
+        self.homings = 0  # by the watchdog
         self._warned = False
 
     def reset(self, request: ResetRequest) -> ArmState:
         """Start pose with the requested seed, published (step -1) and returned for the reply."""
         with self.lock:
             start = self.arm.reset(request.seed)
-            self.episode, self.applied, self.last_step = request.episode, np.zeros(3), -1
-            self.last_answer = None
+            self.episode, self.applied, self.last_step = request.episode, _applied(start, np.zeros(3)), -1
+            self.last_answer, self.commanded_at = None, None
             state = self._state(-1, start)
             self._warned = False
             self._publish(state, held=False)
@@ -93,8 +100,10 @@ class PlantHost:
             if command.episode != self.episode or command.step <= self.last_step:
                 self._ignore(command)
                 return False
-            self.applied, self.last_step = steps, command.step
-            self.last_answer = self._state(command.step, self.arm.step(steps))
+            measured = self.arm.step(steps)
+            self.applied, self.last_step = _applied(measured, steps), command.step
+            self.commanded_at = self.now()
+            self.last_answer = self._state(command.step, measured)
             self._publish(self.last_answer, held=False)
         return True
 
@@ -111,7 +120,32 @@ class PlantHost:
         with self.lock:
             due = self.hold_due(period_s)
             if due is not None and self.now() >= due:
-                self._publish(self._state(self.last_step, self.arm.step(self.applied)), held=True)
+                measured = self.arm.step(self.applied)
+                self.applied = _applied(measured, self.applied)
+                self._publish(self._state(self.last_step, measured), held=True)
+
+    def watchdog_due(self, timeout_s: float) -> float | None:
+        """When the watchdog is to home the arm: ``timeout_s`` after the last command applied; None
+        with ``timeout_s`` 0 (off), before any command, and after a reset or a homing."""
+        if timeout_s <= 0 or self.commanded_at is None:
+            return None
+        return self.commanded_at + timeout_s
+
+    def watchdog(self, timeout_s: float) -> bool:
+        """Once :meth:`watchdog_due`, send the arm home (0, 0, 0), log a warning and publish the
+        state (a held sample, labelled with the last step applied); True when it did. Held samples
+        then hold home, until a command of the episode or a reset."""
+        with self.lock:
+            due = self.watchdog_due(timeout_s)
+            if due is None or self.now() < due:
+                return False
+            log.warning("no command for %g s after step %d of episode %s: homing the arm (the agent stopped "
+                        "or died mid-episode)", timeout_s, self.last_step, self.episode)
+            measured = self.arm.step(np.zeros(3))
+            self.applied, self.commanded_at = _applied(measured, np.zeros(3)), None
+            self.homings += 1
+            self._publish(self._state(self.last_step, measured), held=True)
+        return True
 
     def _publish(self, state: ArmState, held: bool) -> None:
         self.published_at, self.held = self.now(), held
@@ -127,5 +161,10 @@ class PlantHost:
 
     def _state(self, step: int, measured: TipMeasurement) -> ArmState:
         return ArmState(episode=self.episode, step=step, motor_steps=vec3(self.applied),
-                        sim_tip_mm=vec3(measured.tip_mm), fresh=measured.fresh,
+                        sim_tip_mm=None if measured.tip_mm is None else vec3(measured.tip_mm), fresh=measured.fresh,
                         fk_branch=branch_name(measured.fk_branch), clock=self.clock)
+
+
+def _applied(measured: TipMeasurement, command: np.ndarray) -> np.ndarray:
+    """The motor positions applied: what the arm reports, else the command."""
+    return command if measured.motor_steps is None else np.asarray(measured.motor_steps, dtype=float)

@@ -15,14 +15,18 @@ class TipMeasurement:
     """One tip measurement.
 
     Attributes:
-        tip_mm: (3,) x, y, z in mm in the arm frame (straight pose at (0, 0, -L)).
+        tip_mm: (3,) x, y, z in mm in the arm frame (straight pose at (0, 0, -L)); None from an arm
+            that measures no tip of its own (the serial bridge: on hardware the mocap measures it).
         fresh: False when the sample was lost and the previous one is repeated.
         fk_branch: which forward-kinematics solver produced it (twin only; None otherwise).
+        motor_steps: (3,) the absolute motor positions the arm applied, steps, when they may differ
+            from the command (the serial bridge: the integers the board echoed); None: the command.
     """
 
-    tip_mm: np.ndarray
+    tip_mm: np.ndarray | None
     fresh: bool
     fk_branch: FKBranch | None
+    motor_steps: np.ndarray | None = None
 
 
 class Plant(Protocol):

@@ -93,3 +93,33 @@ def test_a_repeated_last_command_gets_its_answer_again_without_moving_the_arm() 
 
     assert content(twice.sent[:2] + twice.sent[3:]) == content(once.sent)  # noise and twin as without it
     assert repeated.ignored == 0
+
+
+def test_the_watchdog_homes_the_arm_once_when_commands_stop_mid_episode(caplog) -> None:
+    now = [0.0]
+    out = Outbox()
+    plant = twin_host(out, "wallclock", now=lambda: now[0])
+    assert plant.watchdog_due(2.0) is None, "nothing to guard before a command"
+    plant.reset(ResetRequest(episode=2, seed=0))
+    assert plant.watchdog_due(2.0) is None
+    now[0] = 0.5
+    assert plant.apply(command(2, 0, steps=400.0))
+    assert plant.watchdog_due(2.0) == 2.5 and plant.watchdog_due(0.0) is None  # 0 = off
+    now[0] = 2.4
+    assert not plant.watchdog(2.0) and len(out.sent) == 2
+    now[0] = 2.5
+    with caplog.at_level("WARNING", logger="shared.plant_host"):
+        assert plant.watchdog(2.0)
+    assert ["homing the arm" in r.getMessage() for r in caplog.records] == [True]
+    home = out.sent[-1]
+    assert (home.episode, home.step, home.motor_steps) == (2, 0, (0.0, 0.0, 0.0))
+    assert abs(home.sim_tip_mm[0]) < 0.2, "the twin is measured at home (x 0 mm, within the noise)"
+    assert plant.homings == 1 and plant.watchdog_due(2.0) is None
+    now[0] = 10.0
+    assert not plant.watchdog(2.0), "once"
+    plant.hold(0.25)
+    assert out.sent[-1].motor_steps == (0.0, 0.0, 0.0), "held samples hold home"
+    assert plant.apply(command(2, 1, steps=100.0)), "an agent that comes back drives the arm again"
+    assert plant.watchdog_due(2.0) == 12.0
+    plant.reset(ResetRequest(episode=3, seed=0))
+    assert plant.watchdog_due(2.0) is None
