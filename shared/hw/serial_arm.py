@@ -1,0 +1,185 @@
+"""The real arm through its Arduino: a :class:`shared.arm.plant.Plant` over pyserial.
+
+Opening the port reboots the board; the arm is ready once its banner line arrives. Each command is
+written as an absolute target (:func:`shared.hw.arduino.encode_target`) and the call returns once
+the board has echoed it: the steppers are then on their way, and the echoed integers are the
+motor positions applied. The board reports no positions and the arm measures no tip (the mocap
+does), so a measurement carries only the applied steps. The homing of :meth:`SerialArm.reset`
+returns when the move should be done, from the AccelStepper profile's duration
+(:func:`shared.hw.arduino.move_time`).
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Callable
+
+import numpy as np
+import serial
+
+from shared.arm.plant import TipMeasurement
+from shared.errors import EtdeepcError
+from shared.hw.arduino import (
+    ACCEL_STEPS_S2,
+    MAX_SPEED_STEPS_S,
+    EchoFormatError,
+    encode_target,
+    move_time,
+    parse_echo,
+    round_target,
+)
+
+log = logging.getLogger(__name__)
+
+HOME = np.zeros(3)
+
+
+class SerialLinkError(EtdeepcError):
+    """The board does not answer as the firmware does: no banner, no echo, a wrong echo, a lost port.
+
+    Attributes:
+        port: the serial device.
+    """
+
+    def __init__(self, port: str, message: str) -> None:
+        super().__init__(f"serial port {port}: {message}")
+        self.port = port
+
+
+class SerialArm:
+    """The arm behind the Arduino firmware on ``port``; a context manager (closing homes it).
+
+    Args:
+        port: serial device, e.g. /dev/ttyACM0.
+        baud_rate: the firmware's serial speed, baud.
+        banner_timeout_s: how long to wait for the ready line after opening (the board reboots), s.
+        echo_timeout_s: how long to wait for the echo of a command, s.
+        max_speed_steps_s, accel_steps_s2: the firmware's stepper limits, steps/s and steps/s^2
+            (they time the homing move).
+        home_on_close: :meth:`close` sends the arm home first.
+        now, sleep: time source and sleep, s.
+
+    Raises:
+        SerialLinkError: the port does not open, or no banner comes.
+    """
+
+    def __init__(self, port: str, baud_rate: int = 1_000_000, banner_timeout_s: float = 5.0,
+                 echo_timeout_s: float = 0.5, max_speed_steps_s: float = MAX_SPEED_STEPS_S,
+                 accel_steps_s2: float = ACCEL_STEPS_S2, home_on_close: bool = True,
+                 now: Callable[[], float] = time.monotonic, sleep: Callable[[float], None] = time.sleep) -> None:
+        self.port, self.echo_timeout_s, self.home_on_close = port, echo_timeout_s, home_on_close
+        self.max_speed_steps_s, self.accel_steps_s2 = max_speed_steps_s, accel_steps_s2
+        self.now, self.sleep = now, sleep
+        self.target = HOME.copy()  # the last target echoed (the board's are 0 after its reboot)
+        self.settled_at = now()  # when the arm should be at rest on it, s
+        self.broken = False  # a link error happened: no more commands
+        try:
+            self._serial = serial.Serial(port, baud_rate, timeout=banner_timeout_s, exclusive=True)
+        except (serial.SerialException, OSError, ValueError) as exc:
+            raise SerialLinkError(port, f"cannot open ({exc})") from None
+        try:
+            self.banner = self._banner(banner_timeout_s, baud_rate)
+        except BaseException:
+            self._serial.close()
+            raise
+        log.info("%s: board ready (%s)", port, self.banner)
+
+    def __enter__(self) -> SerialArm:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def reset(self, seed: int | None = None) -> TipMeasurement:
+        """Home (0, 0, 0) and return once the arm should be there; ``seed`` is unused (no noise to seed).
+
+        Raises:
+            SerialLinkError: no echo, a wrong one, or a lost port.
+        """
+        measured = self.step(HOME)
+        wait = self.settled_at - self.now()
+        if wait > 0:
+            log.debug("%s: homing, %.2f s", self.port, wait)
+            self.sleep(wait)
+        return measured
+
+    def step(self, steps: np.ndarray) -> TipMeasurement:
+        """Send the absolute target ``steps`` (3,) (rounded) and return once the board has echoed it.
+
+        Returns:
+            No tip (the mocap measures it); ``motor_steps`` are the echoed integers.
+        Raises:
+            InputError: not a finite 3-vector.
+            SerialLinkError: no echo within ``echo_timeout_s``, a wrong one, or a lost port.
+        """
+        sent = round_target(steps, "motor_steps")
+        command = encode_target(sent)
+        if self.broken:
+            raise SerialLinkError(self.port, f"link lost before; not sending {command!r}")
+        try:
+            echoed = self._send(command, sent)
+        except SerialLinkError:
+            self.broken = True
+            raise
+        applied = np.array(echoed, dtype=float)
+        distance = float(np.max(np.abs(applied - self.target)))
+        # the arm may still be on its way to the previous target: time the new move from its end
+        self.settled_at = max(self.now(), self.settled_at) + move_time(
+            distance, self.max_speed_steps_s, self.accel_steps_s2)
+        self.target = applied
+        return TipMeasurement(tip_mm=None, fresh=True, fk_branch=None, motor_steps=applied)
+
+    def close(self, home: bool | None = None) -> None:
+        """Home the arm (``home``, default ``home_on_close``; not after a link error) and close the port.
+        Homing waits for the echo only: the board finishes the move on its own."""
+        if not self._serial.is_open:
+            return
+        try:
+            if (self.home_on_close if home is None else home) and not self.broken:
+                try:
+                    self.step(HOME)
+                    log.info("%s: homing on close", self.port)
+                except SerialLinkError as exc:
+                    log.error("%s", exc)
+        finally:
+            self._serial.close()
+
+    def _send(self, command: bytes, sent: tuple[int, int, int]) -> tuple[int, int, int]:
+        try:
+            self._serial.write(command)
+        except (serial.SerialException, OSError) as exc:
+            raise SerialLinkError(self.port, f"link lost writing {command!r} ({exc})") from None
+        deadline = self.now() + self.echo_timeout_s
+        while True:
+            line = self._line(deadline)
+            if not line.endswith(b"\n"):
+                raise SerialLinkError(self.port, f"sent {command!r}, no echo within {self.echo_timeout_s:g} s "
+                                                 f"(received {line!r})")
+            if not line.strip():
+                continue
+            try:
+                echoed = parse_echo(line)
+            except EchoFormatError:
+                raise SerialLinkError(self.port, f"sent {command!r}, received {line!r}: not an echo") from None
+            if echoed != sent:
+                raise SerialLinkError(self.port, f"sent {command!r}, received the echo {line!r}")
+            return echoed
+
+    def _banner(self, timeout_s: float, baud_rate: int) -> str:
+        deadline = self.now() + timeout_s
+        while True:
+            line = self._line(deadline)
+            if not line.endswith(b"\n"):
+                raise SerialLinkError(self.port, f"no ready banner within {timeout_s:g} s of opening (received "
+                                                 f"{line!r}); is the firmware flashed, at {baud_rate} baud?")
+            if line.strip():
+                return line.strip().decode("ascii", "replace")
+
+    def _line(self, deadline: float) -> bytes:
+        """One line (ending in LF), or what came before ``deadline`` (without one)."""
+        self._serial.timeout = max(0.0, deadline - self.now())
+        try:
+            return self._serial.readline()
+        except (serial.SerialException, OSError) as exc:
+            raise SerialLinkError(self.port, f"link lost ({exc})") from None

@@ -1,0 +1,176 @@
+"""The serial bridge (:class:`shared.hw.serial_arm.SerialArm`) against the firmware twin on a real pty."""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Iterator
+
+import numpy as np
+import pytest
+
+from shared.errors import InputError
+from shared.hw.arduino import move_time
+from shared.hw.firmware_twin import BANNER, FirmwareTwin
+from shared.hw.serial_arm import SerialArm, SerialLinkError
+
+SPEED, ACCEL = 2000.0, 20000.0  # fast steppers: a move of 400 steps takes 0.3 s
+BOOT_S = 0.05
+
+
+class FakeClock:
+    """Time that moves only when told to (or slept), s."""
+
+    def __init__(self) -> None:
+        self.t = 0.0
+        self.slept: list[float] = []
+
+    def now(self) -> float:
+        return self.t
+
+    def sleep(self, seconds: float) -> None:
+        self.slept.append(seconds)
+        self.t += seconds
+
+
+@pytest.fixture
+def board() -> Iterator[FirmwareTwin]:
+    with FirmwareTwin(boot_s=BOOT_S, max_speed_steps_s=SPEED, accel_steps_s2=ACCEL) as twin:
+        yield twin
+
+
+def open_arm(board: FirmwareTwin, **options: object) -> SerialArm:
+    defaults = {"banner_timeout_s": 2.0, "echo_timeout_s": 1.0, "max_speed_steps_s": SPEED, "accel_steps_s2": ACCEL}
+    return SerialArm(board.port, **{**defaults, **options})
+
+
+def test_it_waits_for_the_banner_of_the_board_it_rebooted(board: FirmwareTwin) -> None:
+    start = time.monotonic()
+    with open_arm(board) as arm:
+        assert time.monotonic() - start >= BOOT_S
+        assert arm.banner == BANNER.decode() and board.boots == 1
+
+
+def test_a_step_sends_the_rounded_target_and_returns_the_echoed_integers(board: FirmwareTwin) -> None:
+    with open_arm(board) as arm:
+        measured = arm.step(np.array([100.4, -200.6, 3.0]))
+        assert measured.tip_mm is None and measured.fresh and measured.fk_branch is None
+        assert measured.motor_steps.tolist() == [100.0, -201.0, 3.0]
+        assert board.targets.tolist() == [100, -201, 3] and board.commands == 1
+        with pytest.raises(InputError, match="motor_steps"):
+            arm.step(np.array([np.nan, 0.0, 0.0]))
+        assert board.commands == 1
+
+
+def test_reset_homes_and_returns_when_the_move_is_done() -> None:
+    clock = FakeClock()
+    with FirmwareTwin(boot_s=BOOT_S, max_speed_steps_s=SPEED, accel_steps_s2=ACCEL, now=clock.now) as board, \
+            open_arm(board, now=clock.now, sleep=clock.sleep) as arm:
+        arm.step(np.array([400.0, -100.0, 0.0]))
+        clock.t = 1.0  # long at rest there
+        assert board.positions().tolist() == [400, -100, 0]
+        measured = arm.reset(seed=3)
+        assert measured.motor_steps.tolist() == [0, 0, 0] and board.targets.tolist() == [0, 0, 0]
+        assert clock.slept == [pytest.approx(move_time(400, SPEED, ACCEL))]
+        np.testing.assert_allclose(board.positions(), 0.0, atol=1e-9)
+        clock.t -= 0.01
+        assert board.positions()[0] > 0.1, "the move takes all of that wait"
+
+
+def test_reset_right_after_a_command_waits_for_both_moves(board: FirmwareTwin) -> None:
+    with open_arm(board) as arm:
+        arm.step(np.array([0.0, 600.0, -300.0]))
+        start = time.monotonic()
+        arm.reset()
+        assert time.monotonic() - start >= move_time(600, SPEED, ACCEL)
+        assert board.positions().tolist() == [0, 0, 0]
+
+
+@pytest.mark.parametrize(("home", "targets", "commands"), [(True, [0, 0, 0], 2), (False, [300, 0, -5], 1)])
+def test_closing_homes_unless_told_not_to(board: FirmwareTwin, home: bool, targets, commands) -> None:
+    with open_arm(board, home_on_close=home) as arm:
+        arm.step(np.array([300.0, 0.0, -5.0]))
+    assert board.wait_for(lambda b: not b.connected, 2)
+    assert board.targets.tolist() == targets and board.commands == commands
+    arm.close()  # once closed, again is nothing
+
+
+def test_a_reopened_port_finds_the_board_rebooted_at_zero(board: FirmwareTwin) -> None:
+    with open_arm(board, home_on_close=False) as arm:
+        arm.step(np.array([300.0, 200.0, 100.0]))
+    with open_arm(board) as arm:  # at once: the close and the open are seen as two events
+        assert board.boots == 2 and board.commands == 0
+        assert board.targets.tolist() == [0, 0, 0] and board.positions().tolist() == [0, 0, 0]
+        assert arm.target.tolist() == [0, 0, 0]
+
+
+def test_many_quick_reopens_each_reboot_it(board: FirmwareTwin) -> None:
+    for k in range(1, 6):
+        with open_arm(board, home_on_close=False) as arm:
+            arm.step(np.array([k, 0.0, 0.0]))
+            assert board.boots == k and board.commands == 1
+
+
+def test_no_banner_is_an_error_naming_the_port(board: FirmwareTwin) -> None:
+    board.banner = None
+    start = time.monotonic()
+    with pytest.raises(SerialLinkError, match="no ready banner within 0.3 s") as caught:
+        open_arm(board, banner_timeout_s=0.3)
+    assert caught.value.port == board.port and board.port in str(caught.value)
+    assert 0.3 <= time.monotonic() - start < 2.0
+    assert board.wait_for(lambda b: not b.connected, 2), "the port is closed again"
+
+
+@pytest.mark.parametrize(("knob", "message"), [
+    ("mute", r"sent b'1,2,3\+', no echo within 0.2 s \(received b''\)"),
+    ("wrong_echo", r"sent b'1,2,3\+', received the echo b'2,2,3\\r\\n'"),
+])
+def test_a_missing_or_wrong_echo_is_an_error_and_the_link_is_given_up(board: FirmwareTwin, knob, message) -> None:
+    with open_arm(board, echo_timeout_s=0.2) as arm:
+        setattr(board, knob, True)
+        with pytest.raises(SerialLinkError, match=message) as caught:
+            arm.step(np.array([1.0, 2.0, 3.0]))
+        assert board.port in str(caught.value) and arm.broken
+        with pytest.raises(SerialLinkError, match="link lost before"):
+            arm.step(np.array([1.0, 2.0, 3.0]))
+    assert board.commands == 1, "no more commands, not even the homing of close"
+
+
+def test_a_line_that_is_no_echo_is_an_error_naming_it(board: FirmwareTwin) -> None:
+    with open_arm(board) as arm:
+        arm._serial.write(b"x+")  # the board answers garbage with a line of its own, which is then taken
+        with pytest.raises(SerialLinkError, match=r"sent b'1,2,3\+', received b'\? x\\r\\n': not an echo"):
+            arm.step(np.array([1.0, 2.0, 3.0]))
+
+
+def test_a_port_that_goes_away_is_a_lost_link(board: FirmwareTwin) -> None:
+    with open_arm(board) as arm:
+        board.close()
+        with pytest.raises(SerialLinkError, match="link lost") as caught:
+            arm.step(np.array([1.0, 2.0, 3.0]))
+        assert board.port in str(caught.value)
+
+
+def test_a_port_that_does_not_open_is_named(board: FirmwareTwin, tmp_path) -> None:
+    missing = str(tmp_path / "ttyACM9")
+    with pytest.raises(SerialLinkError, match="cannot open") as caught:
+        SerialArm(missing)
+    assert caught.value.port == missing
+    with open_arm(board), pytest.raises(SerialLinkError, match="cannot open"):
+        open_arm(board)  # one bridge per port
+
+
+def test_behind_the_plant_host_states_carry_the_echoed_steps_and_no_tip(board: FirmwareTwin) -> None:
+    from shared.arm.params import Actuator
+    from shared.messages import ArmCommand, ResetRequest
+    from shared.plant_host import PlantHost
+
+    sent = []
+    with open_arm(board) as arm:
+        plant = PlantHost(arm, Actuator(), "wallclock", sent.append)
+        plant.reset(ResetRequest(episode=4))
+        assert plant.apply(ArmCommand(episode=4, step=0, motor_steps=(10.6, -3.2, 0.0)))
+        plant.hold(0.0)  # the held target is sent again
+        assert not plant.apply(ArmCommand(episode=4, step=1, motor_steps=(4000.0, 0.0, 0.0)))  # out of range
+        assert [(s.step, s.motor_steps, s.sim_tip_mm, s.fk_branch) for s in sent] == [
+            (-1, (0.0, 0.0, 0.0), None, None), (0, (11.0, -3.0, 0.0), None, None), (0, (11.0, -3.0, 0.0), None, None)]
+        assert board.commands == 3 and board.targets.tolist() == [11, -3, 0]
