@@ -1,4 +1,4 @@
-"""``python -m services.plant``: the digital twin on the bus."""
+"""``python -m services.plant``: the digital twin, or the real arm through its Arduino, on the bus."""
 
 import sys
 

@@ -15,12 +15,11 @@ comes before the thread polls again goes unseen.) The twin keeps no slave fd of 
 
 from __future__ import annotations
 
-import ctypes
-import ctypes.util
+import argparse
 import logging
 import os
 import select
-import struct
+import signal
 import threading
 import time
 import tty
@@ -28,45 +27,13 @@ from collections.abc import Callable
 
 import numpy as np
 
-from shared.errors import EtdeepcError
 from shared.hw.arduino import ACCEL_STEPS_S2, MAX_SPEED_STEPS_S, TERMINATOR
+from shared.hw.open_watch import IN_CLOSE, IN_OPEN, OpenWatch
 from shared.hw.stepper_motion import Stepper
 
 log = logging.getLogger(__name__)
 
 BANNER = b"etdeepc firmware twin ready"
-_IN_OPEN, _IN_CLOSE = 0x20, 0x08 | 0x10  # inotify: IN_OPEN; IN_CLOSE_WRITE | IN_CLOSE_NOWRITE
-_EVENT = struct.Struct("iIII")  # inotify_event: wd, mask, cookie, len (then len bytes of name)
-
-
-class _OpenWatch:
-    """Opens and closes of one path, from inotify (through libc: the standard library has no binding)."""
-
-    def __init__(self, path: str) -> None:
-        libc = ctypes.CDLL(ctypes.util.find_library("c"), use_errno=True)
-        self.fd = libc.inotify_init1(os.O_NONBLOCK | os.O_CLOEXEC)
-        if self.fd < 0:
-            raise EtdeepcError(f"firmware twin: no inotify ({os.strerror(ctypes.get_errno())})")
-        if libc.inotify_add_watch(self.fd, path.encode(), _IN_OPEN | _IN_CLOSE) < 0:
-            error = os.strerror(ctypes.get_errno())
-            os.close(self.fd)
-            raise EtdeepcError(f"firmware twin: cannot watch {path} ({error})")
-
-    def events(self) -> list[int]:
-        """The masks of the events queued, oldest first."""
-        try:
-            data = os.read(self.fd, 4096)
-        except BlockingIOError:
-            return []
-        masks, offset = [], 0
-        while offset < len(data):
-            _, mask, _, length = _EVENT.unpack_from(data, offset)
-            masks.append(mask)
-            offset += _EVENT.size + length
-        return masks
-
-    def close(self) -> None:
-        os.close(self.fd)
 
 
 class FirmwareTwin:
@@ -95,7 +62,7 @@ class FirmwareTwin:
         self.commands = 0  # commands taken since the last boot
         self._master: int | None = None
         self._wake: tuple[int, int] | None = None
-        self._watch: _OpenWatch | None = None
+        self._watch: OpenWatch | None = None
         self._thread: threading.Thread | None = None
         self.port = ""
 
@@ -108,7 +75,7 @@ class FirmwareTwin:
             os.close(slave)
         os.set_blocking(self._master, False)  # a host that reads nothing fills the pty: drop, as a UART would
         try:
-            self._watch = _OpenWatch(self.port)
+            self._watch = OpenWatch(self.port)
         except BaseException:
             os.close(self._master)
             raise
@@ -166,13 +133,13 @@ class FirmwareTwin:
             timeout = None if banner_due is None else max(0.0, banner_due - time.monotonic())
             events = dict(poller.poll(None if timeout is None else 1000.0 * timeout))
             for mask in self._watch.events() if self._watch.fd in events else ():
-                if mask & _IN_OPEN:
+                if mask & IN_OPEN:
                     if opens == 0:
                         poller.register(self._master, select.POLLIN)
                     opens += 1
                     self._reboot()
                     banner_due, pending = time.monotonic() + self.boot_s, b""
-                elif mask & _IN_CLOSE and opens > 0:
+                elif mask & IN_CLOSE and opens > 0:
                     opens -= 1
                     if opens == 0:  # the master would report POLLHUP, at once, on every poll
                         poller.unregister(self._master)
@@ -200,6 +167,7 @@ class FirmwareTwin:
             self._connected, self.commands = True, 0
             self.boots += 1
             self._changed.notify_all()
+        log.info("%s opened: rebooting (boot %d)", self.port, self.boots)
 
     def _read(self) -> bytes:
         try:
@@ -235,6 +203,30 @@ class FirmwareTwin:
                 stepper.move_to(value, t)
             self.commands += 1
             self._changed.notify_all()
+        log.debug("command %d: %s", self.commands, values)
         if not self.mute:
             echoed = [values[0] + 1, *values[1:]] if self.wrong_echo else values
             self._write(",".join(str(v) for v in echoed).encode("ascii") + b"\r\n")
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m shared.hw.firmware_twin``: serve a twin until SIGINT (Ctrl-C) or SIGTERM; its port is logged."""
+    parser = argparse.ArgumentParser(prog="python -m shared.hw.firmware_twin", description=__doc__.splitlines()[0])
+    parser.add_argument("--boot-s", type=float, default=1.5, help="bootloader time before the banner, s")
+    parser.add_argument("--max-speed-steps-s", type=float, default=MAX_SPEED_STEPS_S, help="stepper top speed, steps/s")
+    parser.add_argument("--accel-steps-s2", type=float, default=ACCEL_STEPS_S2, help="stepper acceleration, steps/s^2")
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    stop = threading.Event()
+    for signum in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(signum, lambda _signum, _frame: stop.set())
+    with FirmwareTwin(args.boot_s, args.max_speed_steps_s, args.accel_steps_s2) as board:
+        log.info("firmware twin on %s (use it as --serial-port); Ctrl-C stops it", board.port)
+        while not stop.wait(1.0):
+            pass
+    log.info("stopped")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
