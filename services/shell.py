@@ -32,19 +32,24 @@ from shared.validate import first_problem
 
 log = logging.getLogger(__name__)
 
-S = TypeVar("S", bound="ServiceSettings")
+S = TypeVar("S", bound="ProcessSettings")
 POLL_S = 0.2  # how often a waiting service loop looks at its stop flag
 FREEZE_HEAP_HELP = ("once started (the agent also before each episode), collect garbage and freeze what survives "
                     "(gc.freeze), so that no full collection over the start-up heap (20-80 ms) pauses a control step")
 
 
-class ServiceSettings(BaseSettings, BusConfig):
-    """Bus options plus logging; each service extends it with its own fields and env prefix."""
+class ProcessSettings(BaseSettings):
+    """Logging, and how settings are read; the base of every process's settings."""
 
     model_config = SettingsConfigDict(cli_kebab_case=True, cli_implicit_flags=True, cli_hide_none_type=True,
                                       cli_avoid_json=True, env_nested_delimiter="__", extra="forbid")
 
     log_level: Literal["DEBUG", "INFO", "WARNING", "ERROR"] = Field("INFO", description="logging level")
+
+
+class ServiceSettings(ProcessSettings, BusConfig):
+    """Bus options plus logging; each service extends it with its own fields and env prefix."""
+
     cpu_latency_us: int | None = Field(None, ge=0, description=CPU_LATENCY_HELP)
     freeze_heap: bool = Field(True, description=FREEZE_HEAP_HELP)
 
@@ -67,7 +72,7 @@ def parse_settings(cls: type[S], argv: list[str] | None = None) -> S:
     return CliApp.run(cls, cli_args=sys.argv[1:] if argv is None else argv)
 
 
-def check_environment(cls: type[ServiceSettings], environ: Mapping[str, str]) -> None:
+def check_environment(cls: type[ProcessSettings], environ: Mapping[str, str]) -> None:
     """Refuse a variable ``<env_prefix><NAME>`` (or ``<env_prefix><NAME>__<field>``) whose NAME is
     no field of ``cls``, suggesting the closest one. Names compare case-insensitively, as the
     settings read them; a group's fields are checked by the group's own model."""
@@ -85,7 +90,7 @@ def check_environment(cls: type[ServiceSettings], environ: Mapping[str, str]) ->
             raise SettingsError(f"{var}: {cls.__name__} has no setting {name.lower()!r}{hint}")
 
 
-def settings_problem(cls: type[ServiceSettings], exc: SettingsError) -> str:
+def settings_problem(cls: type[ProcessSettings], exc: SettingsError) -> str:
     """``exc`` in words: for a value the environment or the command line gave that does not parse
     (a list or a group is JSON), the variable or option and the parser's reason."""
     source = re.fullmatch(r'error parsing value for field "(\w+)" from source "(Env|Cli)SettingsSource"', str(exc))
@@ -124,7 +129,7 @@ def main(cls: type[S], run: Callable[[S, threading.Event], int], argv: list[str]
     faulthandler.register(signal.SIGUSR1, all_threads=True)  # `kill -USR1 <pid>`: every thread's stack to stderr
     zenoh_logs()
     try:
-        with cpu_latency_request(settings.cpu_latency_us):
+        with cpu_latency_request(getattr(settings, "cpu_latency_us", None)):  # a bus service's option
             status = run(settings, stop)
         log.info("stopped (status %d)", status)
         return status

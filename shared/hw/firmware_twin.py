@@ -15,11 +15,9 @@ comes before the thread polls again goes unseen.) The twin keeps no slave fd of 
 
 from __future__ import annotations
 
-import argparse
 import logging
 import os
 import select
-import signal
 import threading
 import time
 import tty
@@ -207,26 +205,3 @@ class FirmwareTwin:
         if not self.mute:
             echoed = [values[0] + 1, *values[1:]] if self.wrong_echo else values
             self._write(",".join(str(v) for v in echoed).encode("ascii") + b"\r\n")
-
-
-def main(argv: list[str] | None = None) -> int:
-    """``python -m shared.hw.firmware_twin``: serve a twin until SIGINT (Ctrl-C) or SIGTERM; its port is logged."""
-    parser = argparse.ArgumentParser(prog="python -m shared.hw.firmware_twin", description=__doc__.splitlines()[0])
-    parser.add_argument("--boot-s", type=float, default=1.5, help="bootloader time before the banner, s")
-    parser.add_argument("--max-speed-steps-s", type=float, default=MAX_SPEED_STEPS_S, help="stepper top speed, steps/s")
-    parser.add_argument("--accel-steps-s2", type=float, default=ACCEL_STEPS_S2, help="stepper acceleration, steps/s^2")
-    args = parser.parse_args(argv)
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-    stop = threading.Event()
-    for signum in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(signum, lambda _signum, _frame: stop.set())
-    with FirmwareTwin(args.boot_s, args.max_speed_steps_s, args.accel_steps_s2) as board:
-        log.info("firmware twin on %s (use it as --serial-port); Ctrl-C stops it", board.port)
-        while not stop.wait(1.0):
-            pass
-    log.info("stopped")
-    return 0
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())

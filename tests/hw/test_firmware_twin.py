@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import os
-import signal
 from collections.abc import Iterator
 
 import numpy as np
@@ -133,27 +132,3 @@ def test_a_host_that_reads_nothing_does_not_block_it(board: FirmwareTwin) -> Non
             port.write(b"%d,0,0+" % k)
         assert board.wait_for(lambda b: b.commands == 3000, 5), "it kept taking commands"
     assert board.wait_for(lambda b: not b.connected, 2)
-
-
-@pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM])
-def test_from_the_command_line_it_serves_until_stopped(signum: int) -> None:
-    import re
-    import subprocess
-    import sys
-
-    from shared.hw.serial_arm import SerialArm
-
-    child = subprocess.Popen([sys.executable, "-m", "shared.hw.firmware_twin", "--boot-s", "0.05"],
-                             stderr=subprocess.PIPE, text=True)
-    try:
-        line = child.stderr.readline()
-        port = re.search(r"firmware twin on (\S+) ", line)
-        assert port, line
-        with SerialArm(port.group(1), banner_timeout_s=5.0) as arm:
-            assert arm.step(np.array([1.0, 2.0, 3.0])).motor_steps.tolist() == [1, 2, 3]
-        child.send_signal(signum)
-        assert child.wait(10) == 0
-    finally:
-        child.kill()
-        child.wait(10)
-        child.stderr.close()

@@ -3,13 +3,9 @@ version query, keep-alives, and malformed packets that are counted, not fatal.""
 
 from __future__ import annotations
 
-import re
 import select
-import signal
 import socket
 import struct
-import subprocess
-import sys
 import threading
 import time
 
@@ -173,20 +169,3 @@ def test_an_interface_that_is_not_on_this_host():
     reader = NatNetReader(version="4.1", transport="unicast", interface="203.0.113.250")  # a documentation address
     with pytest.raises(NatNetLinkError, match="cannot bind 203.0.113.250"), reader:
         pass
-
-
-def test_the_twin_runs_as_a_command_until_interrupted():
-    command = [sys.executable, "-m", "services.mocap.natnet_twin", "--command-port", "0", "--tip-mm", "5", "90", "7"]
-    proc = subprocess.Popen(command, stderr=subprocess.PIPE, text=True)
-    try:
-        line = proc.stderr.readline()  # its first line names the port (the process writes it at once)
-        port = int(re.search(r"command port 127\.0\.0\.1:(\d+)", line).group(1))
-        with NatNetReader(transport="unicast", server=LOOPBACK, command_port=port, interface=LOOPBACK) as reader:
-            np.testing.assert_allclose(frame_after(reader, 0).rigid_bodies[1].position_m * 1000, (5, 90, 7), atol=1e-4)
-        proc.send_signal(signal.SIGINT)
-        assert proc.wait(10) == 0
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait(5)
-        proc.stderr.close()

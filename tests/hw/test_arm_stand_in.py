@@ -1,0 +1,87 @@
+"""The arm's stand-in: commands over the serial protocol move its steppers, whose tip comes back by
+NatNet as the tendon twin puts it; and ``python -m services.hwtwin`` serves it until stopped."""
+
+from __future__ import annotations
+
+import json
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from shared.arm.params import ArmParams
+from shared.arm.twin import SimArm
+from shared.hw.arm_stand_in import ArmStandIn
+from shared.hw.natnet_reader import NatNetReader
+from shared.hw.serial_arm import SerialArm
+
+LOOPBACK = "127.0.0.1"
+TARGET = np.array([600.0, -300.0, -300.0])
+
+
+def reader_of(command_port: int) -> NatNetReader:
+    return NatNetReader(transport="unicast", server=LOOPBACK, command_port=command_port, interface=LOOPBACK)
+
+
+def tip_mm(reader: NatNetReader) -> np.ndarray:
+    frame = reader.newest(2.0)
+    assert frame is not None, "no NatNet frame within 2 s"
+    return frame.rigid_bodies[1].position_m * 1000
+
+
+def test_the_streamed_tip_follows_the_steppers_to_the_twin_tip_of_the_target() -> None:
+    true_tip, _ = SimArm(ArmParams()).true_tip(TARGET)
+    start = np.array([0.0, 0.0, -ArmParams().module.length_mm])
+    noise = ArmParams().noise_std_mm
+    # 1000 steps/s and 4000 steps/s^2: the 600-step move takes 0.75 s
+    with ArmStandIn(seed=3, boot_s=0.05, max_speed_steps_s=1000.0, accel_steps_s2=4000.0,
+                    natnet={"command_port": 0}) as arm, reader_of(arm.command_port) as reader, \
+            SerialArm(arm.port, max_speed_steps_s=1000.0, accel_steps_s2=4000.0) as serial_arm:
+        np.testing.assert_allclose(tip_mm(reader), start, atol=6 * noise + 1e-3)
+        serial_arm.step(TARGET)
+        sent_at = time.monotonic()
+        moving = tip_mm(reader)
+        if time.monotonic() - sent_at < 0.3:  # the steppers are still on their way
+            assert np.linalg.norm(moving - start) < 0.9 * np.linalg.norm(true_tip - start)
+        assert arm.board.wait_for(lambda board: np.array_equal(board.positions(), TARGET), 3.0)
+        reader.newest(0.0)  # a frame sent before the steppers arrived
+        arrived = np.mean([tip_mm(reader) for _ in range(20)], axis=0)
+        np.testing.assert_allclose(arrived, true_tip, atol=3 * noise)  # the mean of 20 noisy frames
+        assert np.linalg.norm(true_tip - start) > 10  # a move the check sees
+
+
+@pytest.mark.parametrize("signum", [signal.SIGTERM, signal.SIGINT])
+def test_the_command_serves_the_stand_in_until_stopped(tmp_path: Path, signum: int) -> None:
+    ready = tmp_path / "hwtwin.json"
+    child = subprocess.Popen([sys.executable, "-m", "services.hwtwin", "--boot-s", "0.05",
+                              "--natnet-command-port", "0", "--ready-file", str(ready)],
+                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 30
+        while not ready.exists() and child.poll() is None and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert ready.exists(), "no ready file within 30 s"
+        served = json.loads(ready.read_text())
+        with SerialArm(served["serial_port"]) as serial_arm, reader_of(served["natnet_command_port"]) as reader:
+            assert serial_arm.step(np.array([1.0, 2.0, 3.0])).motor_steps.tolist() == [1, 2, 3]
+            assert 1 in reader.newest(2.0).rigid_bodies
+        child.send_signal(signum)
+        assert child.wait(10) == 0
+        assert "NatNet frames" in child.stderr.read()
+    finally:
+        if child.poll() is None:
+            child.kill()
+            child.wait(10)
+        child.stderr.close()
+
+
+def test_a_command_port_in_use_ends_the_command_with_its_reason(tmp_path: Path) -> None:
+    with ArmStandIn(boot_s=0.0, natnet={"command_port": 0}) as arm:
+        result = subprocess.run([sys.executable, "-m", "services.hwtwin", "--natnet-command-port",
+                                 str(arm.command_port)], capture_output=True, text=True, timeout=60)
+    assert result.returncode == 2
+    assert "Address already in use" in result.stderr
