@@ -49,11 +49,25 @@ log = logging.getLogger(__name__)
 
 UP_LOCKSTEP_DEADLINE_S = 2.0  # the agent's solve deadline in a lockstep `up`, s: twice the agent's default, so that
 # a loaded machine's slow solve does not break the match with `evaluate`
-STOP_ORDER = ["agent", "trainer", "solver", "mocap", "plant", "recorder"]  # the recorder last: it sees everything
+STOP_ORDER = ["agent", "trainer", "solver", "mocap", "plant", "hwtwin", "recorder"]  # the recorder last: it sees
+# everything; the arm's stand-in after the plant, which homes the arm as it stops
+ARMS = ("twin", "serial-twin")
 
 
-def service_args(args: argparse.Namespace, endpoint: str, run_dir: Path) -> dict[str, list[str]]:
-    """Command line of every service."""
+def stand_in_limits() -> tuple[float, float]:
+    """The serial twin's stepper speed (steps/s) and acceleration (steps/s^2): the firmware's, in revolutions,
+    counted in the twin actuator's steps (its limits count 200 steps a revolution; the twin's 3200)."""
+    from shared.arm.params import Actuator
+    from shared.hw.arduino import ACCEL_STEPS_S2, FIRMWARE_STEPS_PER_REV, MAX_SPEED_STEPS_S
+
+    per_step = Actuator().steps_per_rev / FIRMWARE_STEPS_PER_REV
+    return MAX_SPEED_STEPS_S * per_step, ACCEL_STEPS_S2 * per_step
+
+
+def service_args(args: argparse.Namespace, endpoint: str, run_dir: Path,
+                 stand_in: dict | None = None) -> dict[str, list[str]]:
+    """Command line of every service; ``stand_in``: the serial device and NatNet command port of the
+    arm's stand-in, which the plant and the mocap then use as the real arm's."""
     bus = ["--connect", endpoint, "--mode", "client", "--log-level", "INFO"]
     data = ["--dataset", str(args.dataset)] if args.dataset else ["--data-seed", str(args.data_seed or 0)]
     clock = ["--clock", args.clock, "--rate-hz", str(args.rate_hz)]
@@ -66,6 +80,13 @@ def service_args(args: argparse.Namespace, endpoint: str, run_dir: Path) -> dict
         "solver": [*bus, *data, "--backend", args.backend, "--replica", "solver-0"],
         "agent": [*bus, *clock, "--policy", args.policy, *deadline],
     }
+    if stand_in is not None:
+        speed, accel = stand_in_limits()
+        children["plant"] += ["--arm", "serial", "--serial-port", stand_in["serial_port"],
+                              "--stepper-speed-steps-s", str(speed), "--stepper-accel-steps-s2", str(accel)]
+        children["mocap"] = [*bus, "--source", "natnet", "--natnet-transport", "unicast", "--natnet-server",
+                             "127.0.0.1", "--natnet-interface", "127.0.0.1", "--natnet-command-port",
+                             str(stand_in["natnet_command_port"])]
     if args.trainer and importlib.util.find_spec("shared.rl.training") is not None:
         children["trainer"] = [*bus, "--out-dir", str(run_dir / "training")]
     return children
@@ -96,11 +117,16 @@ def _episode(router: Bus, group: ProcessGroup, request: EpisodeRequest, timeout_
 
 
 def check_args(args: argparse.Namespace) -> None:
-    """What can be checked before a service starts: the policy, the reference, rho and the outputs."""
+    """What can be checked before a service starts: the clock, the policy, the reference, rho and the outputs."""
     from shared.arm.params import ArmParams
     from shared.policy_spec import parse_policy
     from shared.reference_files import check_spec
 
+    if args.clock is None:
+        args.clock = "wallclock" if args.arm == "serial-twin" else "lockstep"
+    elif args.arm == "serial-twin" and args.clock != "wallclock":
+        raise InputError("clock", "the serial twin runs on a wall clock, as the real arm does: give wallclock or "
+                         "leave --clock out")
     parse_policy(args.policy)
     check_spec(args.reference, ArmParams(), args.steps)
     check_reward_rho(args.rho)
@@ -139,7 +165,8 @@ def run_up(args: argparse.Namespace) -> dict:
                              rho=args.rho)
     router, endpoint = open_local_router()
     with router, ProcessGroup(run_dir / "logs", stop_order=STOP_ORDER) as group:
-        children = service_args(args, endpoint, run_dir)
+        stand_in = _start_stand_in(args, group, run_dir) if args.arm == "serial-twin" else None
+        children = service_args(args, endpoint, run_dir, stand_in)
         for name, argv in children.items():
             group.start(name, f"services.{name}", argv)
         (run_dir / "services.json").write_text(json.dumps(
@@ -156,6 +183,23 @@ def run_up(args: argparse.Namespace) -> dict:
     if bad:
         log.warning("services ended with non-zero status: %s (logs in %s)", bad, run_dir / "logs")
     return _report(args, summary, run_dir, exit_codes, ready_s, time.perf_counter() - start)
+
+
+def _start_stand_in(args: argparse.Namespace, group: ProcessGroup, run_dir: Path) -> dict:
+    """Start the arm's stand-in (``services.hwtwin``); its serial device and NatNet command port once served."""
+    ready = run_dir / "hwtwin.json"
+    speed, accel = stand_in_limits()
+    group.start("hwtwin", "services.hwtwin", ["--natnet-command-port", "0", "--ready-file", str(ready),
+                                              "--stepper-speed-steps-s", str(speed),
+                                              "--stepper-accel-steps-s2", str(accel), "--seed", str(args.seed)])
+    deadline = time.monotonic() + args.start_timeout_s
+    while not ready.exists():
+        group.check()
+        if time.monotonic() > deadline:
+            raise EtdeepcError(f"the arm's stand-in did not start within {args.start_timeout_s:g} s "
+                               f"(logs in {group.log_dir})")
+        time.sleep(0.05)
+    return json.loads(ready.read_text())
 
 
 def _report(args: argparse.Namespace, summary: EpisodeSummary, run_dir: Path, exit_codes: dict[str, int],
@@ -212,8 +256,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--steps", type=positive_int, default=200, help="episode length (default 200)")
     p.add_argument("--seed", type=seed_arg, default=0, help="measurement-noise seed (default 0)")
     p.add_argument("--rho", type=float, default=0.5, help="trigger penalty of the reported return (default 0.5)")
-    p.add_argument("--clock", choices=get_args(Clock), default="lockstep",
-                   help="lockstep (deterministic, as fast as possible; the default) or wall clock at --rate-hz")
+    p.add_argument("--arm", choices=ARMS, default="twin",
+                   help="twin: the digital twin plant and mocap (the default); serial-twin: the hardware path (the "
+                   "plant's serial bridge, the mocap's NatNet reader) against the arm's stand-in (services.hwtwin)")
+    p.add_argument("--clock", choices=get_args(Clock), default=None,
+                   help="lockstep (deterministic, as fast as possible; the default with the twin) or wall clock at "
+                   "--rate-hz (the default, and the only clock, with serial-twin)")
     p.add_argument("--rate-hz", type=positive_float, default=4.0, help="rate of the wall clock (default 4)")
     p.add_argument("--backend", choices=get_args(Backend), default="fast", help="solver backend (default fast)")
     p.add_argument("--dataset", type=Path, default=None, help="data set file (default: the solver collects one)")

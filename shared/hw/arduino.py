@@ -19,6 +19,7 @@ from shared.errors import EtdeepcError, InputError
 TERMINATOR = b"+"  # ends a command; the firmware acts on it
 MAX_SPEED_STEPS_S = 100.0  # the firmware's AccelStepper setMaxSpeed, steps/s
 ACCEL_STEPS_S2 = 500.0  # the firmware's AccelStepper setAcceleration, steps/s^2
+FIRMWARE_STEPS_PER_REV = 200  # the authors' steppers (DOUBLE stepping), which those two limits count in
 _ECHO = re.compile(r"\s*([+-]?\d+)\s*,\s*([+-]?\d+)\s*,\s*([+-]?\d+)\s*\+?\s*")
 
 

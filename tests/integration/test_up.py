@@ -129,3 +129,34 @@ def test_up_names_the_episode_timeout_it_ran_out_of(tmp_path, dataset_file):
     assert done.returncode == 2
     assert "the episode did not end within --episode-timeout-s 0.5 s" in done.stderr
     assert not gone(json.loads((run_dir / "services.json").read_text())["pids"])
+
+
+def test_up_runs_the_hardware_path_against_the_arm_stand_in(tmp_path, dataset_file):
+    from shared.messages import ArmCommand, ArmState, TipPose
+    from shared.recording_read import read_recording
+
+    run_dir = tmp_path / "run"
+    done = subprocess.run([*ETDEEPC, "up", "--arm", "serial-twin", "--steps", "16", "--rate-hz", "8", "--no-trainer",
+                           "--dataset", str(dataset_file), "--out-dir", str(run_dir), "--json"],
+                          cwd=ROOT, capture_output=True, text=True, timeout=240)
+    assert done.returncode == 0, done.stderr[-3000:]
+    record = json.loads(done.stdout.strip().splitlines()[-1])
+    assert record["clock"] == "wallclock" and record["solve_failures"] == 0 and record["steps"] == 16
+    assert set(record["exit_codes"]) == {"hwtwin", "plant", "mocap", "solver", "agent", "recorder"}
+    assert set(record["exit_codes"].values()) == {0}
+    by_key: dict[str, list] = {}
+    for message in read_recording(Path(record["mcap"])).messages:
+        by_key.setdefault(message.key.split("/", 2)[-1], []).append(message)  # softarm/<arm>/<path>
+    poses = [TipPose.model_validate_json(m.data) for m in by_key["mocap/tip"]]
+    states = [ArmState.model_validate_json(m.data) for m in by_key["plant/state"]]
+    commands = {c.step: c for c in (ArmCommand.model_validate_json(m.data) for m in by_key["plant/command"])}
+    assert {p.source for p in poses} == {"natnet"} and len(poses) > 3 * 16  # 120 Hz frames, not one per step
+    episode = next(s.episode for s in states if s.step == -1)  # the reset's
+    assert {p.step for p in poses if p.episode == episode} >= set(range(16))  # labelled by the states
+    assert all(s.sim_tip_mm is None for s in states)  # the serial bridge measures no tip
+    answers = {s.step: s for s in states if s.step >= 0 and s.episode == episode}
+    assert set(answers) == set(range(16))
+    for step, state in answers.items():  # the board echoed each command, rounded to whole steps
+        assert list(state.motor_steps) == [float(round(v)) for v in commands[step].motor_steps]
+    log = (run_dir / "logs" / "hwtwin.log").read_text()
+    assert "firmware twin on /dev/pts/" in log and "NatNet frames" in log
