@@ -119,8 +119,10 @@ def rebuild(recording: Recording, episode: int | None = None, rho: float | None 
 
     ``rho`` defaults to the summary's, else 0.5. Each step takes its first recorded pose, the
     answer to its command (a wall-clock plant samples a held command again later, with the same
-    step). The first step without a decodable decision or pose ends the log; a log without
-    step 0 is an error.
+    step), or, from a streaming mocap (NatNet, which labels every frame with the last step the
+    plant applied), its last: the arm as it stood when the next command came, where the first is
+    the arm setting off. The first step without a decodable decision or pose ends the log; a
+    log without step 0 is an error.
     """
     ids = episodes_in(recording)
     if not ids:
@@ -135,8 +137,8 @@ def rebuild(recording: Recording, episode: int | None = None, rho: float | None 
                  if d.episode == episode}
     poses: dict[int, TipPose] = {}
     for pose in _decoded(recording, TIP.path, TipPose, undecodable, unverified):
-        if pose.episode == episode:
-            poses.setdefault(pose.step, pose)
+        if pose.episode == episode and (pose.source == "natnet" or pose.step not in poses):
+            poses[pose.step] = pose
     summaries = [s for s in _decoded(recording, EPISODE.path, EpisodeSummary, undecodable, unverified)
                  if s.episode == episode]
     summary = summaries[-1] if summaries else None

@@ -11,6 +11,7 @@ import threading
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from services.recorder.service import RecorderSettings
@@ -305,6 +306,29 @@ def test_a_step_is_rebuilt_from_its_first_pose(recorded_episode, tmp_path):
     writer.close()
     log, _ = rebuild_episode(read_recording(resampled), summary.episode)
     assert log.metrics()["rmse_mm"] == summary.rmse_mm
+
+
+def test_a_step_of_a_streaming_mocap_is_rebuilt_from_its_last_frame(recorded_episode, tmp_path):
+    """NatNet labels every frame with the last step applied: the first is the arm setting off, the last
+    the arm as it stood when the next command came."""
+    from shared.codec import encode
+    from shared.recording import RecordingWriter
+
+    path, summary = recorded_episode
+    streamed = tmp_path / "streamed.mcap"
+    writer = RecordingWriter(streamed)
+    for message in read_recording(path).messages:
+        if not message.key.endswith("/mocap/tip"):
+            writer.write(message.key, message.data, message.log_time_ns)
+            continue
+        first = TipPose.model_validate_json(message.data).model_copy(update={"source": "natnet"})
+        for k, dx_mm in enumerate((0.0, 1.0)):  # two frames a step, the second 1 mm further along x
+            writer.write(message.key, encode(first.model_copy(update={"x_mm": first.x_mm + dx_mm})),
+                         message.log_time_ns + k)
+    writer.close()
+    log, _ = rebuild_episode(read_recording(streamed), summary.episode)
+    twin_log, _ = rebuild_episode(read_recording(path), summary.episode)
+    np.testing.assert_allclose(log.arrays()["y_mm"], twin_log.arrays()["y_mm"] + [1.0, 0.0, 0.0])
 
 
 def test_replay_speed_divides_the_recorded_time_span(services, bus: Bus, bus_config, tmp_path):
