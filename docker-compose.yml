@@ -3,7 +3,7 @@
 #
 #   docker compose --profile sim up -d      # digital twin: plant and mocap simulated, one episode on start
 #   docker compose --profile hw up -d       # real arm: serial bridge and OptiTrack reader on this host
-#                                           # (both still to come: see the hardware section below)
+#                                           # (ETDEEPC_NATNET_SERVER: the Motive PC; docs/hardware.md)
 #   docker compose logs -f agent
 #   docker compose down                     # the recorder gets SIGTERM and finishes its MCAP file
 #
@@ -124,8 +124,8 @@ services:
       <<: *health
 
   # --- hardware: Arduino over USB serial, OptiTrack NatNet over UDP multicast ----------------------
-  # The serial bridge and the NatNet reader are not part of this build yet: until they are, these
-  # two services exit with status 2 saying so, and are not restarted.
+  # The plant is not restarted on its own: opening the port reboots the board, which takes the pose
+  # the arm stands in as its zero. After a lost link, see the arm is straight before starting it again.
   plant-hw:
     <<: *service
     profiles: [hw]
@@ -153,9 +153,11 @@ services:
   mocap-hw:
     <<: *service
     profiles: [hw]
-    restart: "no"
     network_mode: host  # NatNet multicast does not cross Docker's bridge network
     command: [services.mocap, --mode, client, --connect, tcp/127.0.0.1:7447, --source, natnet]
+    environment:  # the Motive PC (it answers the NatNet version query) and this host's address on its network
+      ETDEEPC_MOCAP_NATNET_SERVER: ${ETDEEPC_NATNET_SERVER:-127.0.0.1}
+      ETDEEPC_MOCAP_NATNET_INTERFACE: ${ETDEEPC_NATNET_INTERFACE:-0.0.0.0}
     healthcheck:
       test: [CMD, etdeepc, alive, mocap, --connect, tcp/127.0.0.1:7447]
       <<: *health

@@ -53,9 +53,10 @@ def test_compose_file_validates(profile, monkeypatch):
     assert set(ours) == expected
     if profile:
         assert services["recorder"]["stop_grace_period"] == "30s"
-    if profile == "hw":  # the serial bridge and the NatNet reader exit with status 2 until they are built
-        assert services["plant-hw"]["restart"] == services["mocap-hw"]["restart"] == "no"
+    if profile == "hw":  # a restarted plant reboots the board, which takes the arm's pose as its zero
+        assert services["plant-hw"]["restart"] == "no" and services["mocap-hw"]["restart"] == "unless-stopped"
         assert services["plant-hw"]["group_add"] == ["dialout"]  # may open the serial device
+        assert services["mocap-hw"]["network_mode"] == "host"  # NatNet multicast
     for spec in ours.values():  # a ./runs that Docker would create belongs to root: compose refuses instead
         assert [(v["source"], v["target"], v["bind"].get("create_host_path", False)) for v in spec["volumes"]] == \
             [(str(ROOT / "runs"), "/data/runs", False)]
