@@ -65,6 +65,8 @@ class AgentSettings(SingleWorkerSettings):
         None, description="a solve not answered by then counts as failed, s (None: 1 s in lockstep; on a wall "
         "clock half of what a step leaves after its settle time, so that a late solve cannot make the step late)")
     pose_timeout_s: WaitSeconds = Field(5.0, description="give up an episode when the plant is silent this long, s")
+    reset_timeout_s: WaitSeconds = Field(60.0, description="how long the plant may take to reset, s (the real arm "
+                                         "homes first: a full-range move takes 32 s at the firmware's 100 steps/s)")
     autostart: int = Field(0, ge=0, description="episodes to run on start-up, once `require` are alive")
     require: list[ServiceName] = Field(["plant", "mocap", "solver"], description="services awaited before autostart")
     peer_timeout_s: WaitSeconds = Field(60.0, description="how long to wait for `require`, s")
@@ -110,7 +112,7 @@ class Agent:
         # Bounded, so that poses nobody reads between episodes cannot pile up.
         tips: Subscription = bus.fifo(TIP, POSE_QUEUE) if settings.clock == "lockstep" else bus.latest(TIP)
         commands, decisions = bus.publisher(COMMAND), bus.publisher(DECISION)
-        reset = bus.client(RESET, settings.pose_timeout_s)
+        reset = bus.client(RESET, settings.reset_timeout_s)
         self.solver = bus.client(SOLVE, settings.solve_deadline_s)
         self.ports = AgentPorts(plant=PlantPorts(reset=reset.call, send=commands.put, wait_pose=tips.recv_where),
                                 solve=self.solver.call, publish_decision=decisions.put,

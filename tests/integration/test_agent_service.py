@@ -377,3 +377,43 @@ def test_a_gap_in_frames_is_a_warning_behind_a_wall_clock_plant_only(services, b
                 time.sleep(0.05)
         gap = [r for r in caplog.records if "no frame for" in r.getMessage()]
         assert [r.levelname for r in gap] == (["INFO"] if clock == "lockstep" else ["WARNING"]), clock
+
+
+@pytest.mark.parametrize("reset_timeout_s", [5.0, 0.4])
+def test_a_plant_may_take_its_reset_timeout_to_home_the_arm(services, bus: Bus, bus_config, reset_timeout_s):
+    """The real arm homes before it answers a reset: longer than the pose timeout, shorter than the reset's."""
+    from services.shell import serve_in_thread
+    from shared.messages import ArmState, ResetRequest
+
+    stop = threading.Event()
+    with Bus(bus_config, "plant") as plant:
+        poses, commands = plant.publisher(TIP), plant.fifo(COMMAND)
+
+        def homing_reset(request) -> None:
+            time.sleep(0.8)  # the homing move
+            message: ResetRequest = request.message
+            request.reply(ArmState(episode=message.episode, step=-1, motor_steps=(0.0, 0.0, 0.0)))
+            poses.put(TipPose(episode=message.episode, step=-1, x_mm=0.0, y_mm=0.0, z_mm=-93.0))
+
+        def answer_commands() -> None:
+            while not stop.is_set():
+                if (command := commands.recv(0.1)) is not None:
+                    poses.put(TipPose(episode=command.episode, step=command.step, x_mm=0.0, y_mm=0.0, z_mm=-93.0))
+
+        resets = serve_in_thread(plant.serve(RESET), homing_reset, stop)
+        answering = threading.Thread(target=answer_commands)
+        answering.start()
+        try:
+            services(run_agent, settings_for(AgentSettings, bus_config, solve_deadline_s=0.2, pose_timeout_s=0.3,
+                                             reset_timeout_s=reset_timeout_s), "agent")
+            bus.wait_alive(["agent"], 30)
+            run = bus.client(RUN, 30)
+            if reset_timeout_s > 0.8:
+                assert run.call(EpisodeRequest(steps=2)).steps == 2
+            else:
+                with pytest.raises(RemoteError, match="plant/reset: no reply within 0.4 s"):
+                    run.call(EpisodeRequest(steps=2))
+        finally:
+            stop.set()
+            resets.join()
+            answering.join()
