@@ -15,6 +15,7 @@ import re
 import numpy as np
 
 from shared.errors import EtdeepcError, InputError
+from shared.validate import finite_array
 
 TERMINATOR = b"+"  # ends a command; the firmware acts on it
 MAX_SPEED_STEPS_S = 100.0  # the firmware's AccelStepper setMaxSpeed, steps/s
@@ -45,14 +46,7 @@ def round_target(target: object, field: str = "target") -> tuple[int, int, int]:
     Raises:
         InputError: not a 3-vector, or a value that is not finite.
     """
-    try:
-        arr = np.asarray(target, dtype=float)
-    except (TypeError, ValueError) as exc:
-        raise InputError(field, f"not 3 numbers ({exc})") from None
-    if arr.shape != (3,):
-        raise InputError(field, f"expected 3 stepper targets, got shape {arr.shape}")
-    if not np.all(np.isfinite(arr)):
-        raise InputError(field, f"non-finite stepper target in {arr.tolist()}")
+    arr = finite_array(target, field, (3,))
     a, b, c = (int(v) for v in np.rint(arr))
     return a, b, c
 
