@@ -1,0 +1,1 @@
+"""The real arm's stand-in (`python -m services.hwtwin --help`)."""

@@ -113,6 +113,14 @@ def test_up_names_an_unreadable_data_set_before_starting_any_service(tmp_path):
     assert not run_dir.exists()  # bad input leaves no run directory behind
 
 
+def test_up_refuses_the_serial_twin_in_lockstep_before_starting_any_service(tmp_path):
+    run_dir = tmp_path / "run"
+    done = subprocess.run([*ETDEEPC, "up", "--arm", "serial-twin", "--clock", "lockstep", "--out-dir", str(run_dir)],
+                          cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert done.returncode == 2 and "clock: the serial twin runs on a wall clock" in done.stderr
+    assert not run_dir.exists()
+
+
 def test_runs_started_in_the_same_second_get_directories_of_their_own(tmp_path):
     from services.cli.up import new_run_dir
 
