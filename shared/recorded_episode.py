@@ -22,18 +22,20 @@ from shared.recording_read import Recording
 from shared.topics import DECISION, EPISODE, TIP, split_key
 
 
-def _decoded(recording: Recording, path: str, model: type,
+def _decoded(recording: Recording, models: dict[str, type],
              undecodable: collections.Counter[str] | None = None,
              unverified: collections.Counter[str] | None = None) -> list:
-    """The messages on keys ending in ``path`` that decode as ``model``; the others are counted
-    per key in ``undecodable``, and those decoded from a chunk that fails its CRC check in ``unverified``."""
+    """The messages on keys ending in a path of ``models`` that decode as its model, in file order; the
+    others are counted per key in ``undecodable``, and those decoded from a chunk that fails its CRC
+    check in ``unverified``."""
     out = []
     for message in recording.messages:
         try:
-            if split_key(message.key)[1] != path:
-                continue
+            model = models.get(split_key(message.key)[1])
         except EtdeepcError:
             continue  # a key outside softarm/<arm>/...: not one of the agent's
+        if model is None:
+            continue
         try:
             out.append(decode(model, message.data, message.key, message.encoding))
             if unverified is not None and not message.intact:
@@ -46,7 +48,7 @@ def _decoded(recording: Recording, path: str, model: type,
 
 def episodes_in(recording: Recording) -> list[int]:
     """Episode ids with at least one decision, in order of appearance."""
-    return list(dict.fromkeys(d.episode for d in _decoded(recording, DECISION.path, TriggerDecision)))
+    return list(dict.fromkeys(d.episode for d in _decoded(recording, {DECISION.path: TriggerDecision})))
 
 
 @dataclass(frozen=True)
@@ -120,9 +122,10 @@ def rebuild(recording: Recording, episode: int | None = None, rho: float | None 
     ``rho`` defaults to the summary's, else 0.5. Each step takes its first recorded pose, the
     answer to its command (a wall-clock plant samples a held command again later, with the same
     step), or, from a streaming mocap (NatNet, which labels every frame with the last step the
-    plant applied), its last: the arm as it stood when the next command came, where the first is
-    the arm setting off. The first step without a decodable decision or pose ends the log; a
-    log without step 0 is an error.
+    plant applied), its last before the next step's or, for the last step, before the episode's
+    summary: the arm as it stood when the next command came (the first is the arm setting off; the
+    frames after the summary hold the arm after the episode). The first step without a decodable
+    decision or pose ends the log; a log without step 0 is an error.
     """
     ids = episodes_in(recording)
     if not ids:
@@ -133,15 +136,19 @@ def rebuild(recording: Recording, episode: int | None = None, rho: float | None 
         raise EtdeepcError(f"{recording.path}: no episode {episode}; recorded: {ids}")
     undecodable: collections.Counter[str] = collections.Counter()
     unverified: collections.Counter[str] = collections.Counter()
-    decisions = {d.step: d for d in _decoded(recording, DECISION.path, TriggerDecision, undecodable, unverified)
+    decisions = {d.step: d for d in _decoded(recording, {DECISION.path: TriggerDecision}, undecodable, unverified)
                  if d.episode == episode}
     poses: dict[int, TipPose] = {}
-    for pose in _decoded(recording, TIP.path, TipPose, undecodable, unverified):
-        if pose.episode == episode and (pose.source == "natnet" or pose.step not in poses):
-            poses[pose.step] = pose
-    summaries = [s for s in _decoded(recording, EPISODE.path, EpisodeSummary, undecodable, unverified)
-                 if s.episode == episode]
-    summary = summaries[-1] if summaries else None
+    summary: EpisodeSummary | None = None
+    for message in _decoded(recording, {TIP.path: TipPose, EPISODE.path: EpisodeSummary}, undecodable, unverified):
+        if message.episode != episode:
+            continue
+        if isinstance(message, EpisodeSummary):
+            summary = message
+        elif message.source == "natnet" and summary is None:  # after the summary: the arm held or homed
+            poses[message.step] = message
+        elif message.source != "natnet":
+            poses.setdefault(message.step, message)
     rho = rho if rho is not None else summary.rho if summary is not None else 0.5
     steps = 0
     while steps in decisions and steps in poses:

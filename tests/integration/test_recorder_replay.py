@@ -310,21 +310,24 @@ def test_a_step_is_rebuilt_from_its_first_pose(recorded_episode, tmp_path):
 
 def test_a_step_of_a_streaming_mocap_is_rebuilt_from_its_last_frame(recorded_episode, tmp_path):
     """NatNet labels every frame with the last step applied: the first is the arm setting off, the last
-    the arm as it stood when the next command came."""
+    the arm as it stood when the next command came; after the summary, the arm held (or homed) after the end."""
     from shared.codec import encode
     from shared.recording import RecordingWriter
 
     path, summary = recorded_episode
+    messages = read_recording(path).messages
+    assert messages[-1].key.endswith("/agent/episode")  # the summary comes last
     streamed = tmp_path / "streamed.mcap"
     writer = RecordingWriter(streamed)
-    for message in read_recording(path).messages:
+    for message in messages:
         if not message.key.endswith("/mocap/tip"):
             writer.write(message.key, message.data, message.log_time_ns)
             continue
-        first = TipPose.model_validate_json(message.data).model_copy(update={"source": "natnet"})
+        tip_key, last = message.key, TipPose.model_validate_json(message.data).model_copy(update={"source": "natnet"})
         for k, dx_mm in enumerate((0.0, 1.0)):  # two frames a step, the second 1 mm further along x
-            writer.write(message.key, encode(first.model_copy(update={"x_mm": first.x_mm + dx_mm})),
-                         message.log_time_ns + k)
+            writer.write(tip_key, encode(last.model_copy(update={"x_mm": last.x_mm + dx_mm})), message.log_time_ns + k)
+    homed = last.model_copy(update={"x_mm": 0.0, "y_mm": 0.0, "z_mm": -93.0})  # still labelled with the last step
+    writer.write(tip_key, encode(homed), messages[-1].log_time_ns + 1)
     writer.close()
     log, _ = rebuild_episode(read_recording(streamed), summary.episode)
     twin_log, _ = rebuild_episode(read_recording(path), summary.episode)
