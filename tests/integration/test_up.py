@@ -10,6 +10,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from services.cli.evaluate import REPORTED
@@ -141,10 +142,11 @@ def test_up_names_the_episode_timeout_it_ran_out_of(tmp_path, dataset_file):
 
 def test_up_runs_the_hardware_path_against_the_arm_stand_in(tmp_path, dataset_file):
     from shared.messages import ArmCommand, ArmState, TipPose
+    from shared.recorded_episode import rebuild_episode
     from shared.recording_read import read_recording
 
     run_dir = tmp_path / "run"
-    done = subprocess.run([*ETDEEPC, "up", "--arm", "serial-twin", "--steps", "16", "--rate-hz", "8", "--no-trainer",
+    done = subprocess.run([*ETDEEPC, "up", "--arm", "serial-twin", "--steps", "16", "--no-trainer",
                            "--dataset", str(dataset_file), "--out-dir", str(run_dir), "--json"],
                           cwd=ROOT, capture_output=True, text=True, timeout=240)
     assert done.returncode == 0, done.stderr[-3000:]
@@ -168,3 +170,7 @@ def test_up_runs_the_hardware_path_against_the_arm_stand_in(tmp_path, dataset_fi
         assert list(state.motor_steps) == [float(round(v)) for v in commands[step].motor_steps]
     log = (run_dir / "logs" / "hwtwin.log").read_text()
     assert "firmware twin on /dev/pts/" in log and "NatNet frames" in log
+    rebuilt, _ = rebuild_episode(read_recording(Path(record["mcap"])))  # the steppers carried the tip to the circle
+    start = np.array([0.0, 0.0, -ArmParams().module.length_mm])
+    assert np.linalg.norm(rebuilt.reference[-1] - start) > 30
+    assert np.linalg.norm(rebuilt.y_mm[-1] - rebuilt.reference[-1]) < 10  # 4.4 mm after 4 s here
