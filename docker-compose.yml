@@ -155,6 +155,8 @@ services:
     profiles: [hw]
     network_mode: host  # NatNet multicast does not cross Docker's bridge network
     command: [services.mocap, --mode, client, --connect, tcp/127.0.0.1:7447, --source, natnet]
+    # Restarted like the others: until the Motive PC answers its version query, it exits (status 2,
+    # saying why) and is started again.
     environment:  # the Motive PC (it answers the NatNet version query) and this host's address on its network
       ETDEEPC_MOCAP_NATNET_SERVER: ${ETDEEPC_NATNET_SERVER:-127.0.0.1}
       ETDEEPC_MOCAP_NATNET_INTERFACE: ${ETDEEPC_NATNET_INTERFACE:-0.0.0.0}
