@@ -1,13 +1,15 @@
-"""NatNet (OptiTrack Motive) packets: parse frames of data and server info, build requests. No sockets.
+"""NatNet (OptiTrack Motive) packets: parse frames of data. No sockets (requests and server info:
+:mod:`shared.hw.natnet_requests`).
 
 Every packet starts with a message id (uint16) and its payload size in bytes (uint16), little endian.
 A frame of data (``NAT_FRAMEOFDATA``) is, in order: frame number; marker sets (name, markers);
 legacy unlabeled markers; rigid bodies (id, position x y z in m, quaternion qx qy qz qw, mean
 marker error in m, params whose bit 0 is "tracking valid"); skeletons; assets (4.1 on);
 labeled markers; force plates; devices; then the suffix (timecode, timecode subframe, timestamp
-in s, high-resolution stamps, 4.1's precision timestamp, params, end tag). NatNet 3.0, 3.1 and
+in s, high-resolution stamps, the precision timestamp, params, end tag). NatNet 3.0, 3.1 and
 4.0 lay the frame out alike; 4.1 puts a byte count after each section's item count and adds the
-asset section and the precision timestamp.
+asset section. The precision timestamp is 4.1's for the C++ sample client and 4.0's already for
+the Python one: a 4.0 frame is read with or without it (see :func:`parse_frame`).
 
 A packet that is truncated or does not add up raises :class:`NatNetError` naming what was being
 read and the byte offset, never an IndexError or struct.error.
@@ -47,10 +49,9 @@ _I32 = struct.Struct("<i")
 _RIGID_BODY = struct.Struct("<i3f4ffh")  # id, x y z, qx qy qz qw, mean error, params
 _LABELED_MARKER_BYTES = 26  # id, x y z, size, params (int16), residual
 _TIMING = struct.Struct("<IId")  # timecode, timecode subframe, timestamp
-_STAMPS = 3 * 8 + 2  # camera mid-exposure, data received, transmit stamps; frame params
-_STAMPS_41 = _STAMPS + 2 * 4  # plus the precision timestamp (seconds, fraction)
-_SENDER = struct.Struct(f"<{NAME_BYTES}s4B4B")
-_CONNECTION_INFO = struct.Struct("<QHB4B")  # clock frequency, data port, multicast flag, group
+_STAMPS = 3 * 8  # camera mid-exposure, data received, transmit stamps
+_PRECISION = 2 * 4  # the precision timestamp: seconds, fraction
+_TAIL = 2 + 4  # frame params, end-of-data tag
 
 
 class NatNetError(EtdeepcError):
@@ -86,24 +87,6 @@ class Frame:
     number: int
     rigid_bodies: dict[int, RigidBody] = field(default_factory=dict)
     timestamp_s: float | None = None
-
-
-@dataclass(frozen=True)
-class ServerInfo:
-    """A NAT_SERVERINFO reply: the streaming application and its NatNet version (major, minor, build, revision);
-    the connection fields (NatNet 3.0 on) are None when the reply is the short, older one."""
-
-    app_name: str
-    app_version: tuple[int, int, int, int]
-    natnet_version: tuple[int, int, int, int]
-    data_port: int | None = None
-    multicast: bool | None = None
-    multicast_group: str | None = None
-
-    @property
-    def version(self) -> tuple[int, int]:
-        """(major, minor) of the NatNet version the server streams."""
-        return self.natnet_version[0], self.natnet_version[1]
 
 
 def parse_version(text: str, field: str = "natnet_version") -> tuple[int, int]:
@@ -242,7 +225,13 @@ def parse_frame(packet: bytes, version: tuple[int, int]) -> Frame:
     timestamp = None
     if cur.left():  # the suffix; a frame cut right after its sections carries no timestamp
         timestamp = float(cur.unpack(_TIMING, "frame suffix (timecode, timestamp)")[2])
-        cur.skip(_STAMPS_41 if sized else _STAMPS, "frame suffix (high-resolution stamps, params)")
+        cur.skip(_STAMPS, "frame suffix (high-resolution stamps)")
+        # The precision timestamp: the SDK's C++ PacketClient reads it from NatNet 4.1 on, its Python
+        # sample from 4.0 on (with a comment saying 4.1). So a 4.0 frame may or may not carry those
+        # 8 bytes: they are there when the suffix is long enough to hold them before params and tag.
+        if sized or (version == (4, 0) and cur.left() >= _PRECISION + _TAIL):
+            cur.skip(_PRECISION, "frame suffix (precision timestamp)")
+        cur.skip(2, "frame suffix (params)")
     return Frame(number, bodies, timestamp)  # the end-of-data tag after the params is not needed
 
 
@@ -266,34 +255,3 @@ def _skip_after_bodies(cur: _Cursor, sized: bool) -> None:
         for _ in range(n):
             _channels(section, what)
         _close(cur, section, f"{what}s")
-
-
-def parse_server_info(packet: bytes) -> ServerInfo:
-    """Parse a NAT_SERVERINFO packet: name (256 bytes), application version, NatNet version (4 bytes
-    each), then (NatNet 3.0 on) clock frequency, data port, multicast flag and group.
-
-    Raises:
-        NatNetError: not a server info, or shorter than its fixed part.
-    """
-    _, cur = _payload(packet, NAT_SERVERINFO)
-    name, *versions = cur.unpack(_SENDER, "server info (name and versions)")
-    info = ServerInfo(name.split(b"\0", 1)[0].decode("utf-8", "replace"), tuple(versions[:4]), tuple(versions[4:]))
-    if cur.left() < _CONNECTION_INFO.size:
-        return info
-    _, port, multicast, *group = cur.unpack(_CONNECTION_INFO, "server connection info")
-    return ServerInfo(info.app_name, info.app_version, info.natnet_version, port, bool(multicast),
-                      ".".join(str(part) for part in group))
-
-
-def connect_request(app_name: str = "etdeepc", app_version: tuple[int, int, int, int] = (0, 1, 0, 0)) -> bytes:
-    """A NAT_CONNECT request: the client's name and versions, then connection options (all data, no
-    bitstream change: the server keeps streaming its own version, which its NAT_SERVERINFO reply names)."""
-    sender = _SENDER.pack(app_name.encode()[:NAME_BYTES - 1], *app_version, *SUPPORTED_VERSIONS[-1], 0, 0)
-    options = struct.pack("<B4B", 0, 0, 0, 0, 0)  # subscribed data only: no; bitstream version: the server's
-    payload = sender + options
-    return _HEADER.pack(NAT_CONNECT, len(payload)) + payload
-
-
-def keep_alive_request() -> bytes:
-    """A NAT_KEEPALIVE request (a unicast client sends it so the server keeps streaming to it)."""
-    return _HEADER.pack(NAT_KEEPALIVE, 0)

@@ -3,8 +3,11 @@
 By multicast it joins the group on a local interface and reads the data port; by unicast it sends
 NAT_CONNECT from its own socket to the server's command port, on which the server then streams
 the frames, and sends a keep-alive every ``keepalive_s``. With ``version="auto"`` it first asks the
-command port (NAT_CONNECT) and takes the version of the NAT_SERVERINFO reply. A thread parses
-the packets; malformed ones are logged and counted, never fatal; :meth:`NatNetReader.newest`
+command port: NAT_CONNECT for the server info (its native NatNet version), then the ``Bitstream``
+query for the version it streams, which Motive may be set to stream lower. It reads the frames
+in the bitstream version; a server that does not answer the query (older ones) is read in its
+server-info version. Given a version, in unicast it asks the same and warns if the server streams
+another. A thread parses the packets; malformed ones are logged and counted, never fatal; :meth:`NatNetReader.newest`
 hands out the newest frame.
 """
 
@@ -15,14 +18,16 @@ import select
 import socket
 import threading
 import time
+from collections.abc import Callable
 from typing import Literal
 
 from shared.errors import EtdeepcError
 from shared.hw import natnet
+from shared.hw import natnet_requests as requests
 
 log = logging.getLogger(__name__)
 
-RESEND_S = 0.25  # how often an unanswered NAT_CONNECT is sent again
+RESEND_S = 0.25  # how often an unanswered NAT_CONNECT or bitstream query is sent again
 WARN_EVERY = 1000  # after the first, one malformed packet in this many is logged as a warning
 
 
@@ -43,18 +48,23 @@ class NatNetReader:
         interface: local IPv4 address receiving the frames ("0.0.0.0": the kernel's choice).
         keepalive_s: period of the unicast keep-alives, s.
         connect_timeout_s: how long the version query waits for NAT_SERVERINFO, s.
+        bitstream_timeout_s: how long it then waits for the reply to the ``Bitstream`` query, s
+            (a server that answers NAT_UNRECOGNIZED_REQUEST ends the wait at once).
     """
 
     def __init__(self, *, version: str = "auto", transport: Literal["multicast", "unicast"] = "multicast",
                  server: str = "127.0.0.1", command_port: int = natnet.COMMAND_PORT,
                  group: str = natnet.MULTICAST_GROUP, data_port: int = natnet.DATA_PORT, interface: str = "0.0.0.0",
-                 keepalive_s: float = 1.0, connect_timeout_s: float = 2.0) -> None:
+                 keepalive_s: float = 1.0, connect_timeout_s: float = 2.0, bitstream_timeout_s: float = 1.0) -> None:
         self.given = None if version == "auto" else natnet.parse_version(version)
         self.transport, self.server, self.command_port = transport, server, command_port
         self.group, self.data_port, self.interface = group, data_port, interface
         self.keepalive_s, self.connect_timeout_s = keepalive_s, connect_timeout_s
+        self.bitstream_timeout_s = bitstream_timeout_s
         self.version: tuple[int, int] | None = self.given
-        self.server_info: natnet.ServerInfo | None = None
+        self.server_info: requests.ServerInfo | None = None
+        self.bitstream: tuple[int, int] | None = None  # what the server says it streams, if it says
+        self._asking_until: float | None = None  # while the bitstream query is unanswered: until when
         self.frames = self.malformed = self.ignored = 0
         self._cond = threading.Condition()
         self._frame: natnet.Frame | None = None
@@ -77,7 +87,9 @@ class NatNetReader:
             if self.given is None:
                 self._discover()
             elif self.transport == "unicast":
-                self._send(natnet.connect_request())
+                self._send(requests.connect_request())
+                self._send(requests.bitstream_request())
+                self._asking_until = time.monotonic() + self.bitstream_timeout_s
         except BaseException:
             self.close()
             raise
@@ -127,21 +139,44 @@ class NatNetReader:
             log.warning("NatNet request to %s:%d failed: %s", self.server, self.command_port, exc.strerror or exc)
 
     def _discover(self) -> None:
-        """Ask the command port for its NAT_SERVERINFO; the version is the one it names."""
-        deadline = time.monotonic() + self.connect_timeout_s
-        sent_at = 0.0
+        """Ask the command port for its NAT_SERVERINFO, then for its bitstream; take the bitstream
+        version, or the server info's when the server does not answer that query."""
+        if not self._ask(requests.connect_request(), lambda: self.server_info is not None, self.connect_timeout_s):
+            raise NatNetLinkError(f"no NAT_SERVERINFO from {self.server}:{self.command_port} within "
+                                  f"{self.connect_timeout_s:g} s: is Motive streaming and the server address "
+                                  f"right? (or give the NatNet version)")
+        info = self.server_info
+        self._asking_until = time.monotonic() + self.bitstream_timeout_s
+        self._ask(requests.bitstream_request(), lambda: self._asking_until is None, self.bitstream_timeout_s)
+        self._asking_until = None
+        version, what = (self.bitstream, "its bitstream") if self.bitstream is not None else (info.version, "")
+        if not what:
+            log.info("NatNet server %s does not answer the bitstream query: reading it in the NatNet %d.%d "
+                     "of its server info", info.app_name, *info.version)
+        if version not in natnet.SUPPORTED_VERSIONS:
+            raise NatNetLinkError(f"{info.app_name} streams NatNet {version[0]}.{version[1]}"
+                                  f"{' (' + what + ')' if what else ''}; supported: {natnet.SUPPORTED}")
+        self.version = version
+        log.info("NatNet server %s %s (native NatNet %d.%d) streams NatNet %d.%d", info.app_name,
+                 ".".join(map(str, info.app_version)), *info.version, *version)
+
+    def _ask(self, request: bytes, answered: Callable[[], bool], timeout_s: float) -> bool:
+        """Send ``request`` every RESEND_S s until ``answered()`` or ``timeout_s`` s; whether it was."""
+        deadline = time.monotonic() + timeout_s
+        sent_at = -RESEND_S
         while (now := time.monotonic()) < deadline:
             if now - sent_at >= RESEND_S:
-                self._send(natnet.connect_request())
+                self._send(request)
                 sent_at = now
             ready, _, _ = select.select([self._command], [], [], max(0.0, min(deadline, sent_at + RESEND_S) - now))
             if ready:
-                self._handle(self._command.recv(65536))
-                if self.version is not None:
-                    return
-        raise NatNetLinkError(f"no NAT_SERVERINFO from {self.server}:{self.command_port} within "
-                              f"{self.connect_timeout_s:g} s: is Motive streaming and the server address right? "
-                              f"(or give the NatNet version)")
+                try:
+                    self._handle(self._command.recv(65536))
+                except OSError as exc:  # e.g. an ICMP "port unreachable": asked again at the next resend
+                    log.debug("NatNet receive: %s", exc)
+            if answered():
+                return True
+        return False
 
     def _receive(self) -> None:
         sockets = [s for s in (self._command, self._data) if s is not None]
@@ -156,8 +191,10 @@ class NatNetReader:
                     continue
                 self._handle(packet)
             if self.transport == "unicast" and time.monotonic() - alive_at >= self.keepalive_s:
-                self._send(natnet.keep_alive_request())
+                self._send(requests.keep_alive_request())
                 alive_at = time.monotonic()
+            if self._asking_until is not None and time.monotonic() >= self._asking_until:
+                self._bitstream_unknown()
 
     def _handle(self, packet: bytes) -> None:
         try:
@@ -169,7 +206,13 @@ class NatNetReader:
                     self.frames += 1
                     self._cond.notify_all()
             elif ident == natnet.NAT_SERVERINFO:
-                self._server_info(natnet.parse_server_info(packet))
+                self.server_info = requests.parse_server_info(packet)
+            elif ident == natnet.NAT_RESPONSE and (bitstream := requests.parse_bitstream_reply(packet)):
+                if self.version is not None:  # given, or a reply that came after the wait for it
+                    self._check_streamed(bitstream, "its bitstream reply")
+                self.bitstream, self._asking_until = bitstream, None  # after the check: once seen, it is done
+            elif ident == natnet.NAT_UNRECOGNIZED_REQUEST and self._asking_until is not None:
+                self._bitstream_unknown()  # the query is all we ask that a server may not know
             else:
                 self.ignored += 1
         except natnet.NatNetError as exc:
@@ -177,15 +220,14 @@ class NatNetReader:
             if self.malformed % WARN_EVERY == 1:
                 log.warning("malformed NatNet packet (%d so far, the others are not logged): %s", self.malformed, exc)
 
-    def _server_info(self, info: natnet.ServerInfo) -> None:
-        self.server_info = info
-        if self.given is None and self.version is None:
-            if info.version not in natnet.SUPPORTED_VERSIONS:
-                raise NatNetLinkError(f"{info.app_name} streams NatNet {info.version[0]}.{info.version[1]}; "
-                                      f"supported: {natnet.SUPPORTED}")
-            self.version = info.version
-            log.info("NatNet server %s %s streams NatNet %d.%d", info.app_name,
-                     ".".join(map(str, info.app_version)), *info.version)
-        elif info.version != self.version:
-            log.warning("the server says it streams NatNet %d.%d, but %d.%d was given: frames may not parse",
-                        *info.version, *self.version)
+    def _bitstream_unknown(self) -> None:
+        """The bitstream query went unanswered or unrecognized: a given version is checked against the server info."""
+        self._asking_until = None
+        if self.given is not None and self.server_info is not None:
+            self._check_streamed(self.server_info.version, "its server info")
+
+    def _check_streamed(self, streamed: tuple[int, int], source: str) -> None:
+        """Warn when what the server says it streams is not the version the frames are read in."""
+        if streamed != self.version:
+            log.warning("the server says it streams NatNet %d.%d (%s), but %d.%d was %s: frames may not parse",
+                        *streamed, source, *self.version, "given" if self.given is not None else "taken")

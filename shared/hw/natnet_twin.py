@@ -1,14 +1,16 @@
 """An OptiTrack (Motive) stand-in that streams NatNet frames of one rigid body: the mocap's twin.
 
-:class:`NatNetTwin` answers NAT_CONNECT on its command port with a NAT_SERVERINFO of its NatNet
-version and streams frames at ``rate_hz``, by multicast (group, data port, outgoing interface) or
+:class:`NatNetTwin` answers NAT_CONNECT on its command port with a NAT_SERVERINFO of its native
+NatNet version, the ``Bitstream`` query with the version it streams (its bitstream, which may be
+lower, as Motive's setting may be; or, like an older server, not at all) and streams frames of
+its bitstream version at ``rate_hz``, by multicast (group, data port, outgoing interface) or
 by unicast to each client that connected (and keeps sending keep-alives or other requests). The
 frames carry one rigid body at the tip that ``tip_source`` reports (mm, arm frame; streamed in m),
 with optional seeded noise, plus a marker set, an unlabeled and a labeled marker, so a reader must
 skip what it does not use. ``set_body`` marks the body untracked or leaves it out.
 
-The encoder below is written from the packet layout (see :mod:`shared.hw.natnet`), section by
-section, independently of the parser.
+The encoder below is written from the packet layout (see :mod:`shared.hw.natnet` and
+:mod:`shared.hw.natnet_requests`), section by section, independently of the parser.
 """
 
 from __future__ import annotations
@@ -30,6 +32,7 @@ from shared.hw import natnet
 log = logging.getLogger(__name__)
 
 BodyState = Literal["tracked", "untracked", "missing"]
+BitstreamReply = Literal["answer", "unrecognized", "silent"]
 _MARKER_OFFSETS_M = ((0.01, 0.0, 0.0), (0.0, 0.01, 0.0), (-0.01, -0.01, 0.0))  # the body's three markers
 
 
@@ -75,12 +78,22 @@ def encode_server_info(version: tuple[int, int], data_port: int, multicast: bool
     return struct.pack("<HH", natnet.NAT_SERVERINFO, len(payload)) + payload
 
 
+def encode_bitstream_reply(version: tuple[int, int]) -> bytes:
+    """The NAT_RESPONSE to the ``Bitstream`` query: ``Bitstream,<major>.<minor>`` and its zero."""
+    payload = f"Bitstream,{version[0]}.{version[1]}".encode() + b"\0"
+    return struct.pack("<HH", natnet.NAT_RESPONSE, len(payload)) + payload
+
+
 class NatNetTwin:
     """A NatNet server stand-in on ``address``: a context manager serving in a thread.
 
     Args:
         tip_source: returns the tip (3,) in mm, arm frame; called once per frame.
-        version: NatNet version it streams, e.g. "4.1".
+        version: its native NatNet version, e.g. "4.1": what its NAT_SERVERINFO names.
+        bitstream: the version it streams and names in its reply to the ``Bitstream`` query, at
+            most ``version``; None: ``version``.
+        bitstream_reply: "answer" the query, or behave like a server that does not know it:
+            "unrecognized" (NAT_UNRECOGNIZED_REQUEST) or "silent" (no reply).
         rate_hz: frame rate, Hz.
         rigid_body_id: streaming id of the tip's body.
         transport: "multicast" to ``group``:``data_port`` out of ``interface``, or "unicast" to
@@ -89,7 +102,8 @@ class NatNetTwin:
         noise_mm: standard deviation of the position noise, mm; ``seed`` seeds it.
     """
 
-    def __init__(self, tip_source: Callable[[], Sequence[float]], *, version: str = "4.1", rate_hz: float = 120.0,
+    def __init__(self, tip_source: Callable[[], Sequence[float]], *, version: str = "4.1",
+                 bitstream: str | None = None, bitstream_reply: BitstreamReply = "answer", rate_hz: float = 120.0,
                  rigid_body_id: int = 1, transport: Literal["multicast", "unicast"] = "unicast",
                  address: str = "127.0.0.1", command_port: int = 0, group: str = natnet.MULTICAST_GROUP,
                  data_port: int = natnet.DATA_PORT, interface: str = "127.0.0.1", noise_mm: float = 0.0,
@@ -98,7 +112,13 @@ class NatNetTwin:
             raise InputError("rate_hz", f"{rate_hz} is not a positive rate")
         if noise_mm < 0:
             raise InputError("noise_mm", f"{noise_mm} is negative")
+        if bitstream_reply not in ("answer", "unrecognized", "silent"):
+            raise InputError("bitstream_reply", f"{bitstream_reply!r} is not answer, unrecognized or silent")
         self.tip_source, self.version = tip_source, natnet.parse_version(version, "version")
+        self.bitstream = self.version if bitstream is None else natnet.parse_version(bitstream, "bitstream")
+        if self.bitstream > self.version:
+            raise InputError("bitstream", f"NatNet {bitstream} is above the native version {version}")
+        self.bitstream_reply = bitstream_reply
         self.period_s, self.rigid_body_id, self.transport = 1.0 / rate_hz, rigid_body_id, transport
         self.address, self.group, self.data_port, self.interface = address, group, data_port, interface
         self.noise_mm, self.client_timeout_s = noise_mm, client_timeout_s
@@ -146,7 +166,7 @@ class NatNetTwin:
         tip_mm = np.asarray(self.tip_source(), dtype=float).reshape(3)
         if self.noise_mm:
             tip_mm = tip_mm + self._rng.normal(0.0, self.noise_mm, 3)
-        return encode_frame(number, self.version, self.rigid_body_id, tip_mm / 1000.0, self._state, timestamp_s)
+        return encode_frame(number, self.bitstream, self.rigid_body_id, tip_mm / 1000.0, self._state, timestamp_s)
 
     def __enter__(self) -> NatNetTwin:
         self._command = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -197,11 +217,22 @@ class NatNetTwin:
         if ident == natnet.NAT_CONNECT:
             self._command.sendto(encode_server_info(self.version, self.data_port, self.transport == "multicast",
                                                     self.group), sender)
+        elif ident == natnet.NAT_REQUEST and self._is_bitstream_query(packet):
+            if self.bitstream_reply == "answer":
+                self._command.sendto(encode_bitstream_reply(self.bitstream), sender)
+            elif self.bitstream_reply == "unrecognized":
+                self._command.sendto(struct.pack("<HH", natnet.NAT_UNRECOGNIZED_REQUEST, 0), sender)
         elif ident != natnet.NAT_KEEPALIVE:
             self._command.sendto(struct.pack("<HH", natnet.NAT_UNRECOGNIZED_REQUEST, 0), sender)
             return
         with self._lock:
             self._clients[sender] = time.monotonic()
+
+    @staticmethod
+    def _is_bitstream_query(packet: bytes) -> bool:
+        """Whether a NAT_REQUEST asks ``Bitstream`` (its payload, up to the zero, is that word)."""
+        size = struct.unpack_from("<H", packet, 2)[0]
+        return packet[4:4 + size].split(b"\0", 1)[0] == b"Bitstream"
 
     def _send_frame(self, now: float) -> None:
         with self._lock:

@@ -12,7 +12,9 @@ import pytest
 
 from shared.errors import EtdeepcError, InputError
 from shared.hw import natnet
-from shared.hw.natnet import NatNetError, parse_frame, parse_server_info, parse_version
+from shared.hw import natnet_requests as requests
+from shared.hw.natnet import NatNetError, parse_frame, parse_version
+from shared.hw.natnet_requests import parse_bitstream_reply, parse_server_info
 
 VERSIONS = [(3, 0), (3, 1), (4, 0), (4, 1)]
 
@@ -27,9 +29,10 @@ def body(ident: int, xyz, quat=(0.0, 0.0, 0.0, 1.0), error=0.0005, valid=True) -
         + struct.pack("<f", error) + struct.pack("<h", 1 if valid else 0)
 
 
-def frame_packet(version, number=42, bodies=(), timestamp=12.5, suffix=True, extra=True) -> bytes:
+def frame_packet(version, number=42, bodies=(), timestamp=12.5, suffix=True, extra=True, precision=None) -> bytes:
     """A NAT_FRAMEOFDATA packet: two marker sets, two unlabeled markers, ``bodies``, a skeleton of two
-    bones, (4.1) an asset, two labeled markers, a force plate, a device, then the suffix."""
+    bones, (4.1) an asset, two labeled markers, a force plate, a device, then the suffix (with the
+    precision timestamp if ``precision``; None: from 4.1 on)."""
     marker = struct.pack("<3f", 0.1, 0.2, 0.3)
     payload = struct.pack("<i", number)
     sets = (b"arm\0" + struct.pack("<i", 2) + marker * 2 + b"All\0" + struct.pack("<i", 1) + marker) if extra else b""
@@ -50,7 +53,7 @@ def frame_packet(version, number=42, bodies=(), timestamp=12.5, suffix=True, ext
     payload += section(1 if extra else 0, device, version)
     if suffix:
         payload += struct.pack("<IId", 0x01020304, 0, timestamp) + struct.pack("<3Q", 1, 2, 3)
-        if version >= (4, 1):
+        if version >= (4, 1) if precision is None else precision:
             payload += struct.pack("<II", 12, 0)
         payload += struct.pack("<hi", 0, 0)
     return struct.pack("<HH", natnet.NAT_FRAMEOFDATA, len(payload)) + payload
@@ -181,13 +184,53 @@ def test_server_info_with_and_without_the_connection_fields():
         parse_server_info(struct.pack("<HH", natnet.NAT_SERVERINFO, 96) + server_info_packet()[4:100])
 
 
-def test_requests():
-    connect = natnet.connect_request("etdeepc")
+def test_the_connect_request_is_laid_out_as_the_sdk_python_sample_sends_it():
+    connect = requests.connect_request("etdeepc")
     ident, size = struct.unpack_from("<HH", connect)
-    assert ident == natnet.NAT_CONNECT and size == len(connect) - 4 == 256 + 8 + 5
-    assert connect[4:11] == b"etdeepc" and connect[4 + 256 + 8:] == bytes(5)  # no bitstream change requested
-    assert natnet.keep_alive_request() == struct.pack("<HH", natnet.NAT_KEEPALIVE, 0)
+    payload = connect[4:]
+    assert ident == natnet.NAT_CONNECT and size == len(payload) == 271
+    assert payload[:256].rstrip(b"\0") == b"etdeepc"
+    assert payload[256:264] == bytes(8)  # application and NatNet versions: zero, as in both SDK samples
+    assert payload[264] == 0  # sConnectionOptions.subscribedDataOnly: no
+    assert payload[265:269] == bytes(4)  # BitstreamVersion 0.0.0.0: the server keeps its own bitstream
+    assert payload[269:] == bytes(2)  # the rest of the sample's 270-byte array and its closing zero
     assert natnet.message_id(connect) == natnet.NAT_CONNECT
+
+
+def test_the_bitstream_query_and_the_keep_alive():
+    assert requests.bitstream_request() == struct.pack("<HH", natnet.NAT_REQUEST, 10) + b"Bitstream\0"
+    assert requests.request_text(requests.bitstream_request()) == "Bitstream"
+    assert requests.keep_alive_request() == struct.pack("<HH", natnet.NAT_KEEPALIVE, 0)
+
+
+def response(payload: bytes) -> bytes:
+    return struct.pack("<HH", natnet.NAT_RESPONSE, len(payload)) + payload
+
+
+def test_bitstream_replies():
+    assert parse_bitstream_reply(response(b"Bitstream,4.1\0")) == (4, 1)
+    assert parse_bitstream_reply(response(b"Bitstream,3.1.0.0\0")) == (3, 1)
+    assert parse_bitstream_reply(response(struct.pack("<i", 0))) is None  # a command's result code
+    assert parse_bitstream_reply(response(b"FrameRate,120\0")) is None  # another command's answer
+    for bad, why in ((b"Bitstream,four\0", "names no version"), (b"Bitstream,4\0", "names no version"),
+                     (b"Bitstream,4.1", "no terminating zero")):
+        with pytest.raises(NatNetError, match=why):
+            parse_bitstream_reply(response(bad))
+    with pytest.raises(NatNetError, match="message id 1 where 3"):
+        parse_bitstream_reply(server_info_packet())
+
+
+@pytest.mark.parametrize("precision", [False, True])
+def test_a_40_frame_with_or_without_the_precision_timestamp(precision):
+    packet = frame_packet((4, 0), bodies=[body(3, (0.5, 0.25, -1.0))], precision=precision)
+    frame = parse_frame(packet, (4, 0))
+    assert frame.timestamp_s == 12.5 and frame.rigid_bodies[3].position_m.tolist() == [0.5, 0.25, -1.0]
+    if precision:  # the same bytes read as 4.1 (sized sections) do not parse
+        with pytest.raises(NatNetError):
+            parse_frame(packet, (4, 1))
+    else:  # while a 4.1 frame must carry the precision timestamp
+        with pytest.raises(NatNetError, match="precision timestamp"):
+            parse_frame(frame_packet((4, 1), precision=False), (4, 1))
 
 
 def test_versions():

@@ -1,8 +1,9 @@
 """The NatNet twin and the reader over real UDP on 127.0.0.1: unicast, multicast on loopback, the
-version query, keep-alives, and malformed packets that are counted, not fatal."""
+version queries (server info, bitstream), keep-alives, and malformed packets that are counted, not fatal."""
 
 from __future__ import annotations
 
+import logging
 import select
 import socket
 import struct
@@ -12,7 +13,9 @@ import time
 import numpy as np
 import pytest
 
+from shared.errors import InputError
 from shared.hw import natnet
+from shared.hw import natnet_requests as requests
 from shared.hw.natnet_pose import TipTracker
 from shared.hw.natnet_reader import NatNetLinkError, NatNetReader
 from shared.hw.natnet_twin import NatNetTwin, encode_frame
@@ -128,6 +131,7 @@ def test_malformed_packets_are_counted_and_the_next_frame_still_arrives(server, 
                       interface=LOOPBACK, keepalive_s=0.05) as reader:
         connect, client = server.recv()
         assert natnet.message_id(connect) == natnet.NAT_CONNECT and client == reader.local_address
+        assert server.recv()[0] == requests.bitstream_request()  # asked once, unanswered here
         for junk in (b"\x07", b"\x07\x00\xff\x00short", struct.pack("<HHi", 7, 4, -3)):
             server.sock.sendto(junk, client)
         server.sock.sendto(encode_frame(8, (3, 0), 1, (0.1, 0.2, 0.3), "tracked", 1.0), client)
@@ -152,7 +156,8 @@ def test_a_server_that_does_not_answer_the_version_query(server):
 
 def test_a_server_of_an_unsupported_version_is_refused(server):
     payload = b"Motive".ljust(256, b"\0") + bytes([3, 2, 0, 0]) + bytes([4, 2, 0, 0])
-    reader = NatNetReader(transport="unicast", server=LOOPBACK, command_port=server.port, interface=LOOPBACK)
+    reader = NatNetReader(transport="unicast", server=LOOPBACK, command_port=server.port, interface=LOOPBACK,
+                          bitstream_timeout_s=0.3)
 
     def answer():
         _, client = server.recv()
@@ -169,3 +174,92 @@ def test_an_interface_that_is_not_on_this_host():
     reader = NatNetReader(version="4.1", transport="unicast", interface="203.0.113.250")  # a documentation address
     with pytest.raises(NatNetLinkError, match="cannot bind 203.0.113.250"), reader:
         pass
+
+
+def wait_for(condition, timeout_s: float = 3.0) -> bool:
+    """Poll ``condition`` until it holds or ``timeout_s`` s pass (for what a thread sets on its own)."""
+    deadline = time.monotonic() + timeout_s
+    while not condition():
+        if time.monotonic() > deadline:
+            return False
+        time.sleep(0.01)
+    return True
+
+
+def test_auto_reads_the_bitstream_version_not_the_native_one(caplog):
+    """Motive on NatNet 4.1 set to stream 3.1: its 3.1 frames read as 4.1 would not parse."""
+    caplog.set_level(logging.INFO, logger="shared.hw.natnet_reader")
+    with NatNetTwin(lambda: TIP_MM, version="4.1", bitstream="3.1") as twin, unicast_reader(twin) as reader:
+        assert reader.server_info.version == (4, 1) and reader.bitstream == reader.version == (3, 1)
+        second = frame_after(reader, frame_after(reader, 0).number)
+        np.testing.assert_allclose(second.rigid_bodies[1].position_m * 1000, TIP_MM, atol=1e-4)
+        assert reader.malformed == 0
+    assert "(native NatNet 4.1) streams NatNet 3.1" in caplog.text
+
+
+@pytest.mark.parametrize("reply", ["unrecognized", "silent"])
+def test_a_server_that_does_not_answer_the_bitstream_query_is_read_in_its_server_info_version(reply, caplog):
+    caplog.set_level(logging.INFO, logger="shared.hw.natnet_reader")
+    timeout_s = 5.0 if reply == "unrecognized" else 0.3
+    started = time.monotonic()
+    with NatNetTwin(lambda: TIP_MM, version="3.1", bitstream_reply=reply) as twin, \
+            unicast_reader(twin, bitstream_timeout_s=timeout_s) as reader:
+        entered_s = time.monotonic() - started
+        assert reader.bitstream is None and reader.version == (3, 1)
+        assert frame_after(reader, 0).rigid_bodies[1].tracking_valid and reader.malformed == 0
+    if reply == "unrecognized":
+        assert entered_s < 2.0  # NAT_UNRECOGNIZED_REQUEST ends the wait, well before its 5 s
+    else:
+        assert 0.3 <= entered_s < 2.0
+    infos = [r for r in caplog.records if "does not answer the bitstream query" in r.getMessage()]
+    assert len(infos) == 1 and infos[0].levelno == logging.INFO
+    assert "NatNet 3.1 of its server info" in infos[0].getMessage()
+
+
+def test_a_native_version_beyond_ours_is_fine_when_the_bitstream_is_supported(server):
+    payload = b"Motive".ljust(256, b"\0") + bytes([3, 2, 0, 0]) + bytes([4, 2, 0, 0])
+    reader = NatNetReader(transport="unicast", server=LOOPBACK, command_port=server.port, interface=LOOPBACK)
+
+    def answer():
+        _, client = server.recv()
+        server.sock.sendto(struct.pack("<HH", natnet.NAT_SERVERINFO, len(payload)) + payload, client)
+        assert server.recv()[0] == requests.bitstream_request()
+        server.sock.sendto(struct.pack("<HH", natnet.NAT_RESPONSE, 18) + b"Bitstream,4.1.0.0\0", client)
+
+    thread = threading.Thread(target=answer, daemon=True)
+    thread.start()
+    with reader:
+        assert reader.server_info.version == (4, 2) and reader.version == (4, 1)
+    thread.join(5)
+
+
+@pytest.mark.parametrize(("twin_fields", "given", "warned"), [
+    ({"version": "4.1"}, "3.1", "streams NatNet 4.1 (its bitstream reply), but 3.1 was given"),
+    ({"version": "4.1", "bitstream": "3.1"}, "3.1", None),  # native 4.1, streaming what was given
+    ({"version": "3.0", "bitstream_reply": "unrecognized"}, "4.1",
+     "streams NatNet 3.0 (its server info), but 4.1 was given"),
+])
+def test_a_given_version_the_server_does_not_stream_is_warned_of(twin_fields, given, warned, caplog):
+    caplog.set_level(logging.INFO, logger="shared.hw.natnet_reader")
+    with NatNetTwin(lambda: TIP_MM, **twin_fields) as twin, unicast_reader(twin, version=given) as reader:
+        assert wait_for((lambda: warned in caplog.text) if warned else (lambda: reader.bitstream is not None))
+        assert reader.version == parse(given)
+    warnings = [r.getMessage() for r in caplog.records
+                if r.levelno == logging.WARNING and "server says" in r.getMessage()]
+    if warned is None:
+        assert warnings == []
+    else:
+        assert len(warnings) == 1 and warned in warnings[0] and "frames may not parse" in warnings[0]
+
+
+def parse(version: str) -> tuple[int, int]:
+    return natnet.parse_version(version)
+
+
+def test_the_twin_refuses_a_bitstream_above_its_version():
+    with pytest.raises(InputError) as info:
+        NatNetTwin(lambda: TIP_MM, version="3.1", bitstream="4.1")
+    assert info.value.field == "bitstream"
+    with pytest.raises(InputError) as info:
+        NatNetTwin(lambda: TIP_MM, bitstream_reply="maybe")
+    assert info.value.field == "bitstream_reply"
