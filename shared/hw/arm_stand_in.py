@@ -8,8 +8,9 @@ the mocap's ``--source natnet`` run against it exactly as against the arm: comma
 serial protocol, the steppers move with the firmware's speed and acceleration limits, and the
 tip comes back by UDP, sampled at the mocap's rate with the twin's measurement noise.
 
-The tip is the twin's at the steppers' positions relative to where they stood when the board
-booted: an arm that was straight at power-on, as the bridge expects (it homes on exit).
+The tip is the twin's at the motors' physical positions, counted from where they stood when the
+board first booted (an arm that was straight then): a later reboot zeroes the firmware's counters
+but leaves the tendons where they are, as on the real board, so an arm left pulled stays pulled.
 """
 
 from __future__ import annotations
@@ -46,8 +47,9 @@ class ArmStandIn:
         self.mocap = NatNetTwin(self.tip_mm, **(natnet or {}))
 
     def tip_mm(self) -> np.ndarray:
-        """(3,) the measured tip where the steppers stand now, mm (called by the NatNet twin's thread alone)."""
-        return self.arm.step(self.board.positions()).tip_mm
+        """(3,) the measured tip where the motors physically stand now, mm (called by the NatNet twin's
+        thread alone)."""
+        return self.arm.step(self.board.physical_positions()).tip_mm
 
     @property
     def port(self) -> str:

@@ -2,8 +2,10 @@
 
 ``with FirmwareTwin() as board:`` opens a pty pair and serves the board's side in a thread;
 ``board.port`` is the device path a ``serial.Serial`` (or :class:`shared.hw.serial_arm.SerialArm`)
-opens. Like the AVR board, it reboots on every open of the port: positions and targets go to 0,
-input is lost for ``boot_s`` (the bootloader), then the banner line is printed. Commands
+opens. Like the AVR board, it reboots on every open of the port: the motors stop where they are and
+their step counters and targets go to 0 (:meth:`FirmwareTwin.positions` counts from there, and
+:meth:`FirmwareTwin.physical_positions` from where they stood at the first boot), input is lost
+for ``boot_s`` (the bootloader), then the banner line is printed (and any further boot lines). Commands
 ``"a,b,c+"`` are echoed on a line and set the targets of three steppers that move with
 AccelStepper-like limits (:mod:`shared.hw.stepper_motion`).
 
@@ -41,6 +43,8 @@ class FirmwareTwin:
         boot_s: bootloader time after an open before the banner, s (input meanwhile is lost).
         max_speed_steps_s: stepper top speed, steps/s; accel_steps_s2: stepper acceleration, steps/s^2.
         banner: the ready line (without its CR/LF); None boots silently (a fault to emulate).
+        extra_boot_lines: lines printed after the banner (without their CR/LF), as a firmware that
+            says more on boot does.
         mute: take commands without echoing them (a fault).
         wrong_echo: echo each command with its first value off by one (a fault).
         now: the time source of the motion, s.
@@ -49,10 +53,13 @@ class FirmwareTwin:
     """
 
     def __init__(self, boot_s: float = 1.5, max_speed_steps_s: float = MAX_SPEED_STEPS_S,
-                 accel_steps_s2: float = ACCEL_STEPS_S2, banner: bytes | None = BANNER, mute: bool = False,
-                 wrong_echo: bool = False, now: Callable[[], float] = time.monotonic) -> None:
+                 accel_steps_s2: float = ACCEL_STEPS_S2, banner: bytes | None = BANNER,
+                 extra_boot_lines: tuple[bytes, ...] = (), mute: bool = False, wrong_echo: bool = False,
+                 now: Callable[[], float] = time.monotonic) -> None:
         self.boot_s, self.banner, self.mute, self.wrong_echo, self.now = boot_s, banner, mute, wrong_echo, now
+        self.extra_boot_lines = extra_boot_lines
         self._steppers = [Stepper(max_speed_steps_s, accel_steps_s2) for _ in range(3)]
+        self._offsets = np.zeros(3)  # where each motor's counter 0 is, from its position at the first boot, steps
         self._changed = threading.Condition()
         self._stop = threading.Event()
         self._connected = False
@@ -111,15 +118,42 @@ class FirmwareTwin:
             return np.array([s.target for s in self._steppers])
 
     def positions(self) -> np.ndarray:
-        """(3,) the steppers' positions now, steps (float: the motion is continuous)."""
+        """(3,) the steppers' positions now as the firmware counts them (from 0 at its last boot), steps
+        (float: the motion is continuous)."""
         with self._changed:
             t = self.now()
             return np.array([s.state(t)[0] for s in self._steppers])
 
+    def physical_positions(self) -> np.ndarray:
+        """(3,) where the motors physically are now, from where they stood at the first boot, steps: a
+        reboot zeroes the counters, not the arm."""
+        with self._changed:
+            t = self.now()
+            return np.array([s.state(t)[0] for s in self._steppers]) + self._offsets
+
     def wait_for(self, condition: Callable[[FirmwareTwin], bool], timeout_s: float) -> bool:
-        """Wait until ``condition(self)`` holds after a change of connection, boot or command; False on timeout."""
+        """Wait until ``condition(self)`` holds after a change of connection, boot or command; False on timeout.
+        Motion wakes no one: wait for it with :meth:`wait_until_at_rest`."""
         with self._changed:
             return self._changed.wait_for(lambda: condition(self), timeout_s)
+
+    def wait_until_at_rest(self, timeout_s: float) -> bool:
+        """Wait until every stepper is at rest on its target (re-planned if a command comes meanwhile);
+        False if one is still moving after ``timeout_s`` (s, wall time).
+
+        The motion's end is computed on the twin's clock (``now``), so that clock must run in seconds
+        of wall time (a fake clock that stands still runs to the timeout, unless already at rest).
+        """
+        deadline = time.monotonic() + timeout_s
+        with self._changed:
+            while True:
+                remaining = max(s.rest_at() for s in self._steppers) - self.now()
+                if remaining <= 0:
+                    return True
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    return False
+                self._changed.wait(min(remaining, left))
 
     def _serve(self) -> None:
         poller = select.poll()
@@ -140,6 +174,8 @@ class FirmwareTwin:
                 elif mask & IN_CLOSE and opens > 0:
                     opens -= 1
                     if opens == 0:  # the master would report POLLHUP, at once, on every poll
+                        if banner_due is None:  # what was written before the close still arrives
+                            pending = self._take(pending + self._read())
                         poller.unregister(self._master)
                         self._set_connected(False)
                         banner_due = None
@@ -150,7 +186,7 @@ class FirmwareTwin:
             if banner_due is not None and time.monotonic() >= banner_due:
                 banner_due = None
                 if self.banner is not None:
-                    self._write(self.banner + b"\r\n")
+                    self._write(b"".join(line + b"\r\n" for line in (self.banner, *self.extra_boot_lines)))
 
     def _set_connected(self, connected: bool) -> None:
         with self._changed:
@@ -160,7 +196,9 @@ class FirmwareTwin:
 
     def _reboot(self) -> None:
         with self._changed:
-            for stepper in self._steppers:
+            t = self.now()
+            for k, stepper in enumerate(self._steppers):  # the motors stop where they are; the counters go to 0
+                self._offsets[k] += stepper.state(t)[0]
                 stepper.zero()
             self._connected, self.commands = True, 0
             self.boots += 1

@@ -79,6 +79,7 @@ class Stepper:
         self.max_speed, self.accel = max_speed, accel
         self.target = 0.0
         self._rest = 0.0  # where the last segment ends
+        self._rest_at = 0.0  # when it ends (the time of the last move_to when there is none), s
         self._segments: list[Segment] = []
 
     def state(self, t_s: float) -> tuple[float, float]:
@@ -94,7 +95,13 @@ class Stepper:
         self.target = float(target)
         self._segments = plan(position, speed, self.target, t_s, self.max_speed, self.accel)
         self._rest = self.target
+        last = self._segments[-1] if self._segments else None
+        self._rest_at = t_s if last is None else last.start_s + last.duration_s
+
+    def rest_at(self) -> float:
+        """When the motor comes to rest on its target, s (a time past if it is at rest already)."""
+        return self._rest_at
 
     def zero(self) -> None:
         """At rest at 0 with target 0 (the firmware's counters after a reboot)."""
-        self.target, self._rest, self._segments = 0.0, 0.0, []
+        self.target, self._rest, self._rest_at, self._segments = 0.0, 0.0, 0.0, []

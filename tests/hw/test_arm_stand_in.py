@@ -47,11 +47,31 @@ def test_the_streamed_tip_follows_the_steppers_to_the_twin_tip_of_the_target() -
         moving = tip_mm(reader)
         if time.monotonic() - sent_at < 0.3:  # the steppers are still on their way
             assert np.linalg.norm(moving - start) < 0.9 * np.linalg.norm(true_tip - start)
-        assert arm.board.wait_for(lambda board: np.array_equal(board.positions(), TARGET), 3.0)
+        assert arm.board.wait_until_at_rest(3.0)
+        np.testing.assert_array_equal(arm.board.physical_positions(), TARGET)
         reader.newest(0.0)  # a frame sent before the steppers arrived
         arrived = np.mean([tip_mm(reader) for _ in range(20)], axis=0)
         np.testing.assert_allclose(arrived, true_tip, atol=3 * noise)  # the mean of 20 noisy frames
         assert np.linalg.norm(true_tip - start) > 10  # a move the check sees
+
+
+def test_a_reboot_mid_move_leaves_the_tip_where_the_tendons_stopped() -> None:
+    with ArmStandIn(seed=3, boot_s=0.05, max_speed_steps_s=1000.0, accel_steps_s2=4000.0,
+                    natnet={"command_port": 0}) as arm, reader_of(arm.command_port) as reader:
+        with SerialArm(arm.port, max_speed_steps_s=1000.0, accel_steps_s2=4000.0, home_on_close=False) as serial_arm:
+            serial_arm.step(TARGET)
+            time.sleep(0.2)  # let the steppers get on their way (the move takes 0.75 s)
+        assert arm.board.wait_for(lambda board: not board.connected, 2)
+        with SerialArm(arm.port, home_on_close=False):  # the reboot stops the motors where they are
+            stopped = arm.board.physical_positions()
+            assert arm.board.positions().tolist() == [0, 0, 0]
+            assert np.abs(stopped).max() > 10, "stopped away from home"
+            reader.newest(0.0)  # a frame sent before the reboot
+            tip = np.mean([tip_mm(reader) for _ in range(20)], axis=0)
+        true_tip, _ = SimArm(ArmParams()).true_tip(stopped)
+        np.testing.assert_allclose(tip, true_tip, atol=3 * ArmParams().noise_std_mm)  # the mean of 20 noisy frames
+        home, _ = SimArm(ArmParams()).true_tip(np.zeros(3))
+        assert np.linalg.norm(true_tip - home) > 10 * ArmParams().noise_std_mm, "a pose the check tells from home"
 
 
 @pytest.mark.parametrize("signum", [signal.SIGTERM, signal.SIGINT])

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import time
 from collections.abc import Iterator
 
 import numpy as np
@@ -113,6 +114,38 @@ def test_a_move_from_rest_lasts_the_profiles_time(board: FirmwareTwin, clock: Fa
         assert board.positions()[1] > -1000 + 1e-6 and board.positions()[2] == 30
         clock.t += 1e-3
         assert board.positions().tolist() == [0, -1000, 30]
+
+
+def test_a_reopen_mid_move_zeroes_the_counters_not_the_arm(board: FirmwareTwin, clock: FakeClock) -> None:
+    with open_port(board) as port:
+        assert send(port, b"1000,-1000,0+") == b"1000,-1000,0\r\n"
+        clock.t = 0.1  # 100 steps out, at top speed
+    assert board.wait_for(lambda b: not b.connected, 1)
+    with open_port(board):
+        assert board.boots == 2
+        assert board.positions().tolist() == [0, 0, 0] and board.targets.tolist() == [0, 0, 0]
+        np.testing.assert_allclose(board.physical_positions(), [100.0, -100.0, 0.0])
+        clock.t = 5.0
+        np.testing.assert_allclose(board.physical_positions(), [100.0, -100.0, 0.0], err_msg="stopped there")
+
+
+def test_the_banner_may_be_followed_by_more_boot_lines(clock: FakeClock) -> None:
+    with FirmwareTwin(boot_s=0.05, extra_boot_lines=(b"shield 0x60 ok", b"shield 0x61 ok"), now=clock.now) as board, \
+            open_port(board) as port:
+        assert port.readline() == b"shield 0x60 ok\r\n" and port.readline() == b"shield 0x61 ok\r\n"
+        assert send(port, b"1,2,3+") == b"1,2,3\r\n"
+
+
+def test_waiting_until_at_rest_ends_with_the_motion() -> None:
+    with FirmwareTwin(boot_s=0.05, max_speed_steps_s=SPEED, accel_steps_s2=ACCEL) as board, \
+            open_port(board) as port:
+        assert board.wait_until_at_rest(0.0), "at rest before any command"
+        assert send(port, b"0,600,0+") == b"0,600,0\r\n"
+        assert not board.wait_until_at_rest(0.05)
+        start = time.monotonic()
+        assert board.wait_until_at_rest(2.0)
+        assert time.monotonic() - start < move_time(600, SPEED, ACCEL), "not the timeout"
+        assert board.positions().tolist() == [0, 600, 0]
 
 
 def test_closing_joins_the_thread_and_closes_its_fds() -> None:
