@@ -51,11 +51,17 @@ class PlantHost:
         publish: sends a state (called under the host's lock, so states leave in the order measured).
         report: told of a refused command.
         now: the time source, s.
+        max_abs_steps: a narrower range, steps (e.g. for a first session on the real arm): a command
+            beyond it is refused alike, never clipped; None = the actuator's.
+
+    Raises:
+        InputError: ``max_abs_steps`` outside 1 .. the actuator's range.
     """
 
     def __init__(self, arm: Plant, actuator: Actuator, clock: Clock, publish: Callable[[ArmState], None],
                  report: Callable[[InputError], None] = lambda _error: None,
-                 now: Callable[[], float] = time.monotonic) -> None:
+                 now: Callable[[], float] = time.monotonic, max_abs_steps: int | None = None) -> None:
+        self.max_abs_steps = check_range_limit(max_abs_steps, actuator)
         self.arm, self.actuator, self.clock = arm, actuator, clock
         self.publish, self.report, self.now = publish, report, now
         self.lock = threading.Lock()
@@ -83,10 +89,13 @@ class PlantHost:
 
     def apply(self, command: ArmCommand) -> bool:
         """Apply ``command`` and publish the measurement that answers it; False when it is ignored:
-        out of the actuator range (reported), of another episode, not after the last step applied,
+        out of the actuator range or ``max_abs_steps`` (reported), of another episode, not after the last step applied,
         or (lockstep) a repeat of the last one, which gets its answer again."""
         try:
             steps = check_steps(np.asarray(command.motor_steps), self.actuator, "motor_steps")
+            if self.max_abs_steps is not None and np.any(np.abs(steps) > self.max_abs_steps):
+                raise InputError("motor_steps", f"{steps.tolist()} outside the plant's range +-{self.max_abs_steps} "
+                                                "steps (max_abs_steps)")
         except InputError as exc:
             self.report(exc)
             return False
@@ -163,6 +172,21 @@ class PlantHost:
         return ArmState(episode=self.episode, step=step, motor_steps=vec3(self.applied),
                         sim_tip_mm=None if measured.tip_mm is None else vec3(measured.tip_mm), fresh=measured.fresh,
                         fk_branch=branch_name(measured.fk_branch), clock=self.clock)
+
+
+def check_range_limit(max_abs_steps: int | None, actuator: Actuator) -> int | None:
+    """``max_abs_steps`` (steps, or None for the actuator's range) once checked against ``actuator``.
+
+    Raises:
+        InputError: not an integer from 1 to ``actuator.max_abs_steps``.
+    """
+    if max_abs_steps is None:
+        return None
+    if isinstance(max_abs_steps, bool) or not isinstance(max_abs_steps, int) \
+            or not 1 <= max_abs_steps <= actuator.max_abs_steps:
+        raise InputError("max_abs_steps", f"must be an integer from 1 to the actuator range "
+                                          f"{actuator.max_abs_steps} steps, got {max_abs_steps!r}")
+    return max_abs_steps
 
 
 def _applied(measured: TipMeasurement, command: np.ndarray) -> np.ndarray:

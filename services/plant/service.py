@@ -18,7 +18,7 @@ import logging
 import threading
 from typing import Literal
 
-from pydantic import Field, model_validator
+from pydantic import Field, field_validator, model_validator
 from pydantic_settings import SettingsConfigDict
 
 from services.shell import POLL_S, SingleWorkerSettings, declare_ready, serve_in_thread
@@ -31,7 +31,7 @@ from shared.hw.arduino import ACCEL_STEPS_S2, MAX_SPEED_STEPS_S
 from shared.hw.serial_arm import SerialArm, SerialLinkError
 from shared.limits import MAX_WAIT_S, Seed, WaitSeconds
 from shared.messages import ArmCommand, ArmState, Clock, ResetRequest
-from shared.plant_host import PlantHost
+from shared.plant_host import PlantHost, check_range_limit
 from shared.topics import COMMAND, RESET, STATE
 
 log = logging.getLogger(__name__)
@@ -64,6 +64,15 @@ class PlantSettings(SingleWorkerSettings):
     stepper_accel_steps_s2: float = Field(ACCEL_STEPS_S2, gt=0, description="the firmware's stepper acceleration, "
                                           "steps/s^2: times the homing of a reset (arm = serial)")
 
+    max_abs_steps: int | None = Field(
+        None, description="refuse commands beyond +-this many steps (never clipped), e.g. for a first session on "
+                          "the real arm; 1 .. the actuator range (3200); none = the actuator range")
+
+    @field_validator("max_abs_steps")
+    @classmethod
+    def _within_the_actuator(cls, value: int | None) -> int | None:
+        return check_range_limit(value, ArmParams().actuator)  # an InputError is a ValueError: named by pydantic
+
     @model_validator(mode="after")
     def _real_arm_on_a_wall_clock(self) -> PlantSettings:
         if self.arm == "serial" and self.clock != "wallclock":
@@ -92,7 +101,8 @@ def _serve(settings: PlantSettings, arm: Plant, params: ArmParams, watchdog_s: f
     failed: list[SerialLinkError] = []
     with open_bus(settings, "plant") as bus:
         plant = PlantHost(arm, params.actuator, settings.clock, bus.publisher(STATE).put,
-                          lambda exc: bus.report(exc, bus.key(COMMAND), "invalid_command"))
+                          lambda exc: bus.report(exc, bus.key(COMMAND), "invalid_command"),
+                          max_abs_steps=settings.max_abs_steps)
         commands = bus.fifo(COMMAND) if settings.clock == "lockstep" else bus.latest(COMMAND)
 
         def reset(request: Request[ResetRequest, ArmState]) -> None:

@@ -18,7 +18,7 @@ from shared.hw.arduino import move_time
 from shared.hw.firmware_twin import FirmwareTwin
 from shared.hw.serial_arm import SerialLinkError
 from shared.messages import ArmCommand, ResetRequest
-from shared.topics import COMMAND, RESET, STATE
+from shared.topics import COMMAND, ERRORS, RESET, STATE
 from tests.integration.conftest import RunningService, settings_for
 
 SPEED, ACCEL = 2000.0, 20000.0  # fast steppers: a move of 600 steps takes 0.4 s
@@ -56,6 +56,7 @@ def test_a_reset_homes_the_arm_and_a_command_is_answered_with_the_echoed_steps(s
     state = states.recv_where(lambda s: s.step == 0, 5)
     assert (state.episode, state.motor_steps, state.sim_tip_mm, state.fk_branch) == (1, (600.0, -51.0, 0.0), None, None)
     assert board.targets.tolist() == [600, -51, 0]
+    assert board.wait_until_at_rest(5)
     start = time.monotonic()
     again = reset.call(ResetRequest(episode=2))  # answered once the arm should be home
     assert time.monotonic() - start >= move_time(600, SPEED, ACCEL)
@@ -92,6 +93,19 @@ def test_a_stopped_service_homes_the_arm_unless_told_not_to(serial_plant, board,
     assert plant.stop() == 0  # the stop flag is what SIGTERM sets
     assert board.wait_for(lambda b: not b.connected, 5)
     assert board.targets.tolist() == ([0, 0, 0] if home else [250, 0, -100])
+
+
+def test_a_narrower_range_refuses_commands_beyond_it_before_the_board(serial_plant, board, bus) -> None:
+    serial_plant(max_abs_steps=400, watchdog_s=0.0)
+    states, commands, errors = bus.fifo(STATE), bus.publisher(COMMAND), bus.fifo(ERRORS["plant"])
+    assert commands.wait_for_subscribers(5)
+    bus.client(RESET, 10).call(ResetRequest(episode=1))
+    commands.put(ArmCommand(episode=1, step=0, motor_steps=(401.0, 0.0, 0.0)))
+    report = errors.recv(5)
+    assert report.kind == "invalid_command" and "outside the plant's range +-400 steps" in report.message
+    commands.put(ArmCommand(episode=1, step=1, motor_steps=(-400.0, 0.0, 0.0)))
+    assert states.recv_where(lambda s: s.step >= 0, 5).motor_steps == (-400.0, 0.0, 0.0)
+    assert board.commands == 2 and board.targets.tolist() == [-400, 0, 0], "the reset's home, then step 1 alone"
 
 
 @pytest.mark.parametrize("fault", ["mute", "gone"])

@@ -4,8 +4,13 @@ from __future__ import annotations
 
 import time
 
+import pytest
+from pydantic import ValidationError
+
+from services.plant.service import PlantSettings
 from shared.arm.params import ArmParams
 from shared.arm.twin import SimArm
+from shared.errors import InputError
 from shared.messages import ArmCommand, ArmState, ResetRequest
 from shared.plant_host import PlantHost
 
@@ -123,3 +128,33 @@ def test_the_watchdog_homes_the_arm_once_when_commands_stop_mid_episode(caplog) 
     assert plant.watchdog_due(2.0) == 12.0
     plant.reset(ResetRequest(episode=3, seed=0))
     assert plant.watchdog_due(2.0) is None
+
+
+def test_a_narrower_range_refuses_commands_beyond_it_and_clips_none() -> None:
+    out, refused = Outbox(), []
+    params = ArmParams()
+    plant = PlantHost(SimArm(params, seed=0), params.actuator, "lockstep", out.put, refused.append, max_abs_steps=500)
+    plant.reset(ResetRequest(episode=1, seed=0))
+    assert plant.apply(command(1, 0, steps=-500.0)), "the bound itself is within"
+    assert not plant.apply(command(1, 1, steps=501.0))
+    assert not plant.apply(command(1, 1, steps=4000.0))  # beyond the actuator too: refused as before
+    assert [e.field for e in refused] == ["motor_steps", "motor_steps"]
+    assert "outside the plant's range +-500 steps (max_abs_steps)" in str(refused[0])
+    assert "outside the actuator range +-3200" in str(refused[1])
+    assert [s.motor_steps[0] for s in out.sent] == [0.0, -500.0], "nothing moved, nothing clipped"
+    assert plant.apply(command(1, 1, steps=200.0))
+
+
+@pytest.mark.parametrize("bad", [0, -5, 3201, 2.5, True])
+def test_a_narrower_range_outside_the_actuator_is_refused_naming_the_field(bad) -> None:
+    params = ArmParams()
+    with pytest.raises(InputError) as caught:
+        PlantHost(SimArm(params, seed=0), params.actuator, "lockstep", Outbox().put, max_abs_steps=bad)
+    assert caught.value.field == "max_abs_steps" and "1 to the actuator range 3200" in str(caught.value)
+
+
+def test_the_plant_setting_of_the_range_is_checked_on_construction() -> None:
+    assert PlantSettings().max_abs_steps is None
+    assert PlantSettings(max_abs_steps=3200).max_abs_steps == 3200
+    with pytest.raises(ValidationError, match="max_abs_steps: must be an integer from 1 to the actuator range"):
+        PlantSettings(max_abs_steps=3201)
