@@ -1,17 +1,23 @@
 """The real arm through its Arduino: a :class:`shared.arm.plant.Plant` over pyserial.
 
-Opening the port reboots the board; the arm is ready once its banner line arrives. Each command is
-written as an absolute target (:func:`shared.hw.arduino.encode_target`) and the call returns once
-the board has echoed it: the steppers are then on their way, and the echoed integers are the
-motor positions applied. The board reports no positions and the arm measures no tip (the mocap
-does), so a measurement carries only the applied steps. The homing of :meth:`SerialArm.reset`
-returns when the move should be done, from the AccelStepper profile's duration
-(:func:`shared.hw.arduino.move_time`).
+Opening the port reboots the board; the arm is ready once its banner line arrives and the board
+has gone quiet (whatever else it prints on boot is drained). The port is held exclusively
+(``TIOCEXCL``): a serial monitor opened meanwhile would reboot the board under the arm. Each
+command is written as an absolute target (:func:`shared.hw.arduino.encode_target`) and the call
+returns once the board has echoed it: the steppers are then on their way, and the echoed integers
+are the motor positions applied. The board reports no positions and the arm measures no tip (the
+mocap does), so a measurement carries only the applied steps. The bridge follows each motor with
+the firmware's own motion model (:class:`shared.hw.stepper_motion.Stepper`, re-planned on every
+echo), so the homing of :meth:`SerialArm.reset` and of :meth:`SerialArm.close` returns when the
+arm should be at rest at home.
 """
 
 from __future__ import annotations
 
+import contextlib
+import fcntl
 import logging
+import termios
 import time
 from collections.abc import Callable
 
@@ -25,14 +31,16 @@ from shared.hw.arduino import (
     MAX_SPEED_STEPS_S,
     EchoFormatError,
     encode_target,
-    move_time,
     parse_echo,
     round_target,
 )
+from shared.hw.stepper_motion import Stepper
 
 log = logging.getLogger(__name__)
 
 HOME = np.zeros(3)
+QUIET_S = 0.1  # after the banner the board is ready once it has printed nothing for this long, s (a
+# firmware may print more boot lines; at 1 Mbaud a line takes well under a millisecond)
 
 
 class SerialLinkError(EtdeepcError):
@@ -57,7 +65,7 @@ class SerialArm:
         echo_timeout_s: how long to wait for the echo of a command, s.
         max_speed_steps_s, accel_steps_s2: the firmware's stepper limits, steps/s and steps/s^2
             (they time the homing move).
-        home_on_close: :meth:`close` sends the arm home first.
+        home_on_close: :meth:`close` sends the arm home first, and waits until it should be there.
         now, sleep: time source and sleep, s.
 
     Raises:
@@ -72,14 +80,19 @@ class SerialArm:
         self.max_speed_steps_s, self.accel_steps_s2 = max_speed_steps_s, accel_steps_s2
         self.now, self.sleep = now, sleep
         self.target = HOME.copy()  # the last target echoed (the board's are 0 after its reboot)
-        self.settled_at = now()  # when the arm should be at rest on it, s
+        # the motors as the firmware moves them, from 0 at rest (its counters after the reboot)
+        self.steppers = [Stepper(max_speed_steps_s, accel_steps_s2) for _ in range(3)]
+        self.settled_at = now()  # when the arm should be at rest on the target, s
         self.broken = False  # a link error happened: no more commands
+        self.port_lost = False  # the port itself failed (unplugged): nothing more is written to it
         try:
             self._serial = serial.Serial(port, baud_rate, timeout=banner_timeout_s, exclusive=True)
         except (serial.SerialException, OSError, ValueError) as exc:
             raise SerialLinkError(port, f"cannot open ({exc})") from None
         try:
+            self._lock_port()
             self.banner = self._banner(banner_timeout_s, baud_rate)
+            self._drain(banner_timeout_s)
         except BaseException:
             self._serial.close()
             raise
@@ -123,32 +136,55 @@ class SerialArm:
             self.broken = True
             raise
         applied = np.array(echoed, dtype=float)
-        distance = float(np.max(np.abs(applied - self.target)))
-        # the arm may still be on its way to the previous target: time the new move from its end
-        self.settled_at = max(self.now(), self.settled_at) + move_time(
-            distance, self.max_speed_steps_s, self.accel_steps_s2)
+        t = self.now()  # the board re-plans from wherever its motors are when the command arrives
+        for stepper, value in zip(self.steppers, applied, strict=True):
+            stepper.move_to(value, t)
+        self.settled_at = max(stepper.rest_at() for stepper in self.steppers)
         self.target = applied
         return TipMeasurement(tip_mm=None, fresh=True, fk_branch=None, motor_steps=applied)
 
     def close(self, home: bool | None = None) -> None:
-        """Home the arm (``home``, default ``home_on_close``; not after a link error) and close the port.
-        Homing waits for the echo only: the board finishes the move on its own."""
+        """Home the arm (``home``, default ``home_on_close``), wait until it should be there, and close
+        the port (an open right after would reboot the board mid-move, and its pose would become the
+        board's zero).
+
+        After a link error (no echo, a wrong one) the home is sent once more, best effort: no echo
+        awaited, no wait for the move. Once the port itself has failed nothing is written.
+        """
         if not self._serial.is_open:
             return
         try:
-            if (self.home_on_close if home is None else home) and not self.broken:
-                try:
-                    self.step(HOME)
-                    log.info("%s: homing on close", self.port)
-                except SerialLinkError as exc:
-                    log.error("%s", exc)
+            if self.home_on_close if home is None else home:
+                self._home_before_closing()
         finally:
+            self._unlock_port()
             self._serial.close()
+
+    def _home_before_closing(self) -> None:
+        if self.port_lost:
+            log.error("%s: the port failed; the arm is left where it is", self.port)
+        elif self.broken:
+            try:
+                self._serial.write(encode_target(HOME))
+                log.warning("%s: after the link error, sent the arm home without awaiting the echo", self.port)
+            except (serial.SerialException, OSError) as exc:
+                log.error("%s: could not send the arm home after the link error (%s)", self.port, exc)
+        else:
+            try:
+                self.step(HOME)
+            except SerialLinkError as exc:
+                log.error("%s", exc)
+                return
+            wait = self.settled_at - self.now()  # the homing move's own time, at most
+            log.info("%s: homing on close, %.2f s", self.port, max(wait, 0.0))
+            if wait > 0:
+                self.sleep(wait)
 
     def _send(self, command: bytes, sent: tuple[int, int, int]) -> tuple[int, int, int]:
         try:
             self._serial.write(command)
         except (serial.SerialException, OSError) as exc:
+            self.port_lost = True
             raise SerialLinkError(self.port, f"link lost writing {command!r} ({exc})") from None
         deadline = self.now() + self.echo_timeout_s
         while True:
@@ -176,10 +212,46 @@ class SerialArm:
             if line.strip():
                 return line.strip().decode("ascii", "replace")
 
+    def _drain(self, timeout_s: float) -> None:
+        """Read what the board prints after its banner until it is quiet for ``QUIET_S``.
+
+        Raises:
+            SerialLinkError: it is still printing ``timeout_s`` after the banner.
+        """
+        deadline = self.now() + timeout_s
+        while True:
+            self._serial.timeout = QUIET_S
+            try:
+                data = self._serial.readline()
+            except (serial.SerialException, OSError) as exc:
+                raise SerialLinkError(self.port, f"link lost after the banner ({exc})") from None
+            if not data:
+                return
+            log.debug("%s: after the banner, drained %r", self.port, data)
+            if self.now() > deadline:
+                raise SerialLinkError(self.port, f"the board still prints {timeout_s:g} s after its banner "
+                                                 f"(last {data!r}); not the firmware?")
+
+    def _lock_port(self) -> None:
+        """Make the port exclusive to this process: other opens (but root's) fail with EBUSY.
+
+        pyserial's ``exclusive`` takes an advisory flock only, which a serial monitor ignores.
+        """
+        try:
+            fcntl.ioctl(self._serial.fileno(), termios.TIOCEXCL)
+        except OSError as exc:
+            raise SerialLinkError(self.port, f"cannot make the port exclusive ({exc})") from None
+
+    def _unlock_port(self) -> None:
+        # the flag may outlive this fd (a pty whose master stays open keeps its tty): clear it
+        with contextlib.suppress(OSError, ValueError, serial.SerialException):
+            fcntl.ioctl(self._serial.fileno(), termios.TIOCNXCL)
+
     def _line(self, deadline: float) -> bytes:
         """One line (ending in LF), or what came before ``deadline`` (without one)."""
         self._serial.timeout = max(0.0, deadline - self.now())
         try:
             return self._serial.readline()
         except (serial.SerialException, OSError) as exc:
+            self.port_lost = True
             raise SerialLinkError(self.port, f"link lost ({exc})") from None
