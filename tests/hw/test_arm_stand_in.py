@@ -37,16 +37,19 @@ def test_the_streamed_tip_follows_the_steppers_to_the_twin_tip_of_the_target() -
     true_tip, _ = SimArm(ArmParams()).true_tip(TARGET)
     start = np.array([0.0, 0.0, -ArmParams().module.length_mm])
     noise = ArmParams().noise_std_mm
-    # 1000 steps/s and 4000 steps/s^2: the 600-step move takes 0.75 s
-    with ArmStandIn(seed=3, boot_s=0.05, max_speed_steps_s=1000.0, accel_steps_s2=4000.0,
+    # 400 steps/s and 2000 steps/s^2: the 600-step move takes 1.7 s
+    with ArmStandIn(seed=3, boot_s=0.05, max_speed_steps_s=400.0, accel_steps_s2=2000.0,
                     natnet={"command_port": 0}) as arm, reader_of(arm.command_port) as reader, \
-            SerialArm(arm.port, max_speed_steps_s=1000.0, accel_steps_s2=4000.0) as serial_arm:
+            SerialArm(arm.port, max_speed_steps_s=400.0, accel_steps_s2=2000.0) as serial_arm:
         np.testing.assert_allclose(tip_mm(reader), start, atol=6 * noise + 1e-3)
         serial_arm.step(TARGET)
-        sent_at = time.monotonic()
+        deadline = time.monotonic() + 5.0
+        while arm.board.physical_positions()[0] < 0.25 * TARGET[0] and time.monotonic() < deadline:
+            time.sleep(0.01)  # until the steppers are a quarter of the way (0.55 s)
+        reader.newest(0.0)  # frames sent before
         moving = tip_mm(reader)
-        if time.monotonic() - sent_at < 0.3:  # the steppers are still on their way
-            assert np.linalg.norm(moving - start) < 0.9 * np.linalg.norm(true_tip - start)
+        assert arm.board.physical_positions()[0] < 0.75 * TARGET[0]  # the frame came while on the way
+        assert 0.1 < np.linalg.norm(moving - start) / np.linalg.norm(true_tip - start) < 0.9
         assert arm.board.wait_until_at_rest(3.0)
         np.testing.assert_array_equal(arm.board.physical_positions(), TARGET)
         reader.newest(0.0)  # a frame sent before the steppers arrived
