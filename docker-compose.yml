@@ -133,6 +133,7 @@ services:
     devices:
       - /dev/ttyACM0:/dev/ttyACM0
     group_add: [dialout]  # the serial device's group on the host
+    stop_grace_period: 45s  # it homes the arm as it stops: up to 34 s at the firmware's 100 steps/s
     command: [services.plant, --zenoh-config, /etc/etdeepc/zenoh/client.json5, --arm, serial,
               --serial-port, /dev/ttyACM0, --clock, wallclock, --rate-hz, "4"]
     healthcheck:

@@ -56,6 +56,7 @@ def test_compose_file_validates(profile, monkeypatch):
     if profile == "hw":  # a restarted plant reboots the board, which takes the arm's pose as its zero
         assert services["plant-hw"]["restart"] == "no" and services["mocap-hw"]["restart"] == "unless-stopped"
         assert services["plant-hw"]["group_add"] == ["dialout"]  # may open the serial device
+        assert services["plant-hw"]["stop_grace_period"] == "45s"  # homing the arm as it stops takes up to 34 s
         assert services["mocap-hw"]["network_mode"] == "host"  # NatNet multicast
     for spec in ours.values():  # a ./runs that Docker would create belongs to root: compose refuses instead
         assert [(v["source"], v["target"], v["bind"].get("create_host_path", False)) for v in spec["volumes"]] == \
