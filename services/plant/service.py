@@ -60,10 +60,9 @@ class PlantSettings(SingleWorkerSettings):
                               description="home the arm once when no command has come for this long after one was "
                                           "applied (the agent stopped mid-episode), s; 0 = off (arm = serial)")
     stepper_speed_steps_s: float = Field(MAX_SPEED_STEPS_S, gt=0, description="the firmware's stepper top speed, "
-                                         "steps/s: times the homing of a reset (arm = serial)")
+                                         "steps/s: times the homing waits of a reset and of a stop (arm = serial)")
     stepper_accel_steps_s2: float = Field(ACCEL_STEPS_S2, gt=0, description="the firmware's stepper acceleration, "
-                                          "steps/s^2: times the homing of a reset (arm = serial)")
-
+                                          "steps/s^2: times the homing waits (arm = serial)")
     max_abs_steps: int | None = Field(
         None, description="refuse commands beyond +-this many steps (never clipped), e.g. for a first session on "
                           "the real arm; 1 .. the actuator range (3200); none = the actuator range")
