@@ -90,7 +90,8 @@ def test_solver_in_another_namespace_serves_the_loop_through_the_router(namespac
             local = BusConfig(connect=[local_endpoint])
             services(run_plant, settings_for(PlantSettings, local), "plant")
             services(run_mocap, settings_for(MocapSettings, local), "mocap")
-            services(run_agent, settings_for(AgentSettings, local), "agent")
+            # a generous deadline: a solve late on a loaded machine would cost the match below, not show the link
+            services(run_agent, settings_for(AgentSettings, local, solve_deadline_s=5.0), "agent")
             router.wait_alive(["solver", "plant", "mocap", "agent"], 60)
             reply = router.client(SOLVE, 5).call(solve_request(np.zeros((20, 3)), np.tile([0.0, 0.0, -93.0], (20, 1)),
                                                                preview(circle(params), 0, 25), 1))
