@@ -100,7 +100,7 @@ def parse_version(text: str, field: str = "natnet_version") -> tuple[int, int]:
     return major, minor
 
 
-class _Cursor:
+class Cursor:
     """Reads little-endian fields from ``data[pos:end]``, raising NatNetError past ``end``."""
 
     def __init__(self, data: bytes | memoryview, pos: int, end: int) -> None:
@@ -140,10 +140,10 @@ class _Cursor:
 
 def message_id(packet: bytes) -> int:
     """The message id of a packet (raises NatNetError when it is shorter than its header)."""
-    return _payload(packet)[0]
+    return read_payload(packet)[0]
 
 
-def _payload(packet: bytes, expect: int | None = None) -> tuple[int, _Cursor]:
+def read_payload(packet: bytes, expect: int | None = None) -> tuple[int, Cursor]:
     """(message id, cursor over the payload its header declares)."""
     if len(packet) < _HEADER.size:
         raise NatNetError(f"a packet of {len(packet)} bytes is shorter than the 4-byte header", 0)
@@ -152,10 +152,10 @@ def _payload(packet: bytes, expect: int | None = None) -> tuple[int, _Cursor]:
         raise NatNetError(f"message id {ident} where {expect} was expected", 0)
     if len(packet) - _HEADER.size < size:
         raise NatNetError(f"header declares {size} payload bytes, the packet carries {len(packet) - _HEADER.size}", 2)
-    return ident, _Cursor(packet, _HEADER.size, _HEADER.size + size)
+    return ident, Cursor(packet, _HEADER.size, _HEADER.size + size)
 
 
-def _section(cur: _Cursor, sized: bool, what: str, item_bytes: int) -> tuple[int, _Cursor]:
+def _section(cur: Cursor, sized: bool, what: str, item_bytes: int) -> tuple[int, Cursor]:
     """A section's item count and a cursor bounded by its byte count (4.1 on) or by the packet."""
     n = cur.count(what, item_bytes)
     if not sized:
@@ -166,10 +166,10 @@ def _section(cur: _Cursor, sized: bool, what: str, item_bytes: int) -> tuple[int
         raise NatNetError(f"{what} byte count {size} does not fit the {cur.left()} bytes left", at)
     if n * item_bytes > size:
         raise NatNetError(f"{n} {what} cannot fit in the {size} bytes the section declares", at)
-    return n, _Cursor(cur.data, cur.pos, cur.pos + size)
+    return n, Cursor(cur.data, cur.pos, cur.pos + size)
 
 
-def _close(cur: _Cursor, inner: _Cursor, what: str) -> None:
+def _close(cur: Cursor, inner: Cursor, what: str) -> None:
     """End a section: a sized one must have been read exactly."""
     if inner is cur:
         return
@@ -178,12 +178,12 @@ def _close(cur: _Cursor, inner: _Cursor, what: str) -> None:
     cur.pos = inner.end
 
 
-def _rigid_body(cur: _Cursor, what: str) -> RigidBody:
+def _rigid_body(cur: Cursor, what: str) -> RigidBody:
     ident, x, y, z, qx, qy, qz, qw, error, params = cur.unpack(_RIGID_BODY, what)
     return RigidBody(ident, np.array([x, y, z]), np.array([qx, qy, qz, qw]), bool(params & 0x01), float(error))
 
 
-def _channels(cur: _Cursor, what: str) -> None:
+def _channels(cur: Cursor, what: str) -> None:
     """Skip one force plate or device: id, channel count, per channel a frame count and its floats."""
     cur.skip(4, f"{what} id")
     for _ in range(cur.count(f"{what} channel", 4)):
@@ -202,7 +202,7 @@ def parse_frame(packet: bytes, version: tuple[int, int]) -> Frame:
     if version not in SUPPORTED_VERSIONS:
         raise InputError("version", f"NatNet {version} is not supported; one of {SUPPORTED}")
     sized = version >= (4, 1)
-    _, cur = _payload(packet, NAT_FRAMEOFDATA)
+    _, cur = read_payload(packet, NAT_FRAMEOFDATA)
     at = cur.pos
     (number,) = cur.unpack(_I32, "frame number")
     if number < 0:
@@ -235,7 +235,7 @@ def parse_frame(packet: bytes, version: tuple[int, int]) -> Frame:
     return Frame(number, bodies, timestamp)  # the end-of-data tag after the params is not needed
 
 
-def _skip_after_bodies(cur: _Cursor, sized: bool) -> None:
+def _skip_after_bodies(cur: Cursor, sized: bool) -> None:
     """Skip, validating, the sections between the rigid bodies and the suffix."""
     n, skeletons = _section(cur, sized, "skeletons", 8)
     for _ in range(n):

@@ -21,7 +21,7 @@ from shared.hw.natnet import (
     NAT_RESPONSE,
     NAT_SERVERINFO,
     NatNetError,
-    _payload,
+    read_payload,
 )
 
 BITSTREAM_QUERY = "Bitstream"
@@ -58,7 +58,7 @@ def parse_server_info(packet: bytes) -> ServerInfo:
     Raises:
         NatNetError: not a server info, or shorter than its fixed part.
     """
-    _, cur = _payload(packet, NAT_SERVERINFO)
+    _, cur = read_payload(packet, NAT_SERVERINFO)
     name, *versions = cur.unpack(_SENDER, "server info (name and versions)")
     info = ServerInfo(name.split(b"\0", 1)[0].decode("utf-8", "replace"), tuple(versions[:4]), tuple(versions[4:]))
     if cur.left() < _CONNECTION_INFO.size:
@@ -93,7 +93,7 @@ def bitstream_request() -> bytes:
 
 def request_text(packet: bytes) -> str:
     """The zero-terminated string a NAT_REQUEST or NAT_RESPONSE carries (raises NatNetError if it has none)."""
-    _, cur = _payload(packet)
+    _, cur = read_payload(packet)
     text = bytes(cur.data[cur.pos:cur.end])
     if b"\0" not in text:
         raise NatNetError("request or response string: no terminating zero before the end", cur.pos)
@@ -107,7 +107,7 @@ def parse_bitstream_reply(packet: bytes) -> tuple[int, int] | None:
     Raises:
         NatNetError: not a NAT_RESPONSE, or a ``Bitstream`` reply whose version does not read.
     """
-    _, cur = _payload(packet, NAT_RESPONSE)
+    _, cur = read_payload(packet, NAT_RESPONSE)
     if cur.left() == 4:  # a command's integer result, not a string
         return None
     text = request_text(packet)
