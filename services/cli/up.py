@@ -54,14 +54,15 @@ STOP_ORDER = ["agent", "trainer", "solver", "mocap", "plant", "hwtwin", "recorde
 ARMS = ("twin", "serial-twin")
 
 
-def stand_in_limits() -> tuple[float, float]:
-    """The serial twin's stepper speed (steps/s) and acceleration (steps/s^2): the firmware's, in revolutions,
-    counted in the twin actuator's steps (its limits count 200 steps a revolution; the twin's 3200)."""
+def stand_in_limits(args: argparse.Namespace) -> tuple[float, float]:
+    """The serial twin's stepper speed (steps/s) and acceleration (steps/s^2): as given, else the firmware's
+    in revolutions, counted in the twin actuator's steps (its limits count 200 steps a revolution; the twin's 3200)."""
     from shared.arm.params import Actuator
     from shared.hw.arduino import ACCEL_STEPS_S2, FIRMWARE_STEPS_PER_REV, MAX_SPEED_STEPS_S
 
     per_step = Actuator().steps_per_rev / FIRMWARE_STEPS_PER_REV
-    return MAX_SPEED_STEPS_S * per_step, ACCEL_STEPS_S2 * per_step
+    return (args.stepper_speed_steps_s or MAX_SPEED_STEPS_S * per_step,
+            args.stepper_accel_steps_s2 or ACCEL_STEPS_S2 * per_step)
 
 
 def service_args(args: argparse.Namespace, endpoint: str, run_dir: Path,
@@ -81,7 +82,7 @@ def service_args(args: argparse.Namespace, endpoint: str, run_dir: Path,
         "agent": [*bus, *clock, "--policy", args.policy, *deadline],
     }
     if stand_in is not None:
-        speed, accel = stand_in_limits()
+        speed, accel = stand_in_limits(args)
         children["plant"] += ["--arm", "serial", "--serial-port", stand_in["serial_port"],
                               "--stepper-speed-steps-s", str(speed), "--stepper-accel-steps-s2", str(accel)]
         children["mocap"] = [*bus, "--source", "natnet", "--natnet-transport", "unicast", "--natnet-server",
@@ -122,6 +123,9 @@ def check_args(args: argparse.Namespace) -> None:
     from shared.policy_spec import parse_policy
     from shared.reference_files import check_spec
 
+    if args.arm != "serial-twin" and (args.stepper_speed_steps_s or args.stepper_accel_steps_s2):
+        field = "stepper_speed_steps_s" if args.stepper_speed_steps_s else "stepper_accel_steps_s2"
+        raise InputError(field, "the stepper limits are the serial twin's: give --arm serial-twin")
     if args.clock is None:
         args.clock = "wallclock" if args.arm == "serial-twin" else "lockstep"
     elif args.arm == "serial-twin" and args.clock != "wallclock":
@@ -188,7 +192,7 @@ def run_up(args: argparse.Namespace) -> dict:
 def _start_stand_in(args: argparse.Namespace, group: ProcessGroup, run_dir: Path) -> dict:
     """Start the arm's stand-in (``services.hwtwin``); its serial device and NatNet command port once served."""
     ready = run_dir / "hwtwin.json"
-    speed, accel = stand_in_limits()
+    speed, accel = stand_in_limits(args)
     group.start("hwtwin", "services.hwtwin", ["--natnet-command-port", "0", "--ready-file", str(ready),
                                               "--stepper-speed-steps-s", str(speed),
                                               "--stepper-accel-steps-s2", str(accel), "--seed", str(args.seed)])
@@ -259,6 +263,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--arm", choices=ARMS, default="twin",
                    help="twin: the digital twin plant and mocap (the default); serial-twin: the hardware path (the "
                    "plant's serial bridge, the mocap's NatNet reader) against the arm's stand-in (services.hwtwin)")
+    p.add_argument("--stepper-speed-steps-s", type=positive_float, default=None,
+                   help="serial-twin: the steppers' top speed, steps/s (default 1600: the firmware's 100 steps/s at "
+                   "200 steps a revolution, in the twin's 3200)")
+    p.add_argument("--stepper-accel-steps-s2", type=positive_float, default=None,
+                   help="serial-twin: the steppers' acceleration, steps/s^2 (default 8000, likewise)")
     p.add_argument("--clock", choices=get_args(Clock), default=None,
                    help="lockstep (deterministic, as fast as possible; the default with the twin) or wall clock at "
                    "--rate-hz (the default, and the only clock, with serial-twin)")

@@ -114,11 +114,14 @@ def test_up_names_an_unreadable_data_set_before_starting_any_service(tmp_path):
     assert not run_dir.exists()  # bad input leaves no run directory behind
 
 
-def test_up_refuses_the_serial_twin_in_lockstep_before_starting_any_service(tmp_path):
+@pytest.mark.parametrize(("options", "message"), [
+    (["--arm", "serial-twin", "--clock", "lockstep"], "clock: the serial twin runs on a wall clock"),
+    (["--stepper-accel-steps-s2", "100"], "stepper_accel_steps_s2: the stepper limits are the serial twin's")])
+def test_up_refuses_what_the_serial_twin_does_not_fit_before_starting_any_service(tmp_path, options, message):
     run_dir = tmp_path / "run"
-    done = subprocess.run([*ETDEEPC, "up", "--arm", "serial-twin", "--clock", "lockstep", "--out-dir", str(run_dir)],
+    done = subprocess.run([*ETDEEPC, "up", *options, "--out-dir", str(run_dir)],
                           cwd=ROOT, capture_output=True, text=True, timeout=120)
-    assert done.returncode == 2 and "clock: the serial twin runs on a wall clock" in done.stderr
+    assert done.returncode == 2 and message in done.stderr
     assert not run_dir.exists()
 
 
