@@ -208,7 +208,9 @@ class NatNetReader:
             elif ident == natnet.NAT_SERVERINFO:
                 self.server_info = requests.parse_server_info(packet)
             elif ident == natnet.NAT_RESPONSE and (bitstream := requests.parse_bitstream_reply(packet)):
-                if self.version is not None:  # given, or a reply that came after the wait for it
+                if self.given is None and self.version is not None and bitstream != self.version:
+                    self._switch(bitstream)  # a reply that came after the wait for it: the server knows best
+                elif self.version is not None:  # given: checked, never overridden
                     self._check_streamed(bitstream, "its bitstream reply")
                 self.bitstream, self._asking_until = bitstream, None  # after the check: once seen, it is done
             elif ident == natnet.NAT_UNRECOGNIZED_REQUEST and self._asking_until is not None:
@@ -219,6 +221,18 @@ class NatNetReader:
             self.malformed += 1
             if self.malformed % WARN_EVERY == 1:
                 log.warning("malformed NatNet packet (%d so far, the others are not logged): %s", self.malformed, exc)
+
+    def _switch(self, bitstream: tuple[int, int]) -> None:
+        """Read the frames in ``bitstream`` from now on (auto mode, a late bitstream reply); an unsupported one
+        is warned of and the version kept."""
+        if bitstream not in natnet.SUPPORTED_VERSIONS:
+            log.warning("the server's late bitstream reply says NatNet %d.%d, which is not supported (%s): frames "
+                        "are still read as %d.%d", *bitstream, natnet.SUPPORTED, *self.version)
+            return
+        log.info("the server's bitstream reply came late: reading its frames as NatNet %d.%d, not %d.%d",
+                 *bitstream, *self.version)
+        with self._cond:
+            self.version = bitstream
 
     def _bitstream_unknown(self) -> None:
         """The bitstream query went unanswered or unrecognized: a given version is checked against the server info."""

@@ -94,6 +94,7 @@ class NatNetTwin:
             most ``version``; None: ``version``.
         bitstream_reply: "answer" the query, or behave like a server that does not know it:
             "unrecognized" (NAT_UNRECOGNIZED_REQUEST) or "silent" (no reply).
+        bitstream_delay_s: how long it takes to answer the query (a busy server), s.
         rate_hz: frame rate, Hz.
         rigid_body_id: streaming id of the tip's body.
         transport: "multicast" to ``group``:``data_port`` out of ``interface``, or "unicast" to
@@ -107,7 +108,7 @@ class NatNetTwin:
                  rigid_body_id: int = 1, transport: Literal["multicast", "unicast"] = "unicast",
                  address: str = "127.0.0.1", command_port: int = 0, group: str = natnet.MULTICAST_GROUP,
                  data_port: int = natnet.DATA_PORT, interface: str = "127.0.0.1", noise_mm: float = 0.0,
-                 seed: int = 0, client_timeout_s: float = 10.0) -> None:
+                 seed: int = 0, client_timeout_s: float = 10.0, bitstream_delay_s: float = 0.0) -> None:
         if not rate_hz > 0:
             raise InputError("rate_hz", f"{rate_hz} is not a positive rate")
         if noise_mm < 0:
@@ -118,7 +119,8 @@ class NatNetTwin:
         self.bitstream = self.version if bitstream is None else natnet.parse_version(bitstream, "bitstream")
         if self.bitstream > self.version:
             raise InputError("bitstream", f"NatNet {bitstream} is above the native version {version}")
-        self.bitstream_reply = bitstream_reply
+        self.bitstream_reply, self.bitstream_delay_s = bitstream_reply, bitstream_delay_s
+        self._replies: list[tuple[float, bytes, tuple[str, int]]] = []  # (due, packet, to): delayed answers
         self.period_s, self.rigid_body_id, self.transport = 1.0 / rate_hz, rigid_body_id, transport
         self.address, self.group, self.data_port, self.interface = address, group, data_port, interface
         self.noise_mm, self.client_timeout_s = noise_mm, client_timeout_s
@@ -204,6 +206,9 @@ class NatNetTwin:
             if ready:
                 self._answer(*self._command.recvfrom(65536))
             now = time.monotonic()
+            while self._replies and self._replies[0][0] <= now:
+                _, reply, to = self._replies.pop(0)
+                self._command.sendto(reply, to)
             if now >= next_at:
                 self._send_frame(now)
                 next_at = max(next_at + self.period_s, now - self.period_s)  # late: catch up at most one frame
@@ -219,9 +224,11 @@ class NatNetTwin:
                                                     self.group), sender)
         elif ident == natnet.NAT_REQUEST and self._is_bitstream_query(packet):
             if self.bitstream_reply == "answer":
-                self._command.sendto(encode_bitstream_reply(self.bitstream), sender)
+                self._replies.append((time.monotonic() + self.bitstream_delay_s, encode_bitstream_reply(self.bitstream),
+                                      sender))
             elif self.bitstream_reply == "unrecognized":
                 self._command.sendto(struct.pack("<HH", natnet.NAT_UNRECOGNIZED_REQUEST, 0), sender)
+            return  # a query: only NAT_CONNECT and keep-alives make a client
         elif ident != natnet.NAT_KEEPALIVE:
             self._command.sendto(struct.pack("<HH", natnet.NAT_UNRECOGNIZED_REQUEST, 0), sender)
             return

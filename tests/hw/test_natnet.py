@@ -211,6 +211,7 @@ def test_bitstream_replies():
     assert parse_bitstream_reply(response(b"Bitstream,4.1\0")) == (4, 1)
     assert parse_bitstream_reply(response(b"Bitstream,3.1.0.0\0")) == (3, 1)
     assert parse_bitstream_reply(response(struct.pack("<i", 0))) is None  # a command's result code
+    assert parse_bitstream_reply(response(struct.pack("<i", 0x01010101))) is None  # one with no zero byte
     assert parse_bitstream_reply(response(b"FrameRate,120\0")) is None  # another command's answer
     for bad, why in ((b"Bitstream,four\0", "names no version"), (b"Bitstream,4\0", "names no version"),
                      (b"Bitstream,4.1", "no terminating zero")):

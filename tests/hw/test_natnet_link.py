@@ -18,6 +18,7 @@ from shared.hw import natnet
 from shared.hw import natnet_requests as requests
 from shared.hw.natnet_pose import TipTracker
 from shared.hw.natnet_reader import NatNetLinkError, NatNetReader
+from shared.hw.natnet_requests import bitstream_request
 from shared.hw.natnet_twin import NatNetTwin, encode_frame
 
 TIP_MM = (12.0, -7.5, -90.0)
@@ -189,12 +190,41 @@ def wait_for(condition, timeout_s: float = 3.0) -> bool:
 def test_auto_reads_the_bitstream_version_not_the_native_one(caplog):
     """Motive on NatNet 4.1 set to stream 3.1: its 3.1 frames read as 4.1 would not parse."""
     caplog.set_level(logging.INFO, logger="shared.hw.natnet_reader")
-    with NatNetTwin(lambda: TIP_MM, version="4.1", bitstream="3.1") as twin, unicast_reader(twin) as reader:
+    started = time.monotonic()
+    with NatNetTwin(lambda: TIP_MM, version="4.1", bitstream="3.1") as twin, \
+            unicast_reader(twin, bitstream_timeout_s=5.0) as reader:
+        assert time.monotonic() - started < 2.0  # the reply ends the wait, well before its 5 s
         assert reader.server_info.version == (4, 1) and reader.bitstream == reader.version == (3, 1)
         second = frame_after(reader, frame_after(reader, 0).number)
         np.testing.assert_allclose(second.rigid_bodies[1].position_m * 1000, TIP_MM, atol=1e-4)
         assert reader.malformed == 0
     assert "(native NatNet 4.1) streams NatNet 3.1" in caplog.text
+
+
+def test_a_late_bitstream_reply_switches_an_auto_reader_to_it(caplog):
+    """A busy Motive answers after the wait: the frames it streams are read in the version it names."""
+    caplog.set_level(logging.INFO, logger="shared.hw.natnet_reader")
+    with NatNetTwin(lambda: TIP_MM, version="4.1", bitstream="3.1", bitstream_delay_s=0.6) as twin, \
+            unicast_reader(twin, bitstream_timeout_s=0.2) as reader:
+        assert reader.version == (4, 1)  # the server info's, for now
+        deadline = time.monotonic() + 5.0
+        while reader.version != (3, 1) and time.monotonic() < deadline:
+            time.sleep(0.02)
+        assert reader.version == (3, 1)
+        malformed = reader.malformed
+        frame = frame_after(reader, frame_after(reader, 0).number)
+        np.testing.assert_allclose(frame.rigid_bodies[1].position_m * 1000, TIP_MM, atol=1e-4)
+        assert reader.malformed == malformed  # none since the switch
+    assert "reply came late: reading its frames as NatNet 3.1, not 4.1" in caplog.text
+
+
+def test_a_bitstream_query_alone_makes_no_client():
+    with NatNetTwin(lambda: TIP_MM, version="4.1") as twin, \
+            socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
+        sock.settimeout(2.0)
+        sock.sendto(bitstream_request(), (LOOPBACK, twin.command_port))
+        assert sock.recv(65536)[:2] == struct.pack("<H", natnet.NAT_RESPONSE)
+        assert twin.clients() == []
 
 
 @pytest.mark.parametrize("reply", ["unrecognized", "silent"])
