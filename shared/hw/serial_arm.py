@@ -94,6 +94,7 @@ class SerialArm:
             self.banner = self._banner(banner_timeout_s, baud_rate)
             self._drain(banner_timeout_s)
         except BaseException:
+            self._unlock_port()
             self._serial.close()
             raise
         log.info("%s: board ready (%s)", port, self.banner)
@@ -166,7 +167,9 @@ class SerialArm:
         elif self.broken:
             try:
                 self._serial.write(encode_target(HOME))
-                log.warning("%s: after the link error, sent the arm home without awaiting the echo", self.port)
+                log.warning("%s: after the link error, sent the arm home without awaiting the echo; if the board "
+                            "rebooted, its zero is where the arm stopped: see the arm is straight before restarting",
+                            self.port)
             except (serial.SerialException, OSError) as exc:
                 log.error("%s: could not send the arm home after the link error (%s)", self.port, exc)
         else:

@@ -165,6 +165,7 @@ def test_no_banner_is_an_error_naming_the_port(board: FirmwareTwin) -> None:
     assert caught.value.port == board.port and board.port in str(caught.value)
     assert 0.3 <= time.monotonic() - start < 2.0
     assert board.wait_for(lambda b: not b.connected, 2), "the port is closed again"
+    assert exclusive_flag(board.port) == 0  # and free for the next try
 
 
 @pytest.mark.parametrize(("knob", "message"), [
@@ -265,3 +266,30 @@ def test_behind_the_plant_host_states_carry_the_echoed_steps_and_no_tip(board: F
         assert [(s.step, s.motor_steps, s.sim_tip_mm, s.fk_branch) for s in sent] == [
             (-1, (0.0, 0.0, 0.0), None, None), (0, (11.0, -3.0, 0.0), None, None), (0, (11.0, -3.0, 0.0), None, None)]
         assert board.commands == 3 and board.targets.tolist() == [11, -3, 0]
+
+
+def test_a_device_that_never_stops_printing_after_its_banner_is_refused() -> None:
+    """Not the firmware (a logger, a GPS on the wrong port): the drain after the banner gives up."""
+    import threading
+    import tty
+
+    master, slave = os.openpty()
+    tty.setraw(slave)
+    stop = threading.Event()
+
+    def chatter() -> None:
+        while not stop.wait(0.02):
+            os.write(master, BANNER + b"\r\n")
+
+    talker = threading.Thread(target=chatter)
+    talker.start()
+    try:
+        start = time.monotonic()
+        with pytest.raises(SerialLinkError, match=r"still prints 0.5 s after its banner"):
+            SerialArm(os.ttyname(slave), banner_timeout_s=0.5)
+        assert time.monotonic() - start < 3.0
+    finally:
+        stop.set()
+        talker.join()
+        os.close(slave)
+        os.close(master)
