@@ -39,6 +39,8 @@ from shared.hw.stepper_motion import Stepper
 log = logging.getLogger(__name__)
 
 HOME = np.zeros(3)
+CLOSE_WAIT_MAX_S = 60.0  # a stop waits at most this long for the homing move (a full-range one takes 32 s at the
+# firmware's 100 steps/s); the board finishes it on its own, so only a mistyped speed setting would reach it
 QUIET_S = 0.1  # after the banner the board is ready once it has printed nothing for this long, s (a
 # firmware may print more boot lines; at 1 Mbaud a line takes well under a millisecond)
 
@@ -180,6 +182,10 @@ class SerialArm:
                 return
             wait = self.settled_at - self.now()  # the homing move's own time, at most
             log.info("%s: homing on close, %.2f s", self.port, max(wait, 0.0))
+            if wait > CLOSE_WAIT_MAX_S:
+                log.warning("%s: the homing move should take %.0f s: waiting %g s only (the board finishes it on "
+                            "its own; are the stepper speed settings right?)", self.port, wait, CLOSE_WAIT_MAX_S)
+                wait = CLOSE_WAIT_MAX_S
             if wait > 0:
                 self.sleep(wait)
 

@@ -140,6 +140,20 @@ def test_closing_waits_until_the_arm_should_be_home(caplog) -> None:
         assert board.positions()[0] > 0.1, "the move takes all of that wait"
 
 
+def test_closing_waits_at_most_a_minute_for_a_move_that_slow_settings_would_stretch(caplog) -> None:
+    from shared.hw.serial_arm import CLOSE_WAIT_MAX_S
+
+    clock = FakeClock()
+    with caplog.at_level(logging.INFO, logger="shared.hw.serial_arm"), \
+            FirmwareTwin(boot_s=BOOT_S, now=clock.now) as board, \
+            open_arm(board, now=clock.now, sleep=clock.sleep, max_speed_steps_s=5.0) as arm:  # 400 steps: 80 s
+        arm.step(np.array([400.0, 0.0, 0.0]))
+        clock.t += 100.0
+        arm.close()
+        assert clock.slept == [CLOSE_WAIT_MAX_S]
+        assert "the homing move should take 80 s: waiting 60 s only" in caplog.text
+
+
 def test_a_reopened_port_finds_the_board_rebooted_at_zero(board: FirmwareTwin) -> None:
     with open_arm(board, home_on_close=False) as arm:
         arm.step(np.array([300.0, 200.0, 100.0]))
