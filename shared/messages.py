@@ -74,6 +74,9 @@ class ResetRequest(Message):
 
     episode: EpisodeId = 0
     seed: Seed | None = Field(None, description="measurement-noise seed of the episode")
+    steps: int | None = Field(None, ge=1, le=MAX_EPISODE_STEPS,
+                              description="the episode's length (None: not said); after its last step a silence "
+                                          "is the episode's end, not an agent lost mid-episode")
 
 
 class SolveRequest(Message):

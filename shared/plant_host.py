@@ -15,8 +15,9 @@ racing a held sample, which would advance the effects and the noise by one sampl
 
 The state holds the motor positions the arm applied (the command, or what the arm reports it
 applied: the serial bridge's echo) and the arm's own tip measurement (None from an arm that has
-none). A watchdog (:meth:`PlantHost.watchdog`) sends the arm home once when commands stop coming
-in the middle of an episode; held samples then hold home.
+none). A watchdog (:meth:`PlantHost.watchdog`) sends the arm home once when commands stop coming,
+with a warning in the middle of an episode and quietly after its last step (when the reset said
+the episode's length); held samples then hold home.
 """
 
 from __future__ import annotations
@@ -66,6 +67,7 @@ class PlantHost:
         self.publish, self.report, self.now = publish, report, now
         self.lock = threading.Lock()
         self.episode: int | None = None  # of the last reset; None until the first
+        self.episode_steps: int | None = None  # its length, when the reset said it
         self.applied = np.zeros(3)
         self.last_step = -1
         self.last_answer: ArmState | None = None  # the state that answered the last command applied
@@ -81,6 +83,7 @@ class PlantHost:
         with self.lock:
             start = self.arm.reset(request.seed)
             self.episode, self.applied, self.last_step = request.episode, _applied(start, np.zeros(3)), -1
+            self.episode_steps = request.steps
             self.last_answer, self.commanded_at = None, None
             state = self._state(-1, start)
             self._warned = False
@@ -148,13 +151,20 @@ class PlantHost:
             due = self.watchdog_due(timeout_s)
             if due is None or self.now() < due:
                 return False
-            log.warning("no command for %g s after step %d of episode %s: homing the arm (the agent stopped "
-                        "or died mid-episode)", timeout_s, self.last_step, self.episode)
+            if self.episode_over():
+                log.info("episode %s ended (step %d, its last): homing the arm", self.episode, self.last_step)
+            else:
+                log.warning("no command for %g s after step %d of episode %s: homing the arm (the agent stopped "
+                            "or died mid-episode)", timeout_s, self.last_step, self.episode)
             measured = self.arm.step(np.zeros(3))
             self.applied, self.commanded_at = _applied(measured, np.zeros(3)), None
             self.homings += 1
             self._publish(self._state(self.last_step, measured), held=True)
         return True
+
+    def episode_over(self) -> bool:
+        """Whether the last step of the episode, as its reset gave its length, has been applied."""
+        return self.episode_steps is not None and self.last_step >= self.episode_steps - 1
 
     def _publish(self, state: ArmState, held: bool) -> None:
         self.published_at, self.held = self.now(), held

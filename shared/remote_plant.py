@@ -64,13 +64,14 @@ class LockstepLink:
     """Plant protocol over the bus, one pose per command (see the module docstring)."""
 
     def __init__(self, ports: PlantPorts, episode: int, pose_timeout_s: float,
-                 stop: threading.Event | None = None) -> None:
+                 stop: threading.Event | None = None, steps: int | None = None) -> None:
         self.ports, self.episode, self.pose_timeout_s, self.stop = ports, episode, pose_timeout_s, stop
+        self.steps = steps  # the episode's length, told the plant with the reset
         self.t = 0
 
     def reset(self, seed: int | None = None) -> TipMeasurement:
         """Reset the plant with ``seed`` and return the start pose as measured by the mocap."""
-        self.ports.reset(ResetRequest(episode=self.episode, seed=seed))
+        self.ports.reset(ResetRequest(episode=self.episode, seed=seed, steps=self.steps))
         self.t = 0
         return self._pose(-1)
 
@@ -131,9 +132,11 @@ class WallClockLink:
 
     def __init__(self, ports: PlantPorts, episode: int, rate_hz: float, pose_timeout_s: float,
                  settle_s: float | None = None, clock: Callable[[], float] = time.monotonic,
-                 sleep: Callable[[float], None] = time.sleep, stop: threading.Event | None = None) -> None:
+                 sleep: Callable[[float], None] = time.sleep, stop: threading.Event | None = None,
+                 steps: int | None = None) -> None:
         settle_s = settle_time(settle_s, rate_hz)
         self.ports, self.episode, self.pose_timeout_s = ports, episode, pose_timeout_s
+        self.steps = steps  # the episode's length, told the plant with the reset
         self.period_s, self.settle_s = 1.0 / rate_hz, settle_s
         self.clock, self.sleep, self.stop = clock, sleep, stop
         self.t = 0
@@ -145,7 +148,7 @@ class WallClockLink:
 
     def reset(self, seed: int | None = None) -> TipMeasurement:
         """Reset the plant and wait for its first pose of this episode."""
-        self.ports.reset(ResetRequest(episode=self.episode, seed=seed))
+        self.ports.reset(ResetRequest(episode=self.episode, seed=seed, steps=self.steps))
         pose = self.ports.wait_pose(lambda p: p.episode == self.episode, self.pose_timeout_s)
         if pose is None:
             raise PlantTimeoutError(f"no tip pose after the reset of episode {self.episode}")

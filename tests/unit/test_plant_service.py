@@ -130,6 +130,27 @@ def test_the_watchdog_homes_the_arm_once_when_commands_stop_mid_episode(caplog) 
     assert plant.watchdog_due(2.0) is None
 
 
+def test_after_the_episode_s_last_step_the_watchdog_homes_the_arm_without_a_warning(caplog) -> None:
+    now = [0.0]
+    out = Outbox()
+    plant = twin_host(out, "wallclock", now=lambda: now[0])
+    plant.reset(ResetRequest(episode=4, seed=0, steps=2))
+    assert plant.apply(command(4, 0)) and not plant.episode_over()
+    assert plant.apply(command(4, 1)) and plant.episode_over()
+    now[0] = 5.0
+    with caplog.at_level("INFO", logger="shared.plant_host"):
+        assert plant.watchdog(2.0)
+    assert [(r.levelname, "episode 4 ended" in r.getMessage()) for r in caplog.records] == [("INFO", True)]
+    assert out.sent[-1].motor_steps == (0.0, 0.0, 0.0) and plant.homings == 1
+    caplog.clear()
+    plant.reset(ResetRequest(episode=5, seed=0))  # a client that does not say the length
+    assert plant.apply(command(5, 0)) and plant.apply(command(5, 1)) and not plant.episode_over()
+    now[0] = 10.0
+    with caplog.at_level("INFO", logger="shared.plant_host"):
+        assert plant.watchdog(2.0)
+    assert [r.levelname for r in caplog.records] == ["WARNING"]
+
+
 def test_a_narrower_range_refuses_commands_beyond_it_and_clips_none() -> None:
     out, refused = Outbox(), []
     params = ArmParams()

@@ -89,9 +89,11 @@ class Wire:
         self.poses = FifoChannel()
         self.answer_steps = answer_steps
         self.episode = None
+        self.resets: list[ResetRequest] = []
 
     def reset(self, request: ResetRequest) -> ArmState:
         self.episode = request.episode
+        self.resets.append(request)
         self.poses.put(TipPose(episode=request.episode, step=-1, x_mm=0.0, y_mm=0.0, z_mm=-93.0))
         return ArmState(episode=request.episode, step=-1, motor_steps=(0.0, 0.0, 0.0))
 
@@ -149,6 +151,7 @@ def test_each_decision_goes_out_right_after_its_command(controller):
     assert [kind for kind, *_ in events] == ["command", "decision"] * 6
     assert all(c[1:] == d[1:] for c, d in zip(events[::2], events[1::2], strict=True))  # same step, same u_t
     assert [step for _, step, _ in events[::2]] == list(range(6))
+    assert [(r.episode, r.steps) for r in wire.resets] == [(2, 6)], "the reset tells the plant the episode's length"
 
 
 @pytest.mark.filterwarnings("ignore:overflow encountered:RuntimeWarning")
