@@ -20,21 +20,28 @@ CURVE_FIELDS = ("episode", "timesteps", "return", "raw_return", "trigger_rate", 
 class CurveRecorder(BaseCallback):
     """Writes one CSV row per finished training episode (from the env's ``episode_stats``).
 
-    ``validate`` (optional) is called at the end of every episode with (episode, timesteps) and
-    returns validation columns to add to that row, or None.
+    ``validate`` (optional) is called at the end of every episode with (episode, timesteps,
+    trained_timesteps) and returns validation columns to add to that row, or None.
+    ``trained_timesteps`` are the steps collected before the current rollout began: the data the
+    weights have had updates from. An episode ends inside a rollout, before that rollout's update
+    (PPO and A2C: its own episode's), so they lag ``timesteps`` by up to a rollout.
     """
 
-    def __init__(self, path: Path, validate: Callable[[int, int], dict | None] | None = None) -> None:
+    def __init__(self, path: Path, validate: Callable[[int, int, int], dict | None] | None = None) -> None:
         super().__init__()
         self.path = Path(path)
         self.validate = validate
         self.episodes = 0
+        self.trained_timesteps = 0
         self.last: dict[str, Any] = {}
 
     def _on_training_start(self) -> None:
         self._handle = self.path.open("w", newline="")
         self._writer = csv.DictWriter(self._handle, fieldnames=CURVE_FIELDS, extrasaction="ignore")
         self._writer.writeheader()
+
+    def _on_rollout_start(self) -> None:
+        self.trained_timesteps = self.num_timesteps  # the updates after the last rollout are done
 
     def _on_step(self) -> bool:
         for info in self.locals.get("infos", ()):
@@ -44,7 +51,7 @@ class CurveRecorder(BaseCallback):
             self.episodes += 1
             row = {"episode": self.episodes, "timesteps": self.num_timesteps} | stats
             if self.validate is not None:
-                row |= self.validate(self.episodes, self.num_timesteps) or {}
+                row |= self.validate(self.episodes, self.num_timesteps, self.trained_timesteps) or {}
             self._writer.writerow(row)
             self._handle.flush()
             self.last = row

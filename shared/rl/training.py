@@ -107,12 +107,14 @@ class _Validator:
         self.best: dict[str, Any] | None = None
         self.timings = timings
 
-    def __call__(self, episode: int, timesteps: int) -> dict | None:
+    def __call__(self, episode: int, timesteps: int, trained_timesteps: int) -> dict | None:
         if episode % self.config.validate_every:
             return None
-        return self.check(episode, timesteps)
+        return self.check(episode, timesteps, trained_timesteps)
 
-    def check(self, episode: int, timesteps: int) -> dict:
+    def check(self, episode: int, timesteps: int, trained_timesteps: int) -> dict:
+        """Score the weights as they are after ``episode`` (``timesteps`` collected, updates from the
+        first ``trained_timesteps``: see :class:`CurveRecorder`); keep them if they are the best."""
         start = time.perf_counter()
         policy = learned(self.model, self.meta, "candidate")
         runs = [r for rs in evaluate(self.env.controller, policy, self.references, self.seeds, self.config.rho,
@@ -123,7 +125,8 @@ class _Validator:
         keep, ties = replaces_best(value, self.best)
         if keep:
             self.model.save(self.best_path)
-            self.best = {"episode": episode, "timesteps": timesteps, "ties": ties} | row
+            self.best = {"episode": episode, "timesteps": timesteps, "trained_timesteps": trained_timesteps,
+                         "ties": ties} | row
         self.timings.validation_s += time.perf_counter() - start
         return row
 
@@ -219,7 +222,8 @@ def run_training(config: TrainConfig, out_dir: Path, on_progress: Callable[[int,
                                f"learning rates (hyper {hyper.model_dump()})") from None
         raise
     before = timings.validation_s
-    final_check = validator.check(curve.episodes, model.num_timesteps) if config.selection == "validation" else None
+    final_check = (validator.check(curve.episodes, model.num_timesteps, model.num_timesteps)
+                   if config.selection == "validation" else None)
     timings.final_validation_s = timings.validation_s - before
     timings.total_s = time.perf_counter() - start
     save_policy(model, out_dir / "final.zip", meta | {"checkpoint": "final", "timesteps": model.num_timesteps})

@@ -75,6 +75,7 @@ def test_run_training_writes_policy_curve_and_provenance(tmp_path) -> None:
     assert record["provenance"]["git_revision"] and "stable-baselines3" in record["provenance"]["versions"]
     assert "circle" not in json.dumps(record["validation_references"]).replace("circle_", "")
     assert record["selected"]["episode"] in (1, 2, 3) and "val_score" in record["selected"]
+    assert record["final_validation"] and record["selected"]["trained_timesteps"] in (0, 200, 400, 600)
     with zipfile.ZipFile(policy) as archive:
         meta = json.loads(archive.read("etdeepc.json"))
     assert meta["algo"] == "ppo" and meta["rho"] == 1.0 and meta["checkpoint"] == "validation"
@@ -106,6 +107,23 @@ def test_an_interrupted_run_keeps_its_weights_and_best_checkpoint_and_says_where
     assert (tmp_path / "config.json").is_file()
     stale = ("interrupted.json", "interrupted.zip", "best_so_far.zip", "best.part.zip")
     assert not [name for name in stale if (tmp_path / name).exists()]
+
+
+def test_a_validation_is_labelled_with_the_steps_its_weights_have_learned_from(small_controller, tmp_path) -> None:
+    """An episode's end comes before its rollout's update: PPO's first validation sees the initial weights."""
+    from shared.rl.callbacks import CurveRecorder
+
+    env = SoftArmTriggerEnv({"rho": 1.0}, controller=small_controller)
+    model = make_model(env, hyperparameters("ppo"), seed=0)
+    initial = [t.clone() for t in model.policy.parameters()]
+    seen = []
+
+    def validate(episode: int, timesteps: int, trained: int) -> None:
+        unchanged = all(torch.equal(a, b) for a, b in zip(initial, model.policy.parameters(), strict=True))
+        seen.append((episode, timesteps, trained, unchanged))
+
+    model.learn(600, callback=CurveRecorder(tmp_path / "curve.csv", validate))
+    assert seen == [(1, 200, 0, True), (2, 400, 200, False), (3, 600, 400, False)]
 
 
 def test_validation_ties_go_to_the_later_checkpoint() -> None:
