@@ -8,27 +8,31 @@ agent's policy, so they go out only when ``keys`` names them. ``wait_for`` names
 to wait for (liveliness) before the first message. A damaged recording is refused (services
 driven by it would act on damaged or missing messages); an unfinished one (recorder killed) is
 replayed as far as it goes.
+
+No message of the file is held: a first pass checks it and counts what is replayed, a second
+publishes that, both by :class:`services.replay.selection.Selection`'s rule. Replay needs about
+the file's size in memory beyond the interpreter's.
 """
 
 from __future__ import annotations
 
-import collections
+import contextlib
 import logging
 import threading
 import time
 from pathlib import Path
-from typing import NamedTuple
 
 from pydantic import Field, field_validator
 from pydantic_settings import SettingsConfigDict
 
+from services.replay.selection import Selection
 from services.shell import ServiceSettings, declare_ready
-from shared.bus import open_bus
-from shared.codec import MessageError, decode, encoding_of
+from shared.bus import RawPublisher, open_bus
+from shared.codec import encoding_of
 from shared.errors import EtdeepcError
 from shared.limits import WaitSeconds
 from shared.recording_read import RecordedMessage, read_recording
-from shared.topics import POLICY, ROOT, ServiceName, UnknownKeyError, key_matches, model_for_key, topic_for_key
+from shared.topics import POLICY, ROOT, ServiceName, model_for_key
 
 log = logging.getLogger(__name__)
 
@@ -55,66 +59,107 @@ class ReplaySettings(ServiceSettings):
         return value
 
 
-class Selection(NamedTuple):
-    """What of a recording is replayed, and what is not."""
-
-    messages: list[RecordedMessage]  # to replay, in file order
-    unknown: set[str]  # keys without a model
-    held: int  # policy announcements held back
-    undecodable: dict[str, int]  # per key, payloads that are not a valid message of the key's model
+class _HaltError(Exception):
+    """Raised from inside the reader's callback to end the second pass early (the reader lets it
+    through: it is none of the errors it takes for damaged bytes)."""
 
 
-def selected(messages: list[RecordedMessage], patterns: list[str]) -> Selection:
-    """The messages on known keys matching ``patterns`` (with none, on every known key but
-    :data:`POLICY`'s) whose payloads are valid messages of their key's model (strictly, as the
-    recorder checked them), and what was left out."""
-    unknown: set[str] = set()
-    keep, held, undecodable = [], 0, collections.Counter()
-    for message in messages:
-        if patterns and not any(key_matches(p, message.key) for p in patterns):
-            continue
+class _Player:
+    """The second pass: each message of a fresh :class:`Selection` published at its recorded time
+    divided by ``speed``, as :meth:`add` is given them in file order (the reader's ``keep``).
+
+    Args:
+        patterns: the first pass's key patterns.
+        publishers: one per key the first pass counted.
+        total: messages the first pass counted; the read ends once they are out.
+        speed: recorded time per replayed time (0: as fast as possible).
+        stop: set, it ends the read at the next message, or during a wait for one.
+
+    Attributes:
+        sent: messages published.
+        stopped: the read ended because ``stop`` was set.
+        error: the error that ended the read, if one did (publishing failed): the reader would take
+            some errors, a ValueError say, for damaged bytes and read on, so it is held here.
+    """
+
+    def __init__(self, patterns: list[str], publishers: dict[str, RawPublisher], total: int, speed: float,
+                 stop: threading.Event) -> None:
+        self.selection = Selection(patterns)
+        self.publishers, self.total, self.speed, self.stop = publishers, total, speed, stop
+        self.sent = 0
+        self.start = 0.0  # monotonic time the first message went out, s
+        self.stopped = False
+        self.error: Exception | None = None
+
+    def add(self, message: RecordedMessage) -> None:
+        """Publish ``message`` if it is replayed, once its time has come; raises :class:`_HaltError` to end the read."""
         try:
-            topic = topic_for_key(message.key)
-        except UnknownKeyError:
-            unknown.add(message.key)
-            continue
-        if not patterns and topic is POLICY:
-            held += 1
-            continue
-        try:
-            decode(topic.model, message.data, message.key, message.encoding, strict=True)
-        except MessageError:
-            undecodable[message.key] += 1
-            continue
-        keep.append(message)
-    return Selection(keep, unknown, held, dict(undecodable))
+            self._play(message)
+        except _HaltError:
+            raise
+        except Exception as exc:
+            self.error = exc
+            raise _HaltError from None
+
+    def _play(self, message: RecordedMessage) -> None:
+        if self.stop.is_set():
+            self._halt()
+        if not self.selection.add(message):
+            return
+        if self.sent == 0:
+            self.start = time.monotonic()
+        if self.speed > 0:
+            delay = self.start + (message.log_time_ns - self.selection.first_ns) / 1e9 / self.speed - time.monotonic()
+            if delay > 0 and self.stop.wait(delay):
+                self._halt()
+        encoding = message.encoding or encoding_of(model_for_key(message.key))
+        self.publishers[message.key].put(message.data, encoding)
+        self.sent += 1
+        if self.sent == self.total:
+            raise _HaltError  # what follows holds nothing the first pass counted (more only if the file grew since)
+
+    def _halt(self) -> None:
+        self.stopped = True
+        raise _HaltError
 
 
-def run(settings: ReplaySettings, stop: threading.Event) -> int:
-    """Publish the recording once, paced, then exit."""
-    recording = read_recording(settings.file)
+def _counted(settings: ReplaySettings) -> Selection:
+    """The first pass: the file read without keeping its messages, what of it is replayed, and
+    the warnings about the rest; raises :class:`EtdeepcError` for a damaged file or one with
+    nothing to replay."""
+    selection = Selection(settings.keys)
+    recording = read_recording(settings.file, selection.add)
     if recording.damage:
         more = f" (and {len(recording.damage) - 1} more damaged places)" if len(recording.damage) > 1 else ""
         raise EtdeepcError(f"{settings.file}: damaged MCAP data at {recording.damage[0]}{more}; not replayed "
                            "(`etdeepc mcap summary` says what is readable)")
-    messages, unknown, held, undecodable = selected(recording.messages, settings.keys)
-    if not messages:
+    if not selection.count:
         wanted = f"matches {settings.keys}" if settings.keys else f"is not {POLICY.path}"
-        raise EtdeepcError(f"{settings.file}: none of its {len(recording.messages)} messages is on a key that "
+        raise EtdeepcError(f"{settings.file}: none of its {selection.read} messages is on a key that "
                            f"{wanted} and has a model, and whose payload is valid")
-    if held:
+    if selection.held:
         log.info("%d policy announcement(s) not replayed: they would switch a running agent's policy "
-                 "(--keys '%s/*/%s' replays them)", held, ROOT, POLICY.path)
-    for key in sorted(unknown):
+                 "(--keys '%s/*/%s' replays them)", selection.held, ROOT, POLICY.path)
+    for key in sorted(selection.unknown):
         log.warning("%s: no model is bound to this key; its messages are not replayed", key)
-    for key, count in sorted(undecodable.items()):
+    for key, count in sorted(selection.undecodable.items()):
         log.warning("%s: %d message(s) are not valid %s messages (damaged payloads?); not replayed", key, count,
                     model_for_key(key).__name__)
     if not recording.finished:
         log.warning("%s is unfinished (recorder killed?): replaying the %d readable messages", settings.file,
-                    len(recording.messages))
+                    selection.read)
+    return selection
+
+
+def run(settings: ReplaySettings, stop: threading.Event) -> int:
+    """Publish the recording once, paced, then exit.
+
+    The file is read twice, keeping none of its messages: once to check it and count what is
+    replayed, once to publish that.
+    """
+    selection = _counted(settings)
     with open_bus(settings, "replay") as bus:
-        publishers = {key: bus.raw_publisher(key) for key in dict.fromkeys(m.key for m in messages)}
+        publishers = {key: bus.raw_publisher(key) for key in selection.keys}
         declare_ready(bus, settings)
         if settings.wait_for:
             if not bus.wait_alive(settings.wait_for, settings.peer_timeout_s, stop):
@@ -122,18 +167,16 @@ def run(settings: ReplaySettings, stop: threading.Event) -> int:
             for key, publisher in publishers.items():  # the awaited services subscribe; let the routes settle
                 if not publisher.wait_for_subscribers(2.0):
                     log.warning("%s: no subscriber yet; its messages may go nowhere", key)
-        log.info("replaying %d messages on %d keys from %s at speed %g", len(messages), len(publishers),
+        log.info("replaying %d messages on %d keys from %s at speed %g", selection.count, len(publishers),
                  settings.file, settings.speed)
-        start, first = time.monotonic(), messages[0].log_time_ns
-        for sent, message in enumerate(messages):
+        player = _Player(settings.keys, publishers, selection.count, settings.speed, stop)
+        with contextlib.suppress(_HaltError):  # stopped, done, or failed (player.error)
+            read_recording(settings.file, player.add)
+        if player.error is not None:
+            raise player.error
+        if player.stopped:
             if settings.speed > 0:
-                delay = start + (message.log_time_ns - first) / 1e9 / settings.speed - time.monotonic()
-                if delay > 0 and stop.wait(delay):
-                    log.info("stopped after %d messages", sent)
-                    return 0
-            elif stop.is_set():
-                return 0
-            encoding = message.encoding or encoding_of(model_for_key(message.key))
-            publishers[message.key].put(message.data, encoding)
-        log.info("replayed %d messages", len(messages))
+                log.info("stopped after %d messages", player.sent)
+            return 0
+        log.info("replayed %d messages", player.sent)
     return 0

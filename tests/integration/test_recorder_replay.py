@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import logging
 import os
 import signal
 import subprocess
@@ -16,11 +17,12 @@ import pytest
 
 from services.recorder.service import RecorderSettings
 from services.recorder.service import run as run_recorder
-from services.replay.service import ReplaySettings, selected
+from services.replay.selection import Selection
+from services.replay.service import ReplaySettings
 from services.replay.service import run as run_replay
 from shared.bus import Bus
 from shared.errors import EtdeepcError, InputError
-from shared.messages import EpisodeRequest, StatusRequest, TipPose
+from shared.messages import ArmCommand, ArmState, EpisodeRequest, StatusRequest, TipPose
 from shared.recorded_episode import rebuild_episode
 from shared.recording import summarize
 from shared.recording_read import RecordedMessage, read_recording
@@ -247,32 +249,54 @@ def test_replay_refuses_what_it_cannot_replay(recorded_episode, tmp_path):
         run_replay(ReplaySettings(file=text), threading.Event())
 
 
-def test_replay_holds_back_policy_announcements_unless_its_keys_name_them():
+def _on(path: str, message, log_time_ns: int = 0) -> RecordedMessage:
     from shared.codec import encode
+
+    return RecordedMessage(f"softarm/arm0/{path}", log_time_ns, log_time_ns, encode(message), None, None)
+
+
+def _announcement():
     from shared.messages import PolicyAnnouncement
 
-    def on(path: str, message) -> RecordedMessage:
-        return RecordedMessage(f"softarm/arm0/{path}", 0, 0, encode(message), None, None)
+    return PolicyAnnouncement(job_id="j", path="p.zip", sha256="0" * 64, algorithm="ppo", rho=1.0, seed=0, steps=200)
 
-    announcement = PolicyAnnouncement(job_id="j", path="p.zip", sha256="0" * 64, algorithm="ppo", rho=1.0, seed=0,
-                                      steps=200)
-    recording = [on("mocap/tip", TipPose(x_mm=0.0, y_mm=0.0, z_mm=-93.0)), on("trainer/policy", announcement),
-                 on("plant/temperature", TipPose(x_mm=0.0, y_mm=0.0, z_mm=-93.0))]
-    keep, unknown, held, undecodable = selected(recording, [])
-    assert [m.key for m in keep] == ["softarm/arm0/mocap/tip"] and held == 1  # it would switch a running agent
-    assert unknown == {"softarm/arm0/plant/temperature"} and undecodable == {}
-    keep, _, held, _ = selected(recording, ["softarm/*/trainer/**"])
-    assert [m.key for m in keep] == ["softarm/arm0/trainer/policy"] and held == 0
+
+def test_replay_holds_back_policy_announcements_unless_its_keys_name_them():
+    pose = TipPose(x_mm=0.0, y_mm=0.0, z_mm=-93.0)
+    recording = [_on("mocap/tip", pose, 5), _on("trainer/policy", _announcement(), 6),
+                 _on("plant/temperature", pose, 7)]
+    selection = Selection([])
+    assert [selection.add(m) for m in recording] == [True, False, False]  # it would switch a running agent
+    assert selection.held == 1 and selection.count == 1 and selection.read == 3
+    assert selection.unknown == {"softarm/arm0/plant/temperature"} and selection.undecodable == {}
+    assert list(selection.keys) == ["softarm/arm0/mocap/tip"] and selection.first_ns == 5
+    named = Selection(["softarm/*/trainer/**"])
+    assert [named.add(m) for m in recording] == [False, True, False]
+    assert named.held == 0 and list(named.keys) == ["softarm/arm0/trainer/policy"] and named.first_ns == 6
+    assert named.unknown == set()  # a key outside the patterns is not looked at
 
 
 def test_replay_leaves_out_payloads_that_are_not_their_keys_messages():
     """An intact file may still hold bytes no receiver could take (another writer's CBOR, say)."""
     tip = "softarm/arm0/mocap/tip"
-    good = RecordedMessage(tip, 0, 0, TipPose(x_mm=0.0, y_mm=0.0, z_mm=-93.0).model_dump_json().encode(), None, None)
     bad = [RecordedMessage(tip, 1, 1, payload, None, None)
            for payload in (b"\xa3ax\x00", b'{"x_mm": "0", "y_mm": 0, "z_mm": -93}')]  # CBOR; a number as a string
-    keep, _, _, undecodable = selected([good, *bad], [])
-    assert keep == [good] and undecodable == {tip: 2}
+    good = _on("mocap/tip", TipPose(x_mm=0.0, y_mm=0.0, z_mm=-93.0), 2)
+    selection = Selection([])
+    assert [selection.add(m) for m in (*bad, good)] == [False, False, True]
+    assert selection.undecodable == {tip: 2} and selection.count == 1 and selection.first_ns == 2
+
+
+def test_replay_selects_by_pattern_in_file_order():
+    pose = TipPose(x_mm=0.0, y_mm=0.0, z_mm=-93.0)
+    recording = [_on("plant/state", ArmState(step=0, motor_steps=(0.0, 0.0, 0.0)), 1), _on("mocap/tip", pose, 2),
+                 _on("plant/command", ArmCommand(step=0, motor_steps=(1.0, 2.0, 3.0)), 3),
+                 _on("mocap/tip", pose, 4)]
+    selection = Selection(["softarm/*/mocap/**", "softarm/arm0/plant/state"])
+    assert [selection.add(m) for m in recording] == [True, True, False, True]
+    assert list(selection.keys) == ["softarm/arm0/plant/state", "softarm/arm0/mocap/tip"]
+    assert (selection.count, selection.read, selection.first_ns) == (3, 4, 1)
+    assert Selection(["softarm/arm1/**"]).add(recording[1]) is False  # another arm's keys
 
 
 def test_a_recording_that_starts_mid_episode_is_named_not_plotted(recorded_episode, tmp_path):
@@ -363,6 +387,114 @@ def test_replay_speed_divides_the_recorded_time_span(services, bus: Bus, bus_con
     assert replay.stop() == 0
     assert [pose for pose, _ in arrivals] == poses
     assert arrivals[1][1] - arrivals[0][1] >= 0.09  # 60 s / 600, not as fast as possible
+
+
+def _poses(path: Path, count: int, gap_ns: int) -> list[TipPose]:
+    """A finished recording of ``count`` tip poses ``gap_ns`` apart; returns them."""
+    from shared.codec import encode
+    from shared.recording import RecordingWriter
+
+    writer = RecordingWriter(path)
+    poses = [TipPose(frame=k, x_mm=float(k), y_mm=0.0, z_mm=-93.0) for k in range(count)]
+    for k, pose in enumerate(poses):
+        writer.write(TIP.key(), encode(pose), 1_000_000_000 + k * gap_ns)
+    writer.close()
+    return poses
+
+
+def test_replay_sends_what_its_first_pass_counted_in_file_order(services, bus: Bus, bus_config, tmp_path, caplog):
+    """The file is read twice, once to count and once to publish, with one rule: what goes out, and
+    what the logs say, is what the messages held in memory gave."""
+    from shared.channels import FifoChannel
+    from shared.codec import encode
+    from shared.recording import RecordingWriter
+    from shared.topics import POLICY
+
+    path = tmp_path / "mixed.mcap"
+    writer, expected = RecordingWriter(path), []
+    for frame in range(40):
+        payload = encode(TipPose(frame=frame, x_mm=float(frame), y_mm=0.0, z_mm=-93.0))
+        writer.write(TIP.key(), payload, 1_000 * frame)
+        expected.append((TIP.key(), payload))
+        if frame == 10:
+            writer.write(POLICY.key(), encode(_announcement()), 1_000 * frame + 1)
+        if frame in (20, 30):
+            writer.write(TIP.key(), b"\xa3ax\x00", 1_000 * frame + 1)  # CBOR: no receiver takes it
+    writer.close()
+    received: FifoChannel = FifoChannel()
+    subscriber = bus.subscribe_raw("softarm/arm0/**", received)
+    bus.declare_alive()  # the test's session stands in for the agent replay waits for
+    with caplog.at_level(logging.INFO, logger="services.replay.service"):
+        replay = services(run_replay, settings_for(ReplaySettings, bus_config, file=path, speed=0,
+                                                   wait_for=["agent"]))
+        got = []
+        while len(got) < len(expected) and (item := received.get(5)) is not None:
+            got.append(item[:2])
+        assert replay.stop() == 0
+    assert got == expected
+    assert received.get(0.2) is None  # neither the announcement nor the CBOR payloads
+    subscriber.undeclare()
+    assert [r.getMessage() for r in caplog.records if r.name == "services.replay.service"] == [
+        "1 policy announcement(s) not replayed: they would switch a running agent's policy "
+        "(--keys 'softarm/*/trainer/policy' replays them)",
+        "softarm/arm0/mocap/tip: 2 message(s) are not valid TipPose messages (damaged payloads?); not replayed",
+        f"replaying 40 messages on 1 keys from {path} at speed 0",
+        "replayed 40 messages"]
+
+
+def test_a_stop_while_replay_waits_for_a_message_ends_it(services, bus: Bus, bus_config, tmp_path, caplog):
+    path = tmp_path / "paced.mcap"
+    poses = _poses(path, 3, 60_000_000_000)  # a minute apart
+    tips = bus.fifo(TIP)
+    bus.declare_alive()
+    with caplog.at_level(logging.INFO, logger="services.replay.service"):
+        replay = services(run_replay, settings_for(ReplaySettings, bus_config, file=path, speed=1.0,
+                                                   wait_for=["agent"]))
+        assert tips.recv(20) == poses[0]
+        asked = time.monotonic()
+        assert replay.stop(5) == 0
+    assert time.monotonic() - asked < 2, "the replay kept waiting for its next message"
+    assert tips.recv(0.2) is None
+    assert "stopped after 1 messages" in [r.getMessage() for r in caplog.records]
+
+
+def test_a_stop_during_a_replay_at_full_speed_ends_it(bus_config, tmp_path, monkeypatch):
+    """At speed 0 nothing waits: the stop is seen at the next message the reader hands over."""
+    from shared.bus import RawPublisher
+
+    path = tmp_path / "fast.mcap"
+    _poses(path, 300, 1_000)
+    stop, sent, put = threading.Event(), [], RawPublisher.put
+
+    def put_then_stop(self, payload: bytes, encoding: str) -> None:
+        put(self, payload, encoding)
+        sent.append(TipPose.model_validate_json(payload).frame)
+        if len(sent) == 5:
+            stop.set()
+
+    monkeypatch.setattr(RawPublisher, "put", put_then_stop)
+    assert run_replay(settings_for(ReplaySettings, bus_config, file=path, speed=0), stop) == 0
+    assert sent == list(range(5))
+
+
+def test_an_error_of_publishing_is_raised_not_read_as_damage(bus_config, tmp_path, monkeypatch):
+    """The reader takes a ValueError inside a chunk for damaged bytes and reads on; one raised while
+    publishing during the second pass ends the replay with it."""
+    from shared.bus import RawPublisher
+
+    path = tmp_path / "poses.mcap"
+    _poses(path, 300, 1_000)
+    sent = []
+
+    def put_fails_third(self, payload: bytes, encoding: str) -> None:
+        if len(sent) == 2:
+            raise ValueError("the third message")
+        sent.append(payload)
+
+    monkeypatch.setattr(RawPublisher, "put", put_fails_third)
+    with pytest.raises(ValueError, match="the third message"):
+        run_replay(settings_for(ReplaySettings, bus_config, file=path, speed=0), threading.Event())
+    assert len(sent) == 2
 
 
 def test_keys_that_share_a_model_get_a_channel_each(services, bus: Bus, bus_config, tmp_path):
