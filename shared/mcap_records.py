@@ -1,11 +1,12 @@
-"""The byte layout of MCAP records (the MCAP specification) and the checks the damage-tolerant
-reader (:mod:`shared.recording_read`) makes of a chunk: its header against its record's length,
-its data against its CRC."""
+"""The byte layout of MCAP records (the MCAP specification), the checks the damage-tolerant
+reader (:mod:`shared.recording_read`) makes of a chunk (its header against its record's length,
+its data against its CRC) and the :class:`Damage` it reports."""
 
 from __future__ import annotations
 
 import struct
 import zlib
+from dataclasses import dataclass
 
 from mcap.exceptions import McapError
 from mcap.opcode import Opcode
@@ -21,6 +22,23 @@ class UnreadableError(Exception):
     def __init__(self, why: str, at_end: bool = False) -> None:
         super().__init__(why)
         self.at_end = at_end
+
+
+@dataclass(frozen=True)
+class Damage:
+    """A place in a file that could not be read as it was written.
+
+    Attributes:
+        offset: byte offset of the record in which the damage was found (the damaged bytes lie
+            somewhere inside or just before it).
+        what: what is wrong there and what was lost.
+    """
+
+    offset: int
+    what: str
+
+    def __str__(self) -> str:
+        return f"byte ~{self.offset}: {self.what}"
 
 
 RECORD = struct.Struct("<BQ")  # opcode, length of the body in bytes

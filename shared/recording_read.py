@@ -30,6 +30,7 @@ from shared.mcap_records import (
     MESSAGE,
     PARSE_ERRORS,
     RECORD,
+    Damage,
     UnreadableError,
     chunk_records,
     next_intact_chunk,
@@ -49,23 +50,6 @@ class RecordedMessage:
     schema: str | None
     encoding: str | None
     intact: bool = True
-
-
-@dataclass(frozen=True)
-class Damage:
-    """A place in a file that could not be read as it was written.
-
-    Attributes:
-        offset: byte offset of the record in which the damage was found (the damaged bytes lie
-            somewhere inside or just before it).
-        what: what is wrong there and what was lost.
-    """
-
-    offset: int
-    what: str
-
-    def __str__(self) -> str:
-        return f"byte ~{self.offset}: {self.what}"
 
 
 @dataclass
@@ -92,10 +76,6 @@ class Recording:
         """Finished and undamaged: every record the recorder wrote was read."""
         return self.finished and not self.damage
 
-    def keys(self) -> list[str]:
-        """Keys in order of first appearance."""
-        return list(dict.fromkeys(m.key for m in self.messages))
-
     def missing(self, read: collections.Counter[str] | None = None) -> dict[str, int] | None:
         """Messages per key that the file's statistics count but that were not read (``read``: the
         messages read per key, when they were not kept); None when unknown."""
@@ -110,7 +90,8 @@ def read_recording(path: Path, keep: Callable[[RecordedMessage], None] | None = 
 
     With ``keep``, each message is passed to it in file order and not stored in the recording.
     (A message read before its channel's schema record then carries ``schema=None``; the
-    recorder always writes the schema first.)
+    recorder always writes the schema first.) An error raised by ``keep`` ends the read and comes
+    out as it is: it is never taken for damaged bytes.
 
     A truncated tail (killed recorder) ends the read without damage: the file is just not
     ``finished``. Damaged bytes never raise: a chunk that fails its CRC check is read as far as
@@ -127,7 +108,14 @@ def read_recording(path: Path, keep: Callable[[RecordedMessage], None] | None = 
     data = path.read_bytes()
     if not data.startswith(MAGIC):
         raise EtdeepcError(f"{path}: not an MCAP file")
-    return _Reader(path, data, keep).read()
+    try:
+        return _Reader(path, data, keep).read()
+    except _KeepError as failed:
+        raise failed.__cause__ from None
+
+
+class _KeepError(Exception):
+    """The ``keep`` callback raised (its error is the cause); none of the errors of damaged bytes."""
 
 
 class _Reader:
@@ -292,8 +280,11 @@ class _Reader:
         schema = self.schemas.get(schema_id)
         if schema is None and schema_id and self.collect:
             self.unnamed.append((self.read_count, schema_id))
-        self.keep(RecordedMessage(key, log_time, publish_time, body[MESSAGE.size:], schema, encoding,
-                                  intact=span is None))
+        try:
+            self.keep(RecordedMessage(key, log_time, publish_time, body[MESSAGE.size:], schema, encoding,
+                                      intact=span is None))
+        except Exception as exc:
+            raise _KeepError from exc
         self.read_count += 1
         return None
 

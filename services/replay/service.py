@@ -60,8 +60,8 @@ class ReplaySettings(ServiceSettings):
 
 
 class _HaltError(Exception):
-    """Raised from inside the reader's callback to end the second pass early (the reader lets it
-    through: it is none of the errors it takes for damaged bytes)."""
+    """Raised from inside the reader's callback to end the second pass early (the reader lets a
+    callback's errors through as they are)."""
 
 
 class _Player:
@@ -78,8 +78,6 @@ class _Player:
     Attributes:
         sent: messages published.
         stopped: the read ended because ``stop`` was set.
-        error: the error that ended the read, if one did (publishing failed): the reader would take
-            some errors, a ValueError say, for damaged bytes and read on, so it is held here.
     """
 
     def __init__(self, patterns: list[str], publishers: dict[str, RawPublisher], total: int, speed: float,
@@ -89,19 +87,9 @@ class _Player:
         self.sent = 0
         self.start = 0.0  # monotonic time the first message went out, s
         self.stopped = False
-        self.error: Exception | None = None
 
     def add(self, message: RecordedMessage) -> None:
         """Publish ``message`` if it is replayed, once its time has come; raises :class:`_HaltError` to end the read."""
-        try:
-            self._play(message)
-        except _HaltError:
-            raise
-        except Exception as exc:
-            self.error = exc
-            raise _HaltError from None
-
-    def _play(self, message: RecordedMessage) -> None:
         if self.stop.is_set():
             self._halt()
         if not self.selection.add(message):
@@ -170,10 +158,8 @@ def run(settings: ReplaySettings, stop: threading.Event) -> int:
         log.info("replaying %d messages on %d keys from %s at speed %g", selection.count, len(publishers),
                  settings.file, settings.speed)
         player = _Player(settings.keys, publishers, selection.count, settings.speed, stop)
-        with contextlib.suppress(_HaltError):  # stopped, done, or failed (player.error)
+        with contextlib.suppress(_HaltError):  # stopped, or done
             read_recording(settings.file, player.add)
-        if player.error is not None:
-            raise player.error
         if player.stopped:
             if settings.speed > 0:
                 log.info("stopped after %d messages", player.sent)

@@ -169,7 +169,8 @@ def test_unknown_keys_are_reported_and_not_recorded(services, bus: Bus, bus_conf
     assert counts == {"softarm/arm0/mocap/tip": 1, "softarm/arm0/recorder/error": 1}
     assert bus.client(RECORDER_STATUS, 2).call(StatusRequest()).unknown_keys == 2
     recorder.stop()
-    assert sorted(read_recording(out).keys()) == ["softarm/arm0/mocap/tip", "softarm/arm0/recorder/error"]
+    keys = {m.key for m in read_recording(out).messages}
+    assert sorted(keys) == ["softarm/arm0/mocap/tip", "softarm/arm0/recorder/error"]
 
 
 def test_invalid_payloads_are_reported_and_not_recorded(services, bus: Bus, bus_config, tmp_path):

@@ -42,6 +42,24 @@ def test_write_and_read_back(tmp_path):
     assert summarize(recording)["duration_s"] == pytest.approx(1e-6)
 
 
+def test_an_error_of_the_keep_callback_comes_out_as_it_is_never_as_damage(tmp_path):
+    path = tmp_path / "r.mcap"
+    writer = RecordingWriter(path)
+    for k in range(5):
+        writer.write(TIP.key(), encode(TipPose(frame=k, x_mm=0.0, y_mm=0.0, z_mm=-93.0)), 1_000 + k)
+    writer.close()
+    seen = []
+
+    def keep(message) -> None:
+        seen.append(message)
+        if len(seen) == 3:
+            raise ValueError("the caller's own error")  # a ValueError is also what garbage makes mcap raise
+
+    with pytest.raises(ValueError, match="the caller's own error"):
+        read_recording(path, keep)
+    assert len(seen) == 3, "the read ends at the error"
+
+
 def test_an_unfinished_file_keeps_its_flushed_chunks(tmp_path):
     path = tmp_path / "cut.mcap"
     writer = RecordingWriter(path, chunk_size_bytes=1024)
