@@ -16,7 +16,7 @@ import threading
 from pathlib import Path
 from typing import Literal
 
-from pydantic import Field
+from pydantic import Field, ValidationInfo, field_validator
 from pydantic_settings import SettingsConfigDict
 
 from services.shell import ProcessSettings
@@ -24,7 +24,8 @@ from services.shell import main as service_main
 from shared.files import write_text_atomically
 from shared.hw.arduino import ACCEL_STEPS_S2, MAX_SPEED_STEPS_S
 from shared.hw.arm_stand_in import ArmStandIn
-from shared.hw.natnet import COMMAND_PORT, DATA_PORT, MULTICAST_GROUP
+from shared.hw.natnet import COMMAND_PORT, DATA_PORT, MULTICAST_GROUP, parse_version
+from shared.hw.natnet_twin import BitstreamReply
 from shared.limits import Seed
 
 log = logging.getLogger(__name__)
@@ -39,7 +40,16 @@ class HardwareTwinSettings(ProcessSettings):
     stepper_speed_steps_s: float = Field(MAX_SPEED_STEPS_S, gt=0, description="the steppers' top speed, steps/s")
     stepper_accel_steps_s2: float = Field(ACCEL_STEPS_S2, gt=0, description="the steppers' acceleration, steps/s^2")
     seed: Seed = Field(0, description="seed of the measurement noise of the streamed tip")
-    natnet_version: Literal["3.0", "3.1", "4.0", "4.1"] = Field("4.1", description="NatNet version streamed")
+    natnet_version: Literal["3.0", "3.1", "4.0", "4.1"] = Field(
+        "4.1", description="native NatNet version: what the server info names (and what it streams, by default)")
+    natnet_bitstream: Literal["3.0", "3.1", "4.0", "4.1"] | None = Field(
+        None, description="NatNet version streamed and named in the bitstream reply, at most natnet_version (as "
+                          "Motive's may be set lower); default: natnet_version")
+    natnet_bitstream_reply: BitstreamReply = Field(
+        "answer", description="answer the bitstream query, or act as an older server: unrecognized (say so) or "
+                              "silent (no reply)")
+    natnet_bitstream_delay_s: float = Field(0.0, ge=0, le=60, description="how long the bitstream reply takes "
+                                                                          "(a busy server), s")
     natnet_rate_hz: float = Field(120.0, gt=0, le=1000, description="frame rate of the stream, Hz")
     natnet_transport: Literal["multicast", "unicast"] = Field(
         "unicast", description="stream to the multicast group, or to each client that connected")
@@ -53,10 +63,20 @@ class HardwareTwinSettings(ProcessSettings):
     ready_file: Path | None = Field(None, description="write the serial device and the NatNet command port here "
                                                       "(JSON) once both are served")
 
+    @field_validator("natnet_bitstream")
+    @classmethod
+    def _not_above_the_native_version(cls, value: str | None, info: ValidationInfo) -> str | None:
+        native = info.data.get("natnet_version")  # absent when it failed its own check
+        if value is not None and native is not None and parse_version(value) > parse_version(native):
+            raise ValueError(f"NatNet {value} is above the native natnet_version {native}")
+        return value
+
 
 def stand_in(settings: HardwareTwinSettings) -> ArmStandIn:
     """The stand-in the settings describe (not entered yet)."""
-    natnet = {"version": settings.natnet_version, "rate_hz": settings.natnet_rate_hz,
+    natnet = {"version": settings.natnet_version, "bitstream": settings.natnet_bitstream,
+              "bitstream_reply": settings.natnet_bitstream_reply,
+              "bitstream_delay_s": settings.natnet_bitstream_delay_s, "rate_hz": settings.natnet_rate_hz,
               "rigid_body_id": settings.rigid_body_id, "transport": settings.natnet_transport,
               "address": settings.natnet_address, "command_port": settings.natnet_command_port,
               "group": settings.natnet_group, "data_port": settings.natnet_data_port,
@@ -68,9 +88,9 @@ def stand_in(settings: HardwareTwinSettings) -> ArmStandIn:
 def run(settings: HardwareTwinSettings, stop: threading.Event) -> int:
     """Serve the stand-in until ``stop``."""
     with stand_in(settings) as arm:
-        log.info("firmware twin on %s (the plant's --serial-port); NatNet %s %s from %s:%d (the mocap's "
-                 "--natnet-server and --natnet-command-port)", arm.port, settings.natnet_version,
-                 settings.natnet_transport, settings.natnet_address, arm.command_port)
+        log.info("firmware twin on %s (the plant's --serial-port); NatNet %d.%d (native %d.%d) %s from %s:%d (the "
+                 "mocap's --natnet-server and --natnet-command-port)", arm.port, *arm.mocap.bitstream,
+                 *arm.mocap.version, settings.natnet_transport, settings.natnet_address, arm.command_port)
         if settings.ready_file is not None:
             write_text_atomically(settings.ready_file, json.dumps(
                 {"serial_port": arm.port, "natnet_command_port": arm.command_port}))

@@ -34,7 +34,8 @@ class ArmStandIn:
         seed: seed of the measurement noise of the streamed tip.
         boot_s: the board's bootloader time after each open of its port, s.
         max_speed_steps_s, accel_steps_s2: the steppers' limits, steps/s and steps/s^2.
-        natnet: keyword arguments of :class:`NatNetTwin` (version, rate, transport, ports, rigid body).
+        natnet: keyword arguments of :class:`NatNetTwin` (native version, bitstream version and reply,
+            rate, transport, ports, rigid body).
 
     ``port`` is the serial device to open, ``command_port`` the NatNet command port (once entered).
     """

@@ -113,6 +113,8 @@ class NatNetTwin:
             raise InputError("rate_hz", f"{rate_hz} is not a positive rate")
         if noise_mm < 0:
             raise InputError("noise_mm", f"{noise_mm} is negative")
+        if bitstream_delay_s < 0:
+            raise InputError("bitstream_delay_s", f"{bitstream_delay_s} is negative")
         if bitstream_reply not in ("answer", "unrecognized", "silent"):
             raise InputError("bitstream_reply", f"{bitstream_reply!r} is not answer, unrecognized or silent")
         self.tip_source, self.version = tip_source, natnet.parse_version(version, "version")

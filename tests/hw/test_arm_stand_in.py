@@ -12,9 +12,13 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from pydantic import ValidationError
 
+from services.hwtwin.service import HardwareTwinSettings, stand_in
+from services.shell import parse_settings
 from shared.arm.params import ArmParams
 from shared.arm.twin import SimArm
+from shared.errors import InputError
 from shared.hw.arm_stand_in import ArmStandIn
 from shared.hw.natnet_reader import NatNetReader
 from shared.hw.serial_arm import SerialArm
@@ -108,3 +112,41 @@ def test_a_command_port_in_use_ends_the_command_with_its_reason(tmp_path: Path) 
                                  str(arm.command_port)], capture_output=True, text=True, timeout=60)
     assert result.returncode == 2
     assert "Address already in use" in result.stderr
+
+
+@pytest.mark.parametrize(("options", "bitstream", "read_as"), [
+    (["--natnet-bitstream", "3.1"], (3, 1), (3, 1)),  # Motive set to stream lower than it runs
+    (["--natnet-bitstream", "3.1", "--natnet-bitstream-delay-s", "0.3"], (3, 1), (3, 1)),  # late, within the wait
+    (["--natnet-version", "3.1", "--natnet-bitstream-reply", "unrecognized"], None, (3, 1)),  # an older server
+])
+def test_an_auto_reader_reads_the_version_the_stand_in_streams(options, bitstream, read_as) -> None:
+    settings = parse_settings(HardwareTwinSettings, ["--boot-s", "0", "--natnet-command-port", "0", *options])
+    with stand_in(settings) as arm, reader_of(arm.command_port) as reader:
+        assert reader.given is None  # auto: asks the stand-in
+        assert reader.server_info.version == arm.mocap.version
+        assert reader.bitstream == bitstream and reader.version == read_as == arm.mocap.bitstream
+        frame = reader.newest(2.0)
+        assert frame is not None and 1 in frame.rigid_bodies
+        assert reader.malformed == 0
+
+
+@pytest.mark.parametrize(("fields", "field", "says"), [
+    ({"natnet_bitstream": "4.2"}, "natnet_bitstream", "'4.1'"),
+    ({"natnet_version": "3.1", "natnet_bitstream": "4.0"}, "natnet_bitstream", "above the native natnet_version 3.1"),
+    ({"natnet_bitstream_reply": "maybe"}, "natnet_bitstream_reply", "'silent'"),
+    ({"natnet_bitstream_delay_s": -0.1}, "natnet_bitstream_delay_s", "greater than or equal to 0"),
+])
+def test_bad_bitstream_settings_are_refused_naming_the_field(fields, field, says) -> None:
+    with pytest.raises(ValidationError, match=says) as info:
+        HardwareTwinSettings(**fields)
+    assert info.value.errors()[0]["loc"] == (field,)
+
+
+@pytest.mark.parametrize(("natnet", "field"), [
+    ({"version": "3.1", "bitstream": "4.1"}, "bitstream"), ({"bitstream_reply": "maybe"}, "bitstream_reply"),
+    ({"bitstream_delay_s": -0.1}, "bitstream_delay_s"),
+])
+def test_the_stand_in_refuses_bad_bitstream_knobs_naming_them(natnet, field) -> None:
+    with pytest.raises(InputError) as info:
+        ArmStandIn(boot_s=0.0, natnet=natnet)
+    assert info.value.field == field
