@@ -24,6 +24,7 @@ from typing import Literal
 from shared.errors import EtdeepcError
 from shared.hw import natnet
 from shared.hw import natnet_requests as requests
+from shared.hw.udp_thread import UdpThread
 
 log = logging.getLogger(__name__)
 
@@ -35,7 +36,7 @@ class NatNetLinkError(EtdeepcError):
     """The NatNet server could not be reached, or its sockets could not be opened."""
 
 
-class NatNetReader:
+class NatNetReader(UdpThread):
     """Receive NatNet frames: a context manager with a receiving thread.
 
     Args:
@@ -56,6 +57,7 @@ class NatNetReader:
                  server: str = "127.0.0.1", command_port: int = natnet.COMMAND_PORT,
                  group: str = natnet.MULTICAST_GROUP, data_port: int = natnet.DATA_PORT, interface: str = "0.0.0.0",
                  keepalive_s: float = 1.0, connect_timeout_s: float = 2.0, bitstream_timeout_s: float = 1.0) -> None:
+        super().__init__("natnet reader")
         self.given = None if version == "auto" else natnet.parse_version(version)
         self.transport, self.server, self.command_port = transport, server, command_port
         self.group, self.data_port, self.interface = group, data_port, interface
@@ -69,10 +71,6 @@ class NatNetReader:
         self._cond = threading.Condition()
         self._frame: natnet.Frame | None = None
         self._taken = self._seq = 0
-        self._stop = threading.Event()
-        self._thread: threading.Thread | None = None
-        self._command: socket.socket | None = None
-        self._data: socket.socket | None = None
 
     @property
     def local_address(self) -> tuple[str, int]:
@@ -80,34 +78,6 @@ class NatNetReader:
         if self._command is None:
             raise NatNetLinkError("the NatNet reader is not open: use it as a context manager")
         return self._command.getsockname()
-
-    def __enter__(self) -> NatNetReader:
-        try:
-            self._open()
-            if self.given is None:
-                self._discover()
-            elif self.transport == "unicast":
-                self._send(requests.connect_request())
-                self._send(requests.bitstream_request())
-                self._asking_until = time.monotonic() + self.bitstream_timeout_s
-        except BaseException:
-            self.close()
-            raise
-        self._thread = threading.Thread(target=self._receive, daemon=True, name="natnet reader")
-        self._thread.start()
-        return self
-
-    def __exit__(self, *_exc: object) -> None:
-        self.close()
-
-    def close(self) -> None:
-        """Stop the thread and close the sockets."""
-        self._stop.set()
-        if self._thread is not None:
-            self._thread.join(5.0)
-        for sock in (self._command, self._data):
-            if sock is not None:
-                sock.close()
 
     def newest(self, timeout_s: float) -> natnet.Frame | None:
         """The newest frame not handed out yet, waiting up to ``timeout_s`` s; None if none came."""
@@ -118,6 +88,16 @@ class NatNetReader:
             return self._frame
 
     def _open(self) -> None:
+        """Bind the sockets, then ask the server for its version (auto) or, in unicast, connect and ask."""
+        self._bind()
+        if self.given is None:
+            self._discover()
+        elif self.transport == "unicast":
+            self._send(requests.connect_request())
+            self._send(requests.bitstream_request())
+            self._asking_until = time.monotonic() + self.bitstream_timeout_s
+
+    def _bind(self) -> None:
         try:
             self._command = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
             self._command.bind((self.interface, 0))
@@ -178,7 +158,7 @@ class NatNetReader:
                 return True
         return False
 
-    def _receive(self) -> None:
+    def _serve(self) -> None:
         sockets = [s for s in (self._command, self._data) if s is not None]
         alive_at = time.monotonic()
         while not self._stop.is_set():

@@ -28,6 +28,7 @@ import numpy as np
 
 from shared.errors import EtdeepcError, InputError
 from shared.hw import natnet
+from shared.hw.udp_thread import UdpThread
 
 log = logging.getLogger(__name__)
 
@@ -84,7 +85,7 @@ def encode_bitstream_reply(version: tuple[int, int]) -> bytes:
     return struct.pack("<HH", natnet.NAT_RESPONSE, len(payload)) + payload
 
 
-class NatNetTwin:
+class NatNetTwin(UdpThread):
     """A NatNet server stand-in on ``address``: a context manager serving in a thread.
 
     Args:
@@ -109,6 +110,7 @@ class NatNetTwin:
                  address: str = "127.0.0.1", command_port: int = 0, group: str = natnet.MULTICAST_GROUP,
                  data_port: int = natnet.DATA_PORT, interface: str = "127.0.0.1", noise_mm: float = 0.0,
                  seed: int = 0, client_timeout_s: float = 10.0, bitstream_delay_s: float = 0.0) -> None:
+        super().__init__("natnet twin")
         if not rate_hz > 0:
             raise InputError("rate_hz", f"{rate_hz} is not a positive rate")
         if noise_mm < 0:
@@ -132,10 +134,6 @@ class NatNetTwin:
         self._sent = threading.Condition(self._lock)
         self._state: BodyState = "tracked"
         self._clients: dict[tuple[str, int], float] = {}
-        self._stop = threading.Event()
-        self._thread: threading.Thread | None = None
-        self._command: socket.socket | None = None
-        self._data: socket.socket | None = None
         self.frames_sent = 0
         self._start = 0.0
 
@@ -172,34 +170,16 @@ class NatNetTwin:
             tip_mm = tip_mm + self._rng.normal(0.0, self.noise_mm, 3)
         return encode_frame(number, self.bitstream, self.rigid_body_id, tip_mm / 1000.0, self._state, timestamp_s)
 
-    def __enter__(self) -> NatNetTwin:
+    def _open(self) -> None:
+        """Bind the command port and, for multicast, open the data socket; the stream's clock starts."""
         self._command = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        try:
-            self._command.bind((self.address, self._requested_port))
-            if self.transport == "multicast":
-                self._data = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-                self._data.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_IF, socket.inet_aton(self.interface))
-                self._data.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_TTL, 1)
-                self._data.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_LOOP, 1)
-        except OSError:
-            self.close()
-            raise
+        self._command.bind((self.address, self._requested_port))
+        if self.transport == "multicast":
+            self._data = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            self._data.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_IF, socket.inet_aton(self.interface))
+            self._data.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_TTL, 1)
+            self._data.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_LOOP, 1)
         self._start = time.monotonic()
-        self._thread = threading.Thread(target=self._serve, daemon=True, name="natnet twin")
-        self._thread.start()
-        return self
-
-    def __exit__(self, *_exc: object) -> None:
-        self.close()
-
-    def close(self) -> None:
-        """Stop serving and close the sockets."""
-        self._stop.set()
-        if self._thread is not None:
-            self._thread.join(5.0)
-        for sock in (self._command, self._data):
-            if sock is not None:
-                sock.close()
 
     def _serve(self) -> None:
         next_at = time.monotonic()
