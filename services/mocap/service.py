@@ -8,6 +8,10 @@ With ``--source natnet`` (the real arm) each OptiTrack frame's rigid body of the
 pose (axes mapped, m -> mm, offset added, ``frame`` = the NatNet frame number), labelled with the
 episode and step of the newest ``plant/state`` (episode 0, step None before any); a frame where
 the body is untracked or missing publishes nothing (see :class:`shared.hw.natnet_pose.TipTracker`).
+
+With ``--calibrate`` (NatNet only) it opens no bus: it averages ``--calibrate-frames`` frames of
+the straight arm's tip, prints the ``--offset-mm`` option that puts that tip at (0, 0, -L) and
+exits (:mod:`shared.hw.calibration`).
 """
 
 from __future__ import annotations
@@ -18,12 +22,15 @@ import threading
 import time
 from typing import Literal
 
-from pydantic import Field, ValidationInfo, field_validator
+import numpy as np
+from pydantic import Field, ValidationInfo, field_validator, model_validator
 from pydantic_settings import SettingsConfigDict
 
 from services.shell import POLL_S, SingleWorkerSettings, declare_ready
+from shared.arm.params import ArmParams
 from shared.bus import open_bus
 from shared.errors import EtdeepcError, InputError
+from shared.hw.calibration import MIN_FRAMES, CalibrationError, calibrate
 from shared.hw.natnet_pose import IDENTITY_AXES, TipTracker, axis_map
 from shared.hw.natnet_reader import NatNetReader
 from shared.limits import WaitSeconds
@@ -55,6 +62,10 @@ class MocapSettings(SingleWorkerSettings):
         "multicast", description="how Motive streams: to the multicast group, or to each connected client")
     natnet_axes: str = Field(IDENTITY_AXES, description="arm x,y,z from the mocap's axes, each of x, y, z once with "
                              "an optional sign (Motive's Y-up frame: x,-z,y)")
+    calibrate: bool = Field(False, description="NatNet only: average calibrate_frames frames of the straight arm's "
+                            "tip, print the --offset-mm that puts it at (0, 0, -L), and exit (no bus)")
+    calibrate_frames: int = Field(240, ge=MIN_FRAMES, le=1_000_000,
+                                  description="frames --calibrate averages (240: 2 s at 120 Hz)")
 
     @field_validator("natnet_axes")
     @classmethod
@@ -76,6 +87,13 @@ class MocapSettings(SingleWorkerSettings):
             raise ValueError(f"{value} is not a multicast address (224.0.0.0/4)")
         return value
 
+    @model_validator(mode="after")
+    def _calibrate_the_real_mocap(self) -> MocapSettings:
+        if self.calibrate and self.source != "natnet":
+            raise ValueError("calibrate: only the NatNet source is calibrated (the twin's tip needs no offset); "
+                             "add --source natnet")
+        return self
+
 
 def pose_from_state(state: ArmState, frame: int, offset_mm: Vec3) -> TipPose:
     """The tip pose of one twin measurement (raises EtdeepcError if the state has none)."""
@@ -88,6 +106,8 @@ def pose_from_state(state: ArmState, frame: int, offset_mm: Vec3) -> TipPose:
 
 def run(settings: MocapSettings, stop: threading.Event) -> int:
     """Forward twin measurements as tip poses until ``stop``."""
+    if settings.calibrate:
+        return run_calibration(settings, stop)
     if settings.source == "natnet":
         return run_natnet(settings, stop)
     with open_bus(settings, "mocap") as bus:
@@ -154,4 +174,41 @@ def run_natnet(settings: MocapSettings, stop: threading.Event) -> int:
                 poses.put(pose)
         log.info("NatNet: %d frames, %d poses, %d untracked, %d without the body, %d malformed packets",
                  reader.frames, tracker.published, tracker.untracked, tracker.missing, reader.malformed)
+    return 0
+
+
+def run_calibration(settings: MocapSettings, stop: threading.Event) -> int:
+    """Average ``calibrate_frames`` NatNet frames of the straight arm's tip, print the ``--offset-mm``
+    option that puts it at (0, 0, -L) on stdout, and return 0 (1 when stopped first).
+
+    Raises :class:`CalibrationError` when no tip (no frame, or none with the body tracked) comes
+    for ``stale_after_s``, or the tip moved (:func:`shared.hw.calibration.calibrate`).
+    """
+    tracker = TipTracker(settings.rigid_body_id, settings.natnet_axes)  # no offset: that is what is measured
+    straight = np.array([0.0, 0.0, -ArmParams().module.length_mm])
+    tips: list[np.ndarray] = []
+    with open_reader(settings) as reader:
+        log.info("calibrating on %d frames of rigid body %d (NatNet %d.%d, %s from %s): keep the arm straight and "
+                 "still", settings.calibrate_frames, settings.rigid_body_id, *reader.version,
+                 settings.natnet_transport, settings.natnet_server)
+        last_tip_at = time.monotonic()
+        while len(tips) < settings.calibrate_frames:
+            if stop.is_set():
+                log.info("stopped after %d of %d frames; no offset", len(tips), settings.calibrate_frames)
+                return 1
+            frame = reader.newest(POLL_S)
+            if frame is not None and (pose := tracker.pose(frame, 0, None)) is not None:
+                tips.append(np.array([pose.x_mm, pose.y_mm, pose.z_mm]))
+                last_tip_at = time.monotonic()
+            elif time.monotonic() - last_tip_at > settings.stale_after_s:
+                raise CalibrationError(
+                    f"no tip of rigid body {settings.rigid_body_id} for {settings.stale_after_s:g} s after "
+                    f"{len(tips)} of {settings.calibrate_frames} frames ({reader.frames} frames read: "
+                    f"{tracker.untracked} untracked, {tracker.missing} without the body; "
+                    f"{reader.malformed} malformed packets)")
+    result = calibrate(np.array(tips), straight)
+    log.info("the straight tip reads (%.3f, %.3f, %.3f) mm without an offset, spread (%.3f, %.3f, %.3f) mm over %d "
+             "frames (%d untracked, %d without the body); with the offset it reads (%g, %g, %g) mm",
+             *result.mean_mm, *result.spread_mm, result.frames, tracker.untracked, tracker.missing, *straight)
+    print(result.option(), flush=True)  # the result, on stdout: for the mocap's command line
     return 0
