@@ -99,10 +99,10 @@ def run_remote_episode(ports: AgentPorts, policy: TriggerPolicy, plan: EpisodePl
 
     plant_ports = replace(ports.plant, send=send_then_publish)
     if plan.clock == "lockstep":
-        link = LockstepLink(plant_ports, episode, plan.pose_timeout_s, stop, steps=plan.steps)
+        link = LockstepLink(plant_ports, episode, plan.pose_timeout_s, stop, steps=len(reference))
     else:
         link = WallClockLink(plant_ports, episode, plan.rate_hz, plan.pose_timeout_s, plan.settle_s, stop=stop,
-                             steps=plan.steps)
+                             steps=len(reference))  # a file's reference is as long as the file
 
     start = time.perf_counter()
     episode_log = run_episode(link, loop, policy, reference, rho=plan.rho, seed=plan.seed, on_step=hold)

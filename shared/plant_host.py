@@ -144,9 +144,10 @@ class PlantHost:
         return self.commanded_at + timeout_s
 
     def watchdog(self, timeout_s: float) -> bool:
-        """Once :meth:`watchdog_due`, send the arm home (0, 0, 0), log a warning and publish the
-        state (a held sample, labelled with the last step applied); True when it did. Held samples
-        then hold home, until a command of the episode or a reset."""
+        """Once :meth:`watchdog_due`, send the arm home (0, 0, 0), log why (a warning mid-episode,
+        an info line after the episode's last step: :meth:`episode_over`) and publish the state (a
+        held sample, labelled with the last step applied); True when it did. Held samples then hold
+        home, until a command of the episode or a reset."""
         with self.lock:
             due = self.watchdog_due(timeout_s)
             if due is None or self.now() < due:

@@ -111,11 +111,16 @@ def read_recording(path: Path, keep: Callable[[RecordedMessage], None] | None = 
     try:
         return _Reader(path, data, keep).read()
     except _KeepError as failed:
-        raise failed.__cause__ from None
+        error = failed.error
+    raise error  # outside the handler: the callback's error as it was raised, its cause and context kept
 
 
 class _KeepError(Exception):
-    """The ``keep`` callback raised (its error is the cause); none of the errors of damaged bytes."""
+    """The ``keep`` callback raised ``error``; none of the errors of damaged bytes."""
+
+    def __init__(self, error: Exception) -> None:
+        super().__init__()
+        self.error = error
 
 
 class _Reader:
@@ -284,7 +289,7 @@ class _Reader:
             self.keep(RecordedMessage(key, log_time, publish_time, body[MESSAGE.size:], schema, encoding,
                                       intact=span is None))
         except Exception as exc:
-            raise _KeepError from exc
+            raise _KeepError(exc) from None
         self.read_count += 1
         return None
 

@@ -100,8 +100,9 @@ class _Player:
             delay = self.start + (message.log_time_ns - self.selection.first_ns) / 1e9 / self.speed - time.monotonic()
             if delay > 0 and self.stop.wait(delay):
                 self._halt()
-        encoding = message.encoding or encoding_of(model_for_key(message.key))
-        self.publishers[message.key].put(message.data, encoding)
+        if (publisher := self.publishers.get(message.key)) is None:  # the file was replaced meanwhile
+            raise EtdeepcError(f"{message.key}: not in the recording when it was checked; it changed since")
+        publisher.put(message.data, message.encoding or encoding_of(model_for_key(message.key)))
         self.sent += 1
         if self.sent == self.total:
             raise _HaltError  # what follows holds nothing the first pass counted (more only if the file grew since)
@@ -161,8 +162,7 @@ def run(settings: ReplaySettings, stop: threading.Event) -> int:
         with contextlib.suppress(_HaltError):  # stopped, or done
             read_recording(settings.file, player.add)
         if player.stopped:
-            if settings.speed > 0:
-                log.info("stopped after %d messages", player.sent)
+            log.info("stopped after %d messages", player.sent)
             return 0
         log.info("replayed %d messages", player.sent)
     return 0

@@ -40,8 +40,9 @@ class Calibration:
     frames: int
 
     def option(self) -> str:
-        """The mocap option that applies the offset, e.g. ``--offset-mm 1.2345,-0.0321,-183.0010``."""
-        return "--offset-mm " + ",".join(f"{value:.4f}" for value in self.offset_mm)
+        """The mocap option that applies the offset, e.g. ``--offset-mm=-1.2345,0.0321,-183.0010`` (with
+        ``=``: a value starting with a minus sign would be read as an option of its own)."""
+        return "--offset-mm=" + ",".join(f"{value:.4f}" for value in self.offset_mm)
 
 
 def calibrate(tips_mm: np.ndarray, straight_mm: np.ndarray, max_spread_mm: float = MAX_SPREAD_MM) -> Calibration:

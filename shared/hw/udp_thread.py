@@ -9,12 +9,13 @@ from __future__ import annotations
 
 import socket
 import threading
+from abc import ABC, abstractmethod
 from typing import Self
 
 JOIN_S = 5.0  # how long close waits for the thread, s
 
 
-class UdpThread:
+class UdpThread(ABC):
     """A command socket and, when there is one, a data socket, served by a daemon thread.
 
     Args:
@@ -53,10 +54,10 @@ class UdpThread:
             if sock is not None:
                 sock.close()
 
+    @abstractmethod
     def _open(self) -> None:
         """Open ``_command`` (and ``_data``) before the thread starts; raise if they cannot be."""
-        raise NotImplementedError
 
+    @abstractmethod
     def _serve(self) -> None:
         """The thread: serve the sockets until ``_stop`` is set."""
-        raise NotImplementedError

@@ -122,6 +122,8 @@ def test_a_command_port_in_use_ends_the_command_with_its_reason(tmp_path: Path) 
 def test_an_auto_reader_reads_the_version_the_stand_in_streams(options, bitstream, read_as) -> None:
     settings = parse_settings(HardwareTwinSettings, ["--boot-s", "0", "--natnet-command-port", "0", *options])
     with stand_in(settings) as arm, reader_of(arm.command_port) as reader:
+        assert (arm.mocap.bitstream_delay_s, arm.mocap.bitstream_reply) == (
+            settings.natnet_bitstream_delay_s, settings.natnet_bitstream_reply)  # the knobs reach the twin
         assert reader.given is None  # auto: asks the stand-in
         assert reader.server_info.version == arm.mocap.version
         assert reader.bitstream == bitstream and reader.version == read_as == arm.mocap.bitstream

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from services.mocap.service import MocapSettings, run
-from services.shell import main
+from services.shell import main, parse_settings
 from shared.errors import InputError
 from shared.hw.calibration import CalibrationError, calibrate
 from shared.hw.natnet_twin import NatNetTwin
@@ -28,7 +28,10 @@ def test_the_offset_moves_the_mean_tip_onto_the_straight_tip() -> None:
     np.testing.assert_allclose(result.offset_mm, STRAIGHT_MM - tips.mean(axis=0), rtol=0, atol=1e-12)
     np.testing.assert_allclose(result.mean_mm + result.offset_mm, STRAIGHT_MM, atol=1e-12)
     assert result.frames == 200 and np.all(result.spread_mm < 2 * NOISE_MM)
-    assert result.option() == "--offset-mm " + ",".join(f"{v:.4f}" for v in STRAIGHT_MM - tips.mean(axis=0))
+    assert result.option() == "--offset-mm=" + ",".join(f"{v:.4f}" for v in STRAIGHT_MM - tips.mean(axis=0))
+    assert result.offset_mm[0] < 0, "the case where a value after a space would be read as an option"
+    parsed = parse_settings(MocapSettings, ["--source", "natnet", result.option()])
+    np.testing.assert_allclose(parsed.offset_mm, result.offset_mm, atol=5e-5)  # printed to 0.1 um
 
 
 def test_a_moving_tip_too_few_frames_and_bad_arrays_are_refused() -> None:
@@ -54,8 +57,8 @@ def test_calibrate_prints_the_offset_that_puts_the_twin_s_straight_tip_at_its_pl
     with NatNetTwin(lambda: MOCAP_MM, noise_mm=NOISE_MM, seed=1) as twin:
         assert run(settings(twin, calibrate_frames=120), threading.Event()) == 0
     printed = capsys.readouterr().out.strip()
-    assert printed.startswith("--offset-mm ")
-    offset = np.array([float(v) for v in printed.removeprefix("--offset-mm ").split(",")])
+    assert printed.startswith("--offset-mm=")
+    offset = np.array([float(v) for v in printed.removeprefix("--offset-mm=").split(",")])
     # the mean of 120 noisy frames: within 4 standard errors of the true offset
     np.testing.assert_allclose(offset, STRAIGHT_MM - MAPPED_MM, atol=4 * NOISE_MM / np.sqrt(120) + 1e-4)
 
@@ -70,6 +73,17 @@ def test_calibrating_a_tip_that_moves_or_never_shows_fails_naming_why() -> None:
         with pytest.raises(CalibrationError, match=r"no tip of rigid body 1 for 0\.3 s after 0 of 60 frames \(\d+ "
                                                    r"frames read: [1-9]\d* untracked, 0 without the body"):
             run(settings(twin, calibrate_frames=60, stale_after_s=0.3), threading.Event())
+
+
+def test_a_gap_shorter_than_the_stale_time_only_delays_the_calibration(capsys) -> None:
+    with NatNetTwin(lambda: MOCAP_MM) as twin:
+        gap = [threading.Timer(1.2, twin.set_body, ["untracked"]), threading.Timer(1.4, twin.set_body, ["tracked"])]
+        for timer in gap:
+            timer.start()
+        assert run(settings(twin, calibrate_frames=240, stale_after_s=1.0), threading.Event()) == 0  # 2 s of frames
+        for timer in gap:
+            timer.join()
+    assert capsys.readouterr().out.startswith("--offset-mm=")
 
 
 def test_a_stop_ends_a_calibration_without_an_offset(capsys) -> None:

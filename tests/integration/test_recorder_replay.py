@@ -479,8 +479,8 @@ def test_a_stop_during_a_replay_at_full_speed_ends_it(bus_config, tmp_path, monk
 
 
 def test_an_error_of_publishing_is_raised_not_read_as_damage(bus_config, tmp_path, monkeypatch):
-    """The reader takes a ValueError inside a chunk for damaged bytes and reads on; one raised while
-    publishing during the second pass ends the replay with it."""
+    """A ValueError inside a chunk is what damaged bytes make the reader's parser raise; one raised
+    while publishing during the second pass is not taken for that: it ends the replay."""
     from shared.bus import RawPublisher
 
     path = tmp_path / "poses.mcap"

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import itertools
 import json
 import signal
 import zipfile
@@ -75,7 +76,6 @@ def test_run_training_writes_policy_curve_and_provenance(tmp_path) -> None:
     assert record["provenance"]["git_revision"] and "stable-baselines3" in record["provenance"]["versions"]
     assert "circle" not in json.dumps(record["validation_references"]).replace("circle_", "")
     assert record["selected"]["episode"] in (1, 2, 3) and "val_score" in record["selected"]
-    assert record["final_validation"] and record["selected"]["trained_timesteps"] in (0, 200, 400, 600)
     with zipfile.ZipFile(policy) as archive:
         meta = json.loads(archive.read("etdeepc.json"))
     assert meta["algo"] == "ppo" and meta["rho"] == 1.0 and meta["checkpoint"] == "validation"
@@ -124,6 +124,22 @@ def test_a_validation_is_labelled_with_the_steps_its_weights_have_learned_from(s
 
     model.learn(600, callback=CurveRecorder(tmp_path / "curve.csv", validate))
     assert seen == [(1, 200, 0, True), (2, 400, 200, False), (3, 600, 400, False)]
+
+
+@pytest.mark.parametrize("best, selected", [("first", (1, 200, 0)), ("final", (2, 400, 400))])
+def test_the_kept_checkpoint_says_how_many_steps_its_weights_learned_from(tmp_path, monkeypatch, best,
+                                                                          selected) -> None:
+    """Validations at episodes 1 and 2 (before their rollouts' updates) and at the end (after the last)."""
+    calls = itertools.count()  # two validation references a check
+
+    def scripted(*_args) -> float:
+        first = next(calls) < 2
+        return float(first) if best == "first" else -float(first)
+
+    monkeypatch.setattr("shared.rl.training.score", scripted)
+    run_training(TrainConfig(algo="ppo", rho=1.0, seed=0, steps=400, validate_every=1), tmp_path)
+    kept = json.loads((tmp_path / "config.json").read_text())["selected"]
+    assert (kept["episode"], kept["timesteps"], kept["trained_timesteps"]) == selected
 
 
 def test_validation_ties_go_to_the_later_checkpoint() -> None:

@@ -52,12 +52,13 @@ def test_an_error_of_the_keep_callback_comes_out_as_it_is_never_as_damage(tmp_pa
 
     def keep(message) -> None:
         seen.append(message)
-        if len(seen) == 3:
-            raise ValueError("the caller's own error")  # a ValueError is also what garbage makes mcap raise
+        if len(seen) == 3:  # a ValueError is also what garbage makes mcap raise
+            raise ValueError("the caller's own error") from KeyError("its cause")
 
-    with pytest.raises(ValueError, match="the caller's own error"):
+    with pytest.raises(ValueError, match="the caller's own error") as raised:
         read_recording(path, keep)
     assert len(seen) == 3, "the read ends at the error"
+    assert isinstance(raised.value.__cause__, KeyError), "with its own cause"
 
 
 def test_an_unfinished_file_keeps_its_flushed_chunks(tmp_path):

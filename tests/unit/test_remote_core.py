@@ -151,7 +151,18 @@ def test_each_decision_goes_out_right_after_its_command(controller):
     assert [kind for kind, *_ in events] == ["command", "decision"] * 6
     assert all(c[1:] == d[1:] for c, d in zip(events[::2], events[1::2], strict=True))  # same step, same u_t
     assert [step for _, step, _ in events[::2]] == list(range(6))
-    assert [(r.episode, r.steps) for r in wire.resets] == [(2, 6)], "the reset tells the plant the episode's length"
+
+
+@pytest.mark.parametrize("clock", ["lockstep", "wallclock"])
+def test_the_reset_tells_the_plant_the_length_of_the_reference_it_runs(controller, params, clock):
+    from shared.agent_episode import AgentPorts, EpisodePlan, run_remote_episode
+
+    wire = Wire()
+    ports = AgentPorts(plant=wire.ports(), solve=lambda request: answer(controller.solver, request, "here"),
+                       publish_decision=lambda _decision: None)
+    plan = EpisodePlan(steps=6, clock=clock, rate_hz=100.0)  # a file's reference is as long as the file: 4 rows
+    summary, _ = run_remote_episode(ports, PeriodicPolicy(), plan, episode=3, reference=circle(params, 4))
+    assert summary.steps == 4 and [(r.episode, r.steps) for r in wire.resets] == [(3, 4)]
 
 
 @pytest.mark.filterwarnings("ignore:overflow encountered:RuntimeWarning")
