@@ -12,7 +12,20 @@ from pathlib import Path
 
 from pydantic import ValidationError
 
-from services.cli import alive, bench, collect, evaluate, figures, mcap_cmd, run_episode, sweep, train, train_job, up
+from services.cli import (
+    alive,
+    bench,
+    check_arm,
+    collect,
+    evaluate,
+    figures,
+    mcap_cmd,
+    run_episode,
+    sweep,
+    train,
+    train_job,
+    up,
+)
 from services.cli.processes import Terminated, sigterm_interrupts
 from shared.errors import EtdeepcError
 from shared.validate import first_problem
@@ -45,7 +58,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("-q", "--quiet", action="store_true", help="log warnings and errors only")
     parser.add_argument("--version", action="version", version=f"%(prog)s {package_version()}")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
-    for module in (collect, evaluate, bench, train, sweep, figures, up, mcap_cmd, alive, run_episode, train_job):
+    for module in (collect, evaluate, bench, train, sweep, figures, up, mcap_cmd, alive, run_episode, train_job,
+                   check_arm):
         module.register(sub)
     return parser
 

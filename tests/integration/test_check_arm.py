@@ -1,0 +1,50 @@
+"""`etdeepc check-arm` over the real router: the serial plant and the NatNet mocap against the arm's stand-in."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from services.cli.main import main
+from services.mocap.service import MocapSettings
+from services.mocap.service import run as run_mocap
+from services.plant.service import PlantSettings
+from services.plant.service import run as run_plant
+from shared.hw.arm_stand_in import ArmStandIn
+from tests.integration.conftest import settings_for
+
+SPEED, ACCEL = 100_000.0, 1_000_000.0  # steppers that finish a pull well within one 0.1 s step
+
+
+@pytest.mark.parametrize(("mocap_axes", "status", "corrected"), [("x,y,z", 0, "x,y,z"), ("y,-x,z", 1, "x,y,z")])
+def test_check_arm_passes_the_right_mapping_and_names_the_fix_of_a_wrong_one(services, bus_config, endpoint, capsys,
+                                                                             mocap_axes, status, corrected) -> None:
+    with ArmStandIn(seed=0, boot_s=0.05, max_speed_steps_s=SPEED, accel_steps_s2=ACCEL,
+                    natnet={"command_port": 0}) as arm:  # it streams the tip in the arm's frame
+        running = [
+            services(run_plant, settings_for(PlantSettings, bus_config, arm="serial", serial_port=arm.port,
+                                             clock="wallclock", rate_hz=10.0, banner_timeout_s=2.0,
+                                             stepper_speed_steps_s=SPEED, stepper_accel_steps_s2=ACCEL), "plant"),
+            services(run_mocap, settings_for(MocapSettings, bus_config, source="natnet", natnet_transport="unicast",
+                                             natnet_server="127.0.0.1", natnet_command_port=arm.command_port,
+                                             natnet_interface="127.0.0.1", natnet_axes=mocap_axes), "mocap")]
+        rc = main(["check-arm", "--connect", endpoint, "--rate-hz", "10", "--hold-s", "0.5", "--axes", mocap_axes,
+                   "--wait-s", "30", "--json"])
+        for service in running:  # before the stand-in goes: the plant homes the arm as it stops
+            assert service.stop() == 0
+    result = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert rc == status and result["ok"] is (status == 0) and result["corrected_axes"] == corrected
+    assert max(result["angles_deg"]) < 5.0 and all(0.9 < scale < 1.1 for scale in result["scales"])
+    if status:
+        assert result["problems"] == [f"the displacements match the twin's with the axes permuted: use "
+                                      f"--natnet-axes {corrected}"]
+
+
+def test_check_arm_without_a_plant_says_so_and_bad_input_is_named(endpoint, capsys) -> None:
+    assert main(["check-arm", "--connect", endpoint, "--wait-s", "0.5"]) == 3
+    assert "the plant is not alive after 0.5 s" in capsys.readouterr().err
+    assert main(["check-arm", "--axes", "x,x,z"]) == 2
+    assert "axes: 'x,x,z': each of x, y, z must appear exactly once" in capsys.readouterr().err
+    assert main(["check-arm", "--pull-steps", "5000"]) == 2
+    assert "pull_steps: 5000 is outside (0, 3200] steps" in capsys.readouterr().err
