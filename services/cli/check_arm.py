@@ -10,8 +10,8 @@ mounting, and their lengths at the size of a motor step. The arm is sent home at
 when the check is interrupted or fails.
 
 Exit status: 0 the arm moves as the twin does; 1 it does not (the report says what is wrong); 2
-bad input, another client driving the plant, a failed reset, or no router; 3 the plant or the
-mocap not alive, or no fresh pose in time.
+bad input, another client driving the plant, a reset refused, or no router; 3 the plant or the
+mocap not alive, or no reset answer or fresh pose in time.
 """
 
 from __future__ import annotations
@@ -71,6 +71,7 @@ class PlantWatch:
     def __init__(self, states: Subscription[ArmState]) -> None:
         self.states = states
         self.episode: int | None = None  # this check's, once its reset is answered
+        self.taken = False  # another client's state came since: the plant is no longer this check's
 
     def busy(self, window_s: float) -> ArmState | None:
         """A state showing that commands or resets moved the plant within ``window_s`` s, or None.
@@ -99,6 +100,7 @@ class PlantWatch:
         """Raise :class:`EtdeepcError` if a state of another episode came since the reset."""
         while (state := self.states.recv(0.0)) is not None:
             if state.episode != self.episode:
+                self.taken = True
                 raise EtdeepcError(f"another client took the plant (its episode {state.episode}, step {state.step}): "
                                    "let nothing else drive it during the check")
 
@@ -165,7 +167,9 @@ def cmd_check_arm(args: argparse.Namespace) -> int:
             return timed_out(args.command, TimeoutError(str(exc)))
         finally:
             bar.close()
-            if not finished and link.t > 0:  # interrupted or failed: home now, not when the watchdog acts (if any)
+            # interrupted or failed: home now, not when the plant's watchdog acts (if it is on); a plant
+            # that another client took is left to it
+            if not finished and link.t > 0 and not watch.taken:
                 home_now(bus.client(RESET, homing_s), link.episode)
     result = check_axes(measured, predicted_moves(pulls, params), axes)
     if args.json:

@@ -96,6 +96,30 @@ def test_an_interrupted_check_sends_the_arm_home(services, bus, bus_config, endp
     assert homed is not None and homed.episode == pulled.episode and homed.motor_steps == (0.0, 0.0, 0.0)
 
 
+def test_a_check_whose_plant_another_client_takes_stops_and_leaves_the_plant_to_it(services, bus, bus_config,
+                                                                                   endpoint, monkeypatch, capsys):
+    from services.cli import check_arm
+
+    services(run_plant, settings_for(PlantSettings, bus_config, clock="wallclock", rate_hz=10.0), "plant")
+    services(run_mocap, settings_for(MocapSettings, bus_config), "mocap")
+    states, reset = bus.fifo(STATE), bus.client(RESET, 10)
+    measure = check_arm.measure_moves
+
+    def taken(arm, pulls, hold, tail, on_step):
+        def step_then_take(done: int, total: int) -> None:
+            if done == hold + 2:
+                reset.call(ResetRequest(episode=9))  # another client's episode
+            on_step(done, total)
+
+        return measure(arm, pulls, hold, tail, on_step=step_then_take)
+
+    monkeypatch.setattr(check_arm, "measure_moves", taken)
+    assert main(["check-arm", "--connect", endpoint, "--rate-hz", "10", *FAST]) == 2
+    assert "another client took the plant (its episode 9, step -1)" in capsys.readouterr().err
+    assert states.recv_where(lambda state: state.episode == 9, 5.0) is not None
+    assert states.recv_where(lambda state: state.episode != 9, 1.0) is None, "the check did not reset it back"
+
+
 def test_check_arm_without_a_plant_says_so_and_bad_input_is_named(endpoint, capsys) -> None:
     assert main(["check-arm", "--connect", endpoint, "--wait-s", "0.5"]) == 3
     assert "the plant is not alive after 0.5 s" in capsys.readouterr().err
