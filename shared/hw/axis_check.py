@@ -4,8 +4,9 @@ Pulling tendon i alone by p steps bends the arm towards it: the twin predicts th
 displacement (sideways along the tendon's direction, 0, 120 or 240 deg, and a small rise). The
 measured displacements are compared with those predictions:
 
-* matched by a signed permutation of the axes other than the identity: the mocap's axis mapping
-  (``--natnet-axes``) is off by it, and the mapping that corrects it is named;
+* matched by a rotation of the axes other than the identity (a signed permutation of
+  determinant 1: both frames are right-handed): the mocap's axis mapping (``--natnet-axes``) is
+  off by it, and the mapping that corrects it is named;
 * matched by none: turned sideways beyond :data:`MAX_TURN_DEG` whatever the permutation (about
   30 deg: the tendons in a cyclic order against the twin's; else the arm mounted turned against
   the mocap's axes), or mirrored, which no rotation undoes and shows as a tip that sinks
