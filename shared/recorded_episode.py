@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import collections
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 
@@ -18,37 +19,75 @@ from shared.episode import EpisodeLog
 from shared.errors import EtdeepcError
 from shared.messages import EpisodeSummary, TipPose, TriggerDecision
 from shared.metrics import stage_reward
-from shared.recording_read import Recording
+from shared.recording_read import RecordedMessage, Recording, read_recording
 from shared.topics import DECISION, EPISODE, TIP, split_key
 
+AGENT_MODELS = {DECISION.path: TriggerDecision, TIP.path: TipPose, EPISODE.path: EpisodeSummary}
 
-def _decoded(recording: Recording, models: dict[str, type],
-             undecodable: collections.Counter[str] | None = None,
-             unverified: collections.Counter[str] | None = None) -> list:
-    """The messages on keys ending in a path of ``models`` that decode as its model, in file order; the
-    others are counted per key in ``undecodable``, and those decoded from a chunk that fails its CRC
-    check in ``unverified``."""
-    out = []
-    for message in recording.messages:
+
+class _Gathered:
+    """What the rebuild of ``episode`` takes from a recording, gathered one message at a time in
+    file order (:meth:`add`), so that a file need not be held: the episode ids of the decisions,
+    and of ``episode`` (None: the ids only) its decisions, the pose of each step and its summary.
+
+    Decision, tip pose and summary messages of any episode that do not decode are counted per key
+    in ``undecodable``, those decoded from a chunk that fails its CRC check in ``unverified``.
+    """
+
+    def __init__(self, episode: int | None) -> None:
+        self.episode = episode
+        self.read = 0  # messages given
+        self.ids: dict[int, None] = {}
+        self.decisions: dict[int, TriggerDecision] = {}
+        self.poses: dict[int, TipPose] = {}
+        self.summary: EpisodeSummary | None = None
+        self.undecodable: collections.Counter[str] = collections.Counter()
+        self.unverified: collections.Counter[str] = collections.Counter()
+
+    def add(self, message: RecordedMessage) -> None:
+        """Take ``message`` into account (see the class docstring and :func:`rebuild`)."""
+        self.read += 1
         try:
-            model = models.get(split_key(message.key)[1])
+            path = split_key(message.key)[1]
         except EtdeepcError:
-            continue  # a key outside softarm/<arm>/...: not one of the agent's
-        if model is None:
-            continue
+            return  # a key outside softarm/<arm>/...: not one of the agent's
+        if (model := AGENT_MODELS.get(path)) is None or (self.episode is None and model is not TriggerDecision):
+            return
         try:
-            out.append(decode(model, message.data, message.key, message.encoding))
-            if unverified is not None and not message.intact:
-                unverified[message.key] += 1
+            decoded = decode(model, message.data, message.key, message.encoding)
         except EtdeepcError:
-            if undecodable is not None:
-                undecodable[message.key] += 1  # a damaged message does not spoil the rest, but it is counted
-    return out
+            self.undecodable[message.key] += 1  # a damaged message does not spoil the rest, but it is counted
+            return
+        if not message.intact:
+            self.unverified[message.key] += 1
+        if isinstance(decoded, TriggerDecision):
+            self.ids.setdefault(decoded.episode)
+        if self.episode is None or decoded.episode != self.episode:
+            return
+        if isinstance(decoded, TriggerDecision):
+            self.decisions[decoded.step] = decoded
+        elif isinstance(decoded, EpisodeSummary):
+            self.summary = decoded
+        elif decoded.source == "natnet":
+            if self.summary is None:  # after the summary: the arm held or homed
+                self.poses[decoded.step] = decoded
+        else:
+            self.poses.setdefault(decoded.step, decoded)
+
+
+def _gather(source: Recording | Path, episode: int | None) -> tuple[_Gathered, Recording]:
+    """:class:`_Gathered` of ``source``: a recording's messages, or a file's, read without holding them."""
+    gathered = _Gathered(episode)
+    if isinstance(source, Recording):
+        for message in source.messages:
+            gathered.add(message)
+        return gathered, source
+    return gathered, read_recording(source, gathered.add)
 
 
 def episodes_in(recording: Recording) -> list[int]:
     """Episode ids with at least one decision, in order of appearance."""
-    return list(dict.fromkeys(d.episode for d in _decoded(recording, {DECISION.path: TriggerDecision})))
+    return list(_gather(recording, None)[0].ids)
 
 
 @dataclass(frozen=True)
@@ -68,6 +107,7 @@ class RebuiltEpisode:
             any episode): their values may differ from those recorded.
         damaged: the recording's damage, as text (see :class:`shared.recording_read.Damage`).
         finished: whether the recording is a finished file.
+        read: messages the recording held (readable ones, of every key).
     """
 
     episode: int
@@ -79,6 +119,7 @@ class RebuiltEpisode:
     unverified: dict[str, int] = field(default_factory=dict)
     damaged: list[str] = field(default_factory=list)
     finished: bool = True
+    read: int = 0
 
     @property
     def steps(self) -> int:
@@ -116,8 +157,9 @@ class RebuiltEpisode:
         return out
 
 
-def rebuild(recording: Recording, episode: int | None = None, rho: float | None = None) -> RebuiltEpisode:
-    """Rebuild ``episode`` (default: the last one) and say what the recording lacks of it.
+def rebuild(source: Recording | Path, episode: int | None = None, rho: float | None = None) -> RebuiltEpisode:
+    """Rebuild ``episode`` (default: the last one) of a recording, or of the file ``source`` (read
+    twice, holding only the episode's steps), and say what the recording lacks of it.
 
     ``rho`` defaults to the summary's, else 0.5. Each step takes its first recorded pose, the
     answer to its command (a wall-clock plant samples a held command again later, with the same
@@ -127,28 +169,16 @@ def rebuild(recording: Recording, episode: int | None = None, rho: float | None 
     frames after the summary hold the arm after the episode). The first step without a decodable
     decision or pose ends the log; a log without step 0 is an error.
     """
-    ids = episodes_in(recording)
+    found, recording = _gather(source, None)
+    ids = list(found.ids)
     if not ids:
         damaged = f" (the file is damaged: {recording.damage[0]})" if recording.damage else ""
         raise EtdeepcError(f"{recording.path}: no agent decisions recorded{damaged}")
     episode = ids[-1] if episode is None else episode
     if episode not in ids:
         raise EtdeepcError(f"{recording.path}: no episode {episode}; recorded: {ids}")
-    undecodable: collections.Counter[str] = collections.Counter()
-    unverified: collections.Counter[str] = collections.Counter()
-    decisions = {d.step: d for d in _decoded(recording, {DECISION.path: TriggerDecision}, undecodable, unverified)
-                 if d.episode == episode}
-    poses: dict[int, TipPose] = {}
-    summary: EpisodeSummary | None = None
-    for message in _decoded(recording, {TIP.path: TipPose, EPISODE.path: EpisodeSummary}, undecodable, unverified):
-        if message.episode != episode:
-            continue
-        if isinstance(message, EpisodeSummary):
-            summary = message
-        elif message.source == "natnet" and summary is None:  # after the summary: the arm held or homed
-            poses[message.step] = message
-        elif message.source != "natnet":
-            poses.setdefault(message.step, message)
+    gathered, recording = _gather(source, episode)
+    decisions, poses, summary = gathered.decisions, gathered.poses, gathered.summary
     rho = rho if rho is not None else summary.rho if summary is not None else 0.5
     steps = 0
     while steps in decisions and steps in poses:
@@ -166,13 +196,13 @@ def rebuild(recording: Recording, episode: int | None = None, rho: float | None 
         log.append(y, np.array(d.motor_steps), d.proposed, d.solve, d.reason, d.solve_time_s,
                    stage_reward(np.asarray(d.ref_mm, dtype=float) - y, d.solve, rho), d.solve_error is not None)
     return RebuiltEpisode(episode, log, summary, last_step, lacks if last_step > steps else None,
-                          dict(sorted(undecodable.items())), dict(sorted(unverified.items())),
-                          [str(d) for d in recording.damage], recording.finished)
+                          dict(sorted(gathered.undecodable.items())), dict(sorted(gathered.unverified.items())),
+                          [str(d) for d in recording.damage], recording.finished, gathered.read)
 
 
-def rebuild_episode(recording: Recording, episode: int | None = None,
+def rebuild_episode(source: Recording | Path, episode: int | None = None,
                     rho: float | None = None) -> tuple[EpisodeLog, EpisodeSummary | None]:
     """The log of ``episode`` (default: the last one) and its summary message if recorded; see
     :func:`rebuild`, which also says what the recording lacks of the episode."""
-    rebuilt = rebuild(recording, episode, rho)
+    rebuilt = rebuild(source, episode, rho)
     return rebuilt.log, rebuilt.summary

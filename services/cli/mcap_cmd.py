@@ -9,24 +9,21 @@ from __future__ import annotations
 
 import argparse
 import logging
+from collections.abc import Sequence
 from pathlib import Path
-from typing import TYPE_CHECKING
 
 from services.cli.options import PLOT_SUFFIXES, check_reward_rho, emit_json, output_file
 from shared.metrics import rmse_window
 
-if TYPE_CHECKING:
-    from shared.recording_read import Recording
-
 log = logging.getLogger(__name__)
 
 
-def _warn_if_incomplete(path: Path, recording: Recording, read: int) -> None:
-    """Say when ``recording`` (``read`` messages read) is damaged or unfinished."""
-    if recording.damage:
-        more = f" (and {len(recording.damage) - 1} more damaged places)" if len(recording.damage) > 1 else ""
-        log.warning("%s is damaged: %s%s; showing its %d readable messages", path, recording.damage[0], more, read)
-    elif not recording.finished:
+def _warn_if_incomplete(path: Path, damage: Sequence[object], finished: bool, read: int) -> None:
+    """Say when the recording at ``path`` (``read`` messages read) is damaged or unfinished."""
+    if damage:
+        more = f" (and {len(damage) - 1} more damaged places)" if len(damage) > 1 else ""
+        log.warning("%s is damaged: %s%s; showing its %d readable messages", path, damage[0], more, read)
+    elif not finished:
         log.warning("%s is unfinished (recorder killed?): showing its %d readable messages", path, read)
 
 
@@ -45,7 +42,7 @@ def cmd_summary(args: argparse.Namespace) -> int:
 
     tally = Tally()  # the messages are counted as they are read, not kept
     recording = read_recording(args.file, tally.add)
-    _warn_if_incomplete(args.file, recording, tally.per_key.total())
+    _warn_if_incomplete(args.file, recording.damage, recording.finished, tally.per_key.total())
     record = summarize(recording, tally) | {"episodes": list(tally.episodes), "unsummarised": tally.unsummarised(),
                                             "metadata": decoded_metadata(recording)}
     if record["unsummarised"]:
@@ -83,14 +80,12 @@ def cmd_plot(args: argparse.Namespace) -> int:
     """Tracking plot of one recorded episode (default: the last), with its metrics."""
     from services.cli.plots import plot_episodes
     from shared.recorded_episode import rebuild
-    from shared.recording_read import read_recording
 
     if args.rho is not None:
         check_reward_rho(args.rho)
     out = output_file(args.out or args.file.with_suffix(".png"), "out", PLOT_SUFFIXES)
-    recording = read_recording(args.file)
-    _warn_if_incomplete(args.file, recording, len(recording.messages))
-    rebuilt = rebuild(recording, args.episode, args.rho)
+    rebuilt = rebuild(args.file, args.episode, args.rho)  # the file is read twice, its messages not held
+    _warn_if_incomplete(args.file, rebuilt.damaged, rebuilt.finished, rebuilt.read)
     problems = rebuilt.problems()
     for problem in problems:
         log.warning("%s: %s", args.file, problem)

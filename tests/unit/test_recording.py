@@ -188,6 +188,32 @@ def test_damage_never_raises_and_never_passes_for_complete(tmp_path, episode_byt
     assert altered > 20  # the noise does reach message payloads, and those come back marked
 
 
+def test_a_file_rebuilt_as_it_is_read_is_the_recording_rebuilt(tmp_path, episode_bytes):
+    """On seeded noise of every kind: the same log, summary and counts of what is lacking, whether
+    the messages are held (a recording) or not (a file, read twice)."""
+    from shared.recorded_episode import rebuild
+
+    rebuilt = 0
+    for seed in range(40):
+        kind = ({"block": 400}, {"scattered": 5}, {"scattered": 1}, {"cut": True})[seed % 4]
+        path = _write(tmp_path / f"noise{seed}.mcap", _noise(episode_bytes, seed, **kind))
+        recording = read_recording(path)
+        try:
+            held = rebuild(recording)
+        except EtdeepcError as exc:
+            with pytest.raises(EtdeepcError) as streamed_error:
+                rebuild(path)
+            assert str(streamed_error.value) == str(exc), (seed, kind)
+            continue
+        streamed = rebuild(path)
+        assert streamed.read == len(recording.messages), (seed, kind)
+        assert replace(streamed, log=None, read=0) == replace(held, log=None, read=0), (seed, kind)
+        assert streamed.log.metrics() == held.log.metrics(), (seed, kind)
+        np.testing.assert_array_equal(streamed.log.y_mm, held.log.y_mm)
+        rebuilt += 1
+    assert rebuilt > 20
+
+
 def _write(path, data: bytes):
     path.write_bytes(data)
     return path
